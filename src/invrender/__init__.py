@@ -1,0 +1,14 @@
+"""invrender: differentiable and inverse rendering with exact visibility gradients, and pose estimation
+with any renderer."""
+
+from .scene.camera import Camera
+from .scene.light import DirectionalLight, EnvironmentLight, PointLight
+from .scene.material import Diffuse, Microfacet
+from .scene.mesh import Mesh, load_mesh
+from .scene.pose import Pose, Rotation
+from .scene.scene import Object, Scene
+
+__version__ = "0.1.0"
+
+__all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
+           "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]

@@ -1,0 +1,1 @@
+"""The scene model: meshes, cameras, poses, materials, lights."""

@@ -1,0 +1,62 @@
+"""Lights, in Mitsuba 3's radiometric units so that images agree pixel for pixel."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .checks import TensorLike, as_rgb, as_tensor
+
+
+class PointLight:
+    """Isotropic point light. position [3] (world, metres); intensity: W/sr, a number or RGB [3]."""
+
+    def __init__(self, position: TensorLike, intensity: TensorLike = 1.0):
+        self.position = as_tensor(position, "position", (3,))
+        if self.position.dim() != 1:
+            raise ValueError(f"position: expected [3], got {list(self.position.shape)}")
+        self.intensity = as_rgb(intensity, "intensity")
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        return {"position": self.position, "intensity": self.intensity}
+
+
+class DirectionalLight:
+    """Distant light (the sun). direction [3]: the direction the light travels (as in Mitsuba);
+    irradiance: W/m^2 on a surface facing it, a number or RGB [3]."""
+
+    def __init__(self, direction: TensorLike, irradiance: TensorLike = 1.0):
+        self.direction = as_tensor(direction, "direction", (3,))
+        if self.direction.dim() != 1 or float(self.direction.detach().norm()) < 1e-12:
+            raise ValueError(f"direction: expected a non-zero vector [3], got {self.direction.detach().tolist()}")
+        self.irradiance = as_rgb(irradiance, "irradiance")
+
+    @property
+    def unit_direction(self) -> torch.Tensor:
+        return self.direction / self.direction.norm()
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        return {"direction": self.direction, "irradiance": self.irradiance}
+
+
+class EnvironmentLight:
+    """Light from infinitely far away: a constant radiance (number or RGB [3]) or an equirectangular
+    radiance image [H, W, 3] indexed like Mitsuba's `envmap` (y up: u = (1 + atan2(d_x, -d_z)/pi)/2,
+    v = acos(d_y)/pi). Shading points see it through their hemisphere, with visibility."""
+
+    def __init__(self, radiance: TensorLike = 1.0):
+        self.radiance = as_rgb(radiance, "radiance")
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        return {"radiance": self.radiance}
+
+    def eval(self, d: torch.Tensor) -> torch.Tensor:
+        """Radiance arriving from world direction d [N, 3] (unit, pointing away from the receiver) -> [N, 3]."""
+        if self.radiance.dim() == 1:
+            return self.radiance.expand(d.shape[0], 3)
+        from .material import sample_texture
+
+        u = (1 + torch.atan2(d[:, 0], -d[:, 2]) / math.pi) / 2
+        v = torch.acos(d[:, 1].clamp(-1, 1)) / math.pi
+        return sample_texture(self.radiance, torch.stack([u, 1 - v], -1))

@@ -1,0 +1,113 @@
+"""Materials: Lambertian `Diffuse` and GGX `Microfacet`, each value constant or a UV texture [H, W, C].
+
+Both are two-sided by default (like Mitsuba's `twosided`): the shading frame is flipped towards the
+viewer; `two_sided=False` makes the back side black.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .checks import TensorLike, as_rgb, as_tensor
+
+
+def sample_texture(tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup with wrap-around of a texture [H, W, C] at uv [N, 2] (u right, v up) -> [N, C].
+    Differentiable in the texels and in uv."""
+    H, W, C = tex.shape
+    x = uv[:, 0] * W - 0.5
+    y = (1 - uv[:, 1]) * H - 0.5
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0i, y0i = x0.long(), y0.long()
+    flat = tex.reshape(-1, C)
+
+    def at(yi, xi):
+        return flat[(yi % H) * W + (xi % W)]
+
+    return ((1 - fy) * ((1 - fx) * at(y0i, x0i) + fx * at(y0i, x0i + 1))
+            + fy * ((1 - fx) * at(y0i + 1, x0i) + fx * at(y0i + 1, x0i + 1)))
+
+
+def evaluate_value(value: torch.Tensor, uv: torch.Tensor | None, n: int, channels: int = 3) -> torch.Tensor:
+    """A material value at n shading points: constants broadcast to [n, C]; textures looked up at uv."""
+    if value.dim() == 3:
+        if uv is None:
+            raise ValueError("material: a texture needs a mesh with uv coordinates")
+        out = sample_texture(value, uv)
+        return out.expand(n, channels) if out.shape[1] == 1 else out
+    return value.reshape(1, -1).expand(n, -1) if value.numel() == channels else value.reshape(1, 1).expand(n, channels)
+
+
+class Diffuse:
+    """Lambertian BRDF f = albedo / pi. albedo: number, RGB [3] or texture [H, W, 1|3], in [0, 1]."""
+
+    def __init__(self, albedo: TensorLike = 0.5, two_sided: bool = True):
+        self.albedo = as_rgb(albedo, "albedo")
+        self.two_sided = bool(two_sided)
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        return {"albedo": self.albedo}
+
+    def albedo_at(self, uv: torch.Tensor | None, n: int) -> torch.Tensor:
+        return evaluate_value(self.albedo, uv, n)
+
+    def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+        """f(wi, wo) cos(theta_i) for unit shading normal n_s [N, 3], light direction wi, view direction wo
+        (both pointing away from the surface) -> [N, 3]."""
+        cos_i = (n_s * wi).sum(-1, keepdim=True).clamp_min(0)
+        return self.albedo_at(uv, n_s.shape[0]) * (cos_i / math.pi)
+
+
+class Microfacet:
+    """GGX microfacet BRDF with a Lambertian base (a metallic-roughness model).
+
+    base_color [3] or texture, roughness alpha = roughness^2 in (0, 1], metallic in [0, 1],
+    specular: F0 = 0.08 * specular for dielectrics. f = (1 - metallic)(1 - F) base/pi + D G F / (4 cos_i cos_o),
+    D the GGX normal distribution, G the separable Smith term, F Schlick's approximation.
+    """
+
+    def __init__(self, base_color: TensorLike = 0.5, roughness: TensorLike = 0.5, metallic: TensorLike = 0.0,
+                 specular: TensorLike = 0.5, two_sided: bool = True):
+        self.base_color = as_rgb(base_color, "base_color")
+        self.roughness = as_tensor(roughness, "roughness", positive=True)
+        self.metallic = as_tensor(metallic, "metallic", nonnegative=True)
+        self.specular = as_tensor(specular, "specular", nonnegative=True)
+        if bool((self.roughness.detach() > 1).any()) or bool((self.metallic.detach() > 1).any()):
+            raise ValueError("roughness and metallic: expected values in (0, 1] and [0, 1]")
+        self.two_sided = bool(two_sided)
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        return {"base_color": self.base_color, "roughness": self.roughness, "metallic": self.metallic,
+                "specular": self.specular}
+
+    def albedo_at(self, uv: torch.Tensor | None, n: int) -> torch.Tensor:
+        return evaluate_value(self.base_color, uv, n)
+
+    def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+        n = n_s.shape[0]
+        base = self.albedo_at(uv, n)
+        rough = evaluate_value(self.roughness, uv, n, 1)
+        metal = evaluate_value(self.metallic, uv, n, 1)
+        spec = evaluate_value(self.specular, uv, n, 1)
+        a = (rough * rough).clamp_min(1e-4)
+        cos_i = (n_s * wi).sum(-1, keepdim=True)
+        cos_o = (n_s * wo).sum(-1, keepdim=True)
+        valid = (cos_i > 0) & (cos_o > 0)
+        ci, co = cos_i.clamp_min(1e-6), cos_o.clamp_min(1e-6)
+        h = wi + wo
+        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        cos_h = (n_s * h).sum(-1, keepdim=True).clamp_min(0)
+        a2 = a * a
+        D = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
+
+        def g1(c):
+            return 2 * c / (c + torch.sqrt(a2 + (1 - a2) * c * c))
+
+        F0 = (0.08 * spec) * (1 - metal) + base * metal
+        F = F0 + (1 - F0) * (1 - (wo * h).sum(-1, keepdim=True).clamp(0, 1)) ** 5
+        specular = D * g1(ci) * g1(co) * F / (4 * ci * co)
+        diffuse = (1 - metal) * (1 - F) * base / math.pi
+        return torch.where(valid, (diffuse + specular) * ci, torch.zeros_like(base))

@@ -1,0 +1,167 @@
+"""Triangle meshes and loading through trimesh (OBJ, PLY, STL, GLB / glTF)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checks import as_tensor
+
+_NORMAL_MODES = ("file", "smooth", "flat")
+
+
+class Mesh:
+    """A triangle mesh.
+
+    vertices [V, 3] float (kept as given: a leaf with requires_grad=True receives gradients),
+    faces [F, 3] int64, uv [V, 2] or None (texture coordinates, v up as in OBJ),
+    normals [V, 3] or None (vertex shading normals; None or shading="flat" shades with face normals).
+    shading: "smooth" interpolates vertex normals (computed from the faces when `normals` is None),
+    "flat" uses face normals.
+    """
+
+    def __init__(self, vertices, faces, uv=None, normals=None, shading: str | None = None):
+        self.vertices = as_tensor(vertices, "vertices", (3,))
+        if self.vertices.dim() != 2 or self.vertices.shape[0] < 3:
+            raise ValueError(f"vertices: expected [V, 3] with V >= 3, got {list(self.vertices.shape)}")
+        f = torch.as_tensor(faces)
+        if f.dim() != 2 or f.shape[-1] != 3 or f.shape[0] == 0:
+            raise ValueError(f"faces: expected a non-empty [F, 3] integer array, got {list(f.shape)}")
+        if f.is_floating_point():
+            raise ValueError("faces: expected integer vertex indices, got floats")
+        f = f.to(torch.int64)
+        if int(f.min()) < 0 or int(f.max()) >= self.vertices.shape[0]:
+            raise ValueError(f"faces: indices must lie in [0, {self.vertices.shape[0] - 1}], "
+                             f"got [{int(f.min())}, {int(f.max())}]")
+        self.faces = f
+        self.uv = None if uv is None else as_tensor(uv, "uv", (self.vertices.shape[0], 2))
+        self.normals = None if normals is None else as_tensor(normals, "normals", (self.vertices.shape[0], 3))
+        if shading is None:
+            shading = "smooth" if self.normals is not None else "flat"
+        if shading not in ("smooth", "flat"):
+            raise ValueError(f"shading: expected 'smooth' or 'flat', got {shading!r}")
+        self.shading = shading
+        self._topology = None
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    def vertex_normals(self, vertices: torch.Tensor | None = None) -> torch.Tensor:
+        """Area-weighted vertex normals [V, 3] of `vertices` (default: this mesh's), differentiable."""
+        v = self.vertices if vertices is None else vertices
+        tri = v[self.faces]
+        fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n = torch.zeros_like(v).index_add(0, self.faces.reshape(-1), fn.repeat_interleave(3, 0))
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+
+    def edges(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Unique undirected edges [E, 2] and their two adjacent faces [E, 2] (-1 where a boundary edge
+        has a single face; non-manifold edges keep two of their faces). Cached: topology does not change."""
+        if self._topology is None:
+            F = self.faces.shape[0]
+            e = torch.cat([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
+            face_of = torch.arange(F).repeat(3)
+            key = e.sort(dim=1).values
+            V = int(self.vertices.shape[0])
+            code = key[:, 0] * V + key[:, 1]
+            order = torch.argsort(code, stable=True)
+            code_s = code[order]
+            uniq, inv, counts = torch.unique_consecutive(code_s, return_inverse=True, return_counts=True)
+            first = torch.cumsum(counts, 0) - counts
+            f0 = face_of[order][first]
+            second = torch.where(counts > 1, first + 1, first)
+            f1 = torch.where(counts > 1, face_of[order][second], torch.full_like(f0, -1))
+            edges = torch.stack([uniq // V, uniq % V], 1)
+            self._topology = (edges, torch.stack([f0, f1], 1))
+        return self._topology
+
+    def __repr__(self) -> str:
+        return f"Mesh(V={self.vertices.shape[0]}, F={self.faces.shape[0]}, shading={self.shading!r})"
+
+
+def load_mesh(path: str | Path, normals: str = "file", scale: float = 1.0) -> Mesh:
+    """Load OBJ, PLY, STL or GLB / glTF with trimesh; a scene graph is flattened with its node transforms.
+
+    normals: "file" uses the file's vertex normals when it has them (smooth shading) and face normals
+    otherwise; "smooth" computes area-weighted vertex normals; "flat" shades with face normals.
+    scale: multiplies the vertex positions (e.g. 1000 for a model in km rendered in metres).
+    """
+    import trimesh
+
+    if normals not in _NORMAL_MODES:
+        raise ValueError(f"normals: expected one of {_NORMAL_MODES}, got {normals!r}")
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"path: no such mesh file: {str(p)!r}")
+    try:
+        loaded = trimesh.load(str(p), process=False, maintain_order=True)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise ValueError(f"path: cannot read mesh {str(p)!r}: {exc}") from None
+    parts = _flatten(loaded)
+    if not parts:
+        raise ValueError(f"path: {str(p)!r} contains no triangles")
+    verts, faces, uvs, vns = [], [], [], []
+    offset = 0
+    has_uv = all(m.get("uv") is not None for m in parts)
+    has_n = all(m.get("normals") is not None for m in parts)
+    for m in parts:
+        verts.append(m["vertices"])
+        faces.append(m["faces"] + offset)
+        offset += len(m["vertices"])
+        if has_uv:
+            uvs.append(m["uv"])
+        if has_n:
+            vns.append(m["normals"])
+    V = torch.from_numpy(np.concatenate(verts).astype(np.float32) * np.float32(scale))
+    F = torch.from_numpy(np.concatenate(faces).astype(np.int64))
+    UV = torch.from_numpy(np.concatenate(uvs).astype(np.float32)) if has_uv else None
+    N = torch.from_numpy(np.concatenate(vns).astype(np.float32)) if has_n else None
+    if not bool(torch.isfinite(V).all()):
+        raise ValueError(f"path: {str(p)!r} has non-finite vertex coordinates")
+    if normals == "flat":
+        return Mesh(V, F, UV, None, shading="flat")
+    if normals == "smooth":
+        mesh = Mesh(V, F, UV, None, shading="smooth")
+        mesh.normals = mesh.vertex_normals().detach()
+        return mesh
+    if N is not None:
+        N = N / N.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return Mesh(V, F, UV, N, shading="smooth")
+    return Mesh(V, F, UV, None, shading="flat")
+
+
+def _flatten(loaded) -> list[dict]:
+    """trimesh Trimesh or Scene -> list of {vertices, faces, uv, normals} in world coordinates."""
+    import trimesh
+
+    if isinstance(loaded, trimesh.Trimesh):
+        return [_part(loaded, np.eye(4))]
+    if isinstance(loaded, trimesh.Scene):
+        out = []
+        for node in loaded.graph.nodes_geometry:
+            T, name = loaded.graph[node]
+            geom = loaded.geometry.get(name)
+            if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
+                out.append(_part(geom, T))
+        return out
+    return []
+
+
+def _part(m, T: np.ndarray) -> dict:
+    v = np.asarray(m.vertices, dtype=np.float64)
+    v = v @ T[:3, :3].T + T[:3, 3]
+    f = np.asarray(m.faces, dtype=np.int64)
+    if np.linalg.det(T[:3, :3]) < 0:
+        f = f[:, ::-1]
+    uv = getattr(m.visual, "uv", None) if hasattr(m, "visual") else None
+    if uv is not None and len(uv) != len(v):
+        uv = None
+    normals = None
+    vn = m._cache.cache.get("vertex_normals")  # present only when the file carried normals
+    if vn is not None and len(vn) == len(v):
+        normals = np.asarray(vn, dtype=np.float64) @ np.linalg.inv(T[:3, :3])
+    return {"vertices": v, "faces": f, "uv": None if uv is None else np.asarray(uv, dtype=np.float64),
+            "normals": normals}
