@@ -12,3 +12,7 @@ __version__ = "0.1.0"
 
 __all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
            "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]
+
+from .render.render import render  # noqa: E402
+
+__all__ += ["render"]

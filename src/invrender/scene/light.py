@@ -7,6 +7,7 @@ import math
 import torch
 
 from .checks import TensorLike, as_rgb, as_tensor
+from .material import sample_texture
 
 
 class PointLight:
@@ -51,12 +52,12 @@ class EnvironmentLight:
     def parameters(self) -> dict[str, torch.Tensor]:
         return {"radiance": self.radiance}
 
-    def eval(self, d: torch.Tensor) -> torch.Tensor:
-        """Radiance arriving from world direction d [N, 3] (unit, pointing away from the receiver) -> [N, 3]."""
-        if self.radiance.dim() == 1:
-            return self.radiance.expand(d.shape[0], 3)
-        from .material import sample_texture
-
+    def eval(self, d: torch.Tensor, radiance: torch.Tensor | None = None) -> torch.Tensor:
+        """Radiance arriving from world direction d [N, 3] (unit, pointing away from the receiver) -> [N, 3].
+        radiance: a tensor replacing self.radiance (the renderer's replay passes fresh leaves)."""
+        L = self.radiance if radiance is None else radiance
+        if L.dim() == 1:
+            return L.expand(d.shape[0], 3)
         u = (1 + torch.atan2(d[:, 0], -d[:, 2]) / math.pi) / 2
         v = torch.acos(d[:, 1].clamp(-1, 1)) / math.pi
-        return sample_texture(self.radiance, torch.stack([u, 1 - v], -1))
+        return sample_texture(L, torch.stack([u, 1 - v], -1))

@@ -51,14 +51,16 @@ class Diffuse:
     def parameters(self) -> dict[str, torch.Tensor]:
         return {"albedo": self.albedo}
 
-    def albedo_at(self, uv: torch.Tensor | None, n: int) -> torch.Tensor:
-        return evaluate_value(self.albedo, uv, n)
+    def albedo_at(self, uv: torch.Tensor | None, n: int, params: dict | None = None) -> torch.Tensor:
+        return evaluate_value((params or self.parameters())["albedo"], uv, n)
 
-    def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+    def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor, params: dict | None = None
+             ) -> torch.Tensor:
         """f(wi, wo) cos(theta_i) for unit shading normal n_s [N, 3], light direction wi, view direction wo
-        (both pointing away from the surface) -> [N, 3]."""
+        (both pointing away from the surface) -> [N, 3]. params: tensors replacing parameters() (the renderer's
+        replay passes fresh leaves)."""
         cos_i = (n_s * wi).sum(-1, keepdim=True).clamp_min(0)
-        return self.albedo_at(uv, n_s.shape[0]) * (cos_i / math.pi)
+        return self.albedo_at(uv, n_s.shape[0], params) * (cos_i / math.pi)
 
 
 class Microfacet:
@@ -83,15 +85,18 @@ class Microfacet:
         return {"base_color": self.base_color, "roughness": self.roughness, "metallic": self.metallic,
                 "specular": self.specular}
 
-    def albedo_at(self, uv: torch.Tensor | None, n: int) -> torch.Tensor:
-        return evaluate_value(self.base_color, uv, n)
+    def albedo_at(self, uv: torch.Tensor | None, n: int, params: dict | None = None) -> torch.Tensor:
+        return evaluate_value((params or self.parameters())["base_color"], uv, n)
 
-    def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+    def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor, params: dict | None = None
+             ) -> torch.Tensor:
+        """f(wi, wo) cos(theta_i) -> [N, 3]; see Diffuse.eval."""
+        p = params or self.parameters()
         n = n_s.shape[0]
-        base = self.albedo_at(uv, n)
-        rough = evaluate_value(self.roughness, uv, n, 1)
-        metal = evaluate_value(self.metallic, uv, n, 1)
-        spec = evaluate_value(self.specular, uv, n, 1)
+        base = self.albedo_at(uv, n, p)
+        rough = evaluate_value(p["roughness"], uv, n, 1)
+        metal = evaluate_value(p["metallic"], uv, n, 1)
+        spec = evaluate_value(p["specular"], uv, n, 1)
         a = (rough * rough).clamp_min(1e-4)
         cos_i = (n_s * wi).sum(-1, keepdim=True)
         cos_o = (n_s * wo).sum(-1, keepdim=True)

@@ -124,9 +124,7 @@ def load_mesh(path: str | Path, normals: str = "file", scale: float = 1.0) -> Me
     if normals == "flat":
         return Mesh(V, F, UV, None, shading="flat")
     if normals == "smooth":
-        mesh = Mesh(V, F, UV, None, shading="smooth")
-        mesh.normals = mesh.vertex_normals().detach()
-        return mesh
+        return Mesh(V, F, UV, None, shading="smooth")  # normals follow the vertices at render time
     if N is not None:
         N = N / N.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return Mesh(V, F, UV, N, shading="smooth")

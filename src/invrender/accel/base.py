@@ -1,0 +1,68 @@
+"""The ray-query interface.
+
+A backend is built over one mesh in its own (object) frame and answers, for a batch of rays o + s d with
+s in (0, s_max): the nearest hit (s, triangle index, -1 on a miss) or only whether anything is hit.
+Renderers transform rays into each object's frame (rigid poses keep s), so a pose change never rebuilds
+the acceleration structure; a vertex change does.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+
+
+class RayAccel(Protocol):
+    def intersect(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """o, d [N, 3] (object frame) -> (s [N] (inf on a miss), triangle index [N] int64 (-1 on a miss))."""
+        ...
+
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None) -> torch.Tensor:
+        """o, d [N, 3] -> bool [N]: something is hit with 0 < s < s_max."""
+        ...
+
+
+_CACHE: dict = {}
+
+
+def make_accel(vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto") -> RayAccel:
+    """The acceleration structure for (vertices [V, 3], faces [F, 3]); cached until the vertices change.
+
+    backend: "embree" (CPU default), "torch" (brute force, the reference; also for tensors on a GPU),
+    or "auto" (embree for CPU tensors when embreex imports, else torch).
+    """
+    if backend not in ("auto", "embree", "torch"):
+        raise ValueError(f"backend: expected 'auto', 'embree' or 'torch', got {backend!r}")
+    if backend == "auto":
+        backend = "embree" if vertices.device.type == "cpu" and _embree_available() else "torch"
+    key = (backend, _fingerprint(vertices), _fingerprint(faces))
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    if backend == "embree":
+        from .embree import EmbreeAccel
+        accel = EmbreeAccel(vertices, faces)
+    else:
+        from .torch_brute import BruteForceAccel
+        accel = BruteForceAccel(vertices, faces)
+    if len(_CACHE) > 32:
+        _CACHE.clear()
+    _CACHE[key] = accel
+    return accel
+
+
+def _fingerprint(x: torch.Tensor) -> tuple:
+    """Shape plus two weighted sums of the data: a changed (or reallocated) array never reuses a stale BVH."""
+    flat = x.detach().reshape(-1).double()
+    w = torch.linspace(1.0, 2.0, flat.numel(), dtype=torch.float64, device=flat.device)
+    return tuple(x.shape), float(flat.sum()), float((flat * w).sum())
+
+
+def _embree_available() -> bool:
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        return False
+    return True

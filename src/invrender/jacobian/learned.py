@@ -1,0 +1,154 @@
+"""A learned Jacobian J_pred = G_w(f_0), trained online on finite-difference Jacobians (Bhaskara et al. 2022).
+
+Structure (chosen so that a few training pairs already generalise on a smooth problem): the regressor predicts
+the *change* of the Jacobian from the nearest finite-difference anchor in feature space,
+
+    J_pred(f_0) = J_a + S ⊙ G_w(Π (f_0 − f_a) / σ_z),   a = argmin_i ‖Π (f_0 − f_i)‖,
+
+where (f_i, J_i) are the buffered finite-difference pairs, Π [d, M] a fixed Gaussian random projection that
+compresses the features to d numbers, σ_z a fixed input scale, S the per-DoF column scale (‖J[:, k]‖ of the
+first finite-difference Jacobian, so rotation and translation columns weigh alike) and G_w a bias-free MLP
+d → hidden → M·P with tanh, its last layer initialised to zero. G_w is odd and G_w(0) = 0, so right after a
+refit J_pred = J_a at the anchor, and far from it G_w supplies the first-order change of J learnt from the
+pairs (Δz_ij, ΔJ_ij) = (Π(f_j − f_i)/σ_z, (J_j − J_i)/S) of the buffer, by Adam on the Frobenius loss
+‖G_w(Δz_ij) − ΔJ_ij‖²_F. Most of the saving on a smooth problem comes from reusing the anchor (the Jacobian
+changes slowly near the optimum); G_w corrects it as the estimate moves.
+
+Trust policy: each call predicts J_pred and returns it (0 renders) when
+  - the relative validation errors ‖(J_pred − J_fd)/S‖_F / ‖J_fd/S‖_F measured at the last `window` calls of
+    the base source (before refitting) are all below `threshold`,
+  - the last step the solver made with this source's estimate decreased the cost, and
+  - fewer than `check_every` predictions were made since the base was last called (None: no forced checks);
+otherwise it calls the base source (counting its renders), validates the prediction against it, adds the pair
+to the buffer and refits. The buffer and G_w persist across solves (e.g. frames of a tracking sequence); a
+change of the feature length M resets them.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import torch
+
+from ..optim.problem import LeastSquaresProblem
+from .base import JacobianEstimate, JacobianSource, check_f0
+
+
+def relative_error(J_pred: torch.Tensor, J_ref: torch.Tensor, S: torch.Tensor) -> float:
+    """‖(J_pred − J_ref)/S‖_F / ‖J_ref/S‖_F for J [M, P] and per-DoF column scales S [P]."""
+    return float(((J_pred - J_ref) / S).norm() / (J_ref / S).norm().clamp_min(1e-30))
+
+
+class LearnedJacobian(JacobianSource):
+    """An online-trained regressor of the Jacobian in front of a finite-difference `base` source.
+
+    base: the source it learns from and falls back to (e.g. a LeastSquaresJacobian).
+    hidden: width of G_w's hidden layer; code_dim: d, the length of the compressed features Π f.
+    threshold: the largest relative validation error at which predictions are trusted (default 0.2).
+    window: how many of the most recent validations must pass; check_every: force a base call after this many
+        consecutive predictions (None: never).
+    buffer_size: finite-difference pairs kept; fit_steps, lr: Adam steps and learning rate per refit.
+    Counters: `base_calls`, `predictions`; `validation_errors` lists every validation.
+    """
+
+    def __init__(self, base: JacobianSource, hidden: int = 16, code_dim: int = 32, threshold: float = 0.2,
+                 window: int = 1, check_every: int | None = None, buffer_size: int = 16, fit_steps: int = 100,
+                 lr: float = 1e-2, seed: int = 0):
+        if not isinstance(base, JacobianSource):
+            raise ValueError(f"base: expected a JacobianSource, got {type(base).__name__}")
+        for name, v in (("hidden", hidden), ("code_dim", code_dim), ("window", window),
+                        ("buffer_size", buffer_size), ("fit_steps", fit_steps)):
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        if not threshold > 0:
+            raise ValueError(f"threshold: expected > 0, got {threshold}")
+        if check_every is not None and not (isinstance(check_every, int) and check_every >= 1):
+            raise ValueError(f"check_every: expected None or an integer >= 1, got {check_every!r}")
+        if not lr > 0:
+            raise ValueError(f"lr: expected > 0, got {lr}")
+        self.base = base
+        self.hidden, self.code_dim, self.threshold, self.window = hidden, code_dim, threshold, window
+        self.check_every, self.buffer_size, self.fit_steps, self.lr, self.seed = \
+            check_every, buffer_size, fit_steps, lr, seed
+        self.base_calls = 0
+        self.predictions = 0
+        self.validation_errors: list[float] = []
+        self._reset(None)
+
+    def _reset(self, shape: tuple[int, int] | None) -> None:
+        self._shape = shape                                   # (M, P) the buffer and G_w are built for
+        self._buffer: deque[tuple[torch.Tensor, torch.Tensor]] = deque(maxlen=self.buffer_size)  # (z_i [d], J_i)
+        self._since_check = 0
+        self._last_accepted: bool | None = None
+        self._sigma_z: torch.Tensor | None = None
+        if shape is None:
+            return
+        M, P = shape
+        g = torch.Generator().manual_seed(self.seed)
+        self._Pi = torch.randn(self.code_dim, M, generator=g, dtype=torch.float64) / M ** 0.5   # Π [d, M]
+        self._G = torch.nn.Sequential(torch.nn.Linear(self.code_dim, self.hidden, bias=False), torch.nn.Tanh(),
+                                      torch.nn.Linear(self.hidden, M * P, bias=False)).double()
+        torch.nn.init.zeros_(self._G[2].weight)
+        self._S: torch.Tensor | None = None                  # per-DoF column scale S [P]
+
+    def step_result(self, accepted: bool) -> None:
+        self._last_accepted = accepted
+
+    def predict(self, f0: torch.Tensor) -> torch.Tensor:
+        """J_pred(f_0) [M, P] (float64) from the nearest buffered anchor; needs at least one base call."""
+        z0 = self._Pi @ f0.to(torch.float64)
+        z_a, J_a = min(self._buffer, key=lambda p: float((p[0] - z0).norm()))
+        if self._sigma_z is None:
+            return J_a
+        with torch.no_grad():
+            dJ = self._G((z0 - z_a) / self._sigma_z).view(J_a.shape)
+        return J_a + self._S * dJ
+
+    def _trusted(self) -> bool:
+        recent = self.validation_errors[-self.window:]
+        return (len(recent) == self.window and max(recent) < self.threshold and self._last_accepted is True
+                and (self.check_every is None or self._since_check < self.check_every))
+
+    def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
+        check_f0(f0)
+        if self._shape != (f0.numel(), problem.num_params):
+            self._reset((f0.numel(), problem.num_params))
+            self.validation_errors.clear()
+        J_pred = self.predict(f0) if self._buffer else None
+        if J_pred is not None and self._trusted():
+            self._since_check += 1
+            self.predictions += 1
+            return JacobianEstimate(J_pred.to(f0.dtype), renders=0, predicted=True)
+        est = self.base(problem, x, f0)
+        self.base_calls += 1
+        J_fd = est.J.to(torch.float64)
+        if self._S is None:
+            norms = J_fd.norm(dim=0)
+            self._S = norms.clamp_min(1e-12 * float(norms.max().clamp_min(1e-300)))
+        if J_pred is not None:
+            self.validation_errors.append(relative_error(J_pred, J_fd, self._S))
+        self._buffer.append((self._Pi @ f0.to(torch.float64), J_fd))
+        self._refit()
+        self._since_check = 0
+        self._last_accepted = None
+        return est
+
+    def _refit(self) -> None:
+        """Adam on ½ mean ‖G_w(Δz_ij) − ΔJ_ij / S‖² over all ordered pairs i ≠ j of the buffer."""
+        if len(self._buffer) < 2:
+            return
+        z = torch.stack([p[0] for p in self._buffer])                    # [N, d]
+        J = torch.stack([p[1] for p in self._buffer]) / self._S          # [N, M, P]
+        i, j = torch.meshgrid(torch.arange(len(z)), torch.arange(len(z)), indexing="ij")
+        off = i != j
+        dz, dJ = z[j[off]] - z[i[off]], (J[j[off]] - J[i[off]]).flatten(1)
+        if self._sigma_z is None:
+            self._sigma_z = dz.norm(dim=1).max().clamp_min(1e-30)
+        dz = dz / self._sigma_z
+        opt = torch.optim.Adam(self._G.parameters(), lr=self.lr)
+        for _ in range(self.fit_steps):
+            opt.zero_grad()
+            loss = 0.5 * (self._G(dz) - dJ).pow(2).mean()
+            loss.backward()
+            opt.step()

@@ -1,0 +1,83 @@
+"""Direct illumination at camera-ray hits: L(x, wo) = sum over lights of f(wi, wo) cos(theta_i) L_i V(x, wi).
+
+Point light: L_i = I / |p - x|^2, wi = (p - x)/|p - x|. Directional: L_i = E, wi = -direction.
+Environment: one cosine-weighted direction per sample, estimator f cos / pdf * L_env(wi) V (pdf = cos / pi).
+Visibility V is a query (no gradient); its derivative is the boundary term (boundary.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .interaction import Surface, surface
+from .sampling import frame, square_to_cosine_hemisphere, uniform
+from .world import World, occluded
+
+DIM_ENV = 2  # random dimensions 2, 3: the environment direction
+
+
+def shadow_ray(world: World, S: Surface, kind: str, params: dict[str, torch.Tensor]
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Direction to the light wi [N, 3] (unit), incident radiance scale L_i [N, 3 or 1], distance [N]."""
+    if kind == "point":
+        wi = params["position"] - S.x
+        r2 = (wi * wi).sum(-1, keepdim=True)
+        r = torch.sqrt(r2)
+        return wi / r, params["intensity"] / r2, r[:, 0]
+    direction = params["direction"]
+    wi = (-direction / direction.norm()).expand_as(S.x)
+    return wi, params["irradiance"].expand_as(S.x), torch.full_like(S.x[:, 0], float("inf"))
+
+
+def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """V(x, wi) [N] bool for shadow rays leaving x on the side of its geometric normal that faces wi."""
+    with torch.no_grad():
+        eps = world.ray_eps
+        side = torch.where((S.ng * wi).sum(-1, keepdim=True) >= 0, 1.0, -1.0)
+        origin = S.x.detach() + S.ng.detach() * side * eps
+        s_max = torch.where(torch.isfinite(dist), dist.detach() - 2 * eps, torch.full_like(dist, 1e30))
+        return ~occluded(world, b, origin, wi.detach(), s_max)
+
+
+def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
+          counter: torch.Tensor, seed: int, vis: torch.Tensor | None = None
+          ) -> tuple[torch.Tensor, torch.Tensor, Surface]:
+    """Radiance [N, 3] leaving the hits of object j towards the camera, the visibility bits [N, L] it used
+    (queried when `vis` is None, replayed otherwise) and the surface interaction."""
+    S = surface(world, j, b, o, d, prim)
+    obj = world.objects[j].source
+    material = obj.material
+    mparams = {k: world.material_params[j][k] for k in material.parameters()}
+    wo = -d
+    L = torch.zeros_like(S.x)
+    bits = []
+    for l_idx, (kind, params, src) in enumerate(world.lights):
+        if kind == "environment":
+            u1 = uniform(seed, counter, DIM_ENV)
+            u2 = uniform(seed, counter, DIM_ENV + 1)
+            local = square_to_cosine_hemisphere(u1, u2)
+            ts, tt = frame(S.ns)
+            wi = ts * local[:, :1] + tt * local[:, 1:2] + S.ns * local[:, 2:]
+            v = visible(world, b, S, wi, torch.full_like(u1, float("inf"))) if vis is None else vis[:, l_idx]
+            pdf = local[:, 2:].clamp_min(1e-6) / math.pi
+            Li = src.eval(wi, params["radiance"])
+            L = L + material.eval(S.uv, S.ns, wi, wo, mparams) / pdf * Li * v[:, None]
+        else:
+            wi, Li, dist = shadow_ray(world, S, kind, params)
+            v = visible(world, b, S, wi, dist) if vis is None else vis[:, l_idx]
+            L = L + material.eval(S.uv, S.ns, wi, wo, mparams) * Li * v[:, None]
+        bits.append(v)
+    if not material.two_sided:
+        L = torch.where(S.back[:, None], torch.zeros_like(L), L)
+    vis_out = torch.stack(bits, -1) if bits else torch.zeros(S.x.shape[0], 0, dtype=torch.bool)
+    return L, vis_out, S
+
+
+def background(world: World, d: torch.Tensor) -> torch.Tensor:
+    """Radiance of camera rays that miss everything [N, 3]: the environment, or black."""
+    for kind, params, src in world.lights:
+        if kind == "environment":
+            return src.eval(d, params["radiance"])
+    return torch.zeros_like(d)

@@ -1,0 +1,211 @@
+"""`ir.render`: the entry point. Forward renders chunk by chunk without an autograd graph; backward replays
+the same samples (same counters, same visibility bits) chunk by chunk with autograd on, then adds the
+boundary terms: bounded memory, in the spirit of path replay backpropagation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from ..scene.scene import Scene
+from . import boundary as boundary_terms
+from .direct import background, shade
+from .sampling import uniform
+from .world import World, build_world, camera_rays, trace
+
+AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
+INTEGRATORS = ("direct",)
+
+
+class RenderOutput(dict):
+    """The rendered image under "image" ([H, W, 3] or [B, H, W, 3], linear radiance) plus the requested AOVs:
+    depth (camera z, metres; 0 where nothing is hit), mask (pixel coverage in [0, 1]), normal (world shading
+    normal), albedo, triangle_id (int64 face index over all objects, -1 for background; first sample)."""
+
+    @property
+    def image(self) -> torch.Tensor:
+        return self["image"]
+
+
+@dataclass
+class RenderJob:
+    scene: Scene
+    names: list[str]
+    spp: int
+    seed: int
+    boundary: bool
+    backend: str
+    chunk: int
+    aovs: tuple[str, ...]
+    boundary_samples: int | None
+    cache: list = field(default_factory=list)
+    aov_out: dict = field(default_factory=dict)
+
+    def world(self, P: dict[str, torch.Tensor]) -> World:
+        return build_world(self.scene, P, self.backend)
+
+    def chunks(self, world: World):
+        total = world.B * world.H * world.W * self.spp
+        for i0 in range(0, total, self.chunk):
+            yield i0, min(total, i0 + self.chunk)
+
+    def samples(self, world: World, i0: int, i1: int):
+        """Counters i, view b, flat pixel index (over all views) and image-plane points px [N, 2] of a chunk."""
+        i = torch.arange(i0, i1, dtype=torch.int64)
+        HW = world.H * world.W
+        pix = i // self.spp
+        b = pix // HW
+        p = pix % HW
+        u, v = uniform(self.seed, i, 0), uniform(self.seed, i, 1)
+        px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
+        return i, b, pix, px
+
+    def radiance(self, world: World, i, b, px, cached=None):
+        """Radiance [N, 3] of the camera samples; queries visibility unless `cached` (obj, prim, vis) is given."""
+        o, d = camera_rays(world, b, px)
+        if cached is None:
+            _, obj, prim = trace(world, b, o, d)
+        else:
+            obj, prim = cached[0].to(torch.int64), cached[1].to(torch.int64)
+        L = torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
+        vis = torch.zeros(i.shape[0], len(world.lights), dtype=torch.bool)
+        surfaces = {}
+        for j in range(len(world.objects)):
+            idx = (obj == j).nonzero()[:, 0]
+            if idx.numel() == 0:
+                continue
+            Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], self.seed,
+                              None if cached is None else cached[2][idx])
+            L = L.index_copy(0, idx, Lj.to(L.dtype))
+            vis[idx] = vj
+            surfaces[j] = (idx, S)
+        return L, (obj.to(torch.int8), prim.to(torch.int32), vis), surfaces, d
+
+
+def _aov_accumulate(job: RenderJob, world: World, acc: dict, pix, obj, prim, surfaces, i):
+    HW = world.B * world.H * world.W
+    if not acc:
+        for k in job.aovs:
+            width = {"depth": 1, "mask": 1, "normal": 3, "albedo": 3, "triangle_id": 1}[k]
+            acc[k] = torch.full((HW, width), -1, dtype=torch.int64) if k == "triangle_id" else torch.zeros(HW, width)
+    hit = (obj >= 0).to(torch.float32)[:, None]
+    if "mask" in acc:
+        acc["mask"].index_add_(0, pix, hit / job.spp)
+    offsets = [0]
+    for ow in world.objects:
+        offsets.append(offsets[-1] + ow.faces.shape[0])
+    for j, (idx, S) in surfaces.items():
+        p = pix[idx]
+        if "depth" in acc:
+            b = p // (world.H * world.W)
+            z = ((world.R_c[b] @ S.x.detach()[..., None])[..., 0] + world.t_c[b])[:, 2:]
+            acc["depth"].index_add_(0, p, z / job.spp)
+        if "normal" in acc:
+            acc["normal"].index_add_(0, p, S.ns.detach() / job.spp)
+        if "albedo" in acc:
+            a = world.objects[j].source.material.albedo_at(S.uv, idx.shape[0], world.material_params[j])
+            acc["albedo"].index_add_(0, p, a.detach() / job.spp)
+        if "triangle_id" in acc:
+            first = (i[idx] % job.spp) == 0
+            acc["triangle_id"][p[first], 0] = prim[idx][first].to(torch.int64) + offsets[j]
+
+
+class _Render(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, job: RenderJob, *tensors):
+        P = dict(zip(job.names, tensors))
+        world = job.world(P)
+        img = torch.zeros(world.B * world.H * world.W, 3)
+        acc: dict = {}
+        job.cache = []
+        for i0, i1 in job.chunks(world):
+            i, b, pix, px = job.samples(world, i0, i1)
+            L, cached, surfaces, _ = job.radiance(world, i, b, px)
+            img.index_add_(0, pix, L / job.spp)
+            job.cache.append(cached)
+            if job.aovs:
+                _aov_accumulate(job, world, acc, pix, cached[0].to(torch.int64), cached[1], surfaces, i)
+        shape = (world.B, world.H, world.W)
+        for k, v in acc.items():
+            if k == "depth":
+                v = torch.where(acc["mask"] > 0, v / acc["mask"].clamp_min(1e-12), v) if "mask" in acc else v
+            job.aov_out[k] = v.reshape(*shape, v.shape[-1])
+        ctx.job = job
+        ctx.save_for_backward(*tensors)
+        return img.reshape(*shape, 3)
+
+    @staticmethod
+    def backward(ctx, grad_img):
+        job: RenderJob = ctx.job
+        tensors = ctx.saved_tensors
+        needs = ctx.needs_input_grad[1:]
+        if not any(needs):
+            return (None,) * (len(tensors) + 1)
+        with torch.enable_grad():
+            leaves = [t.detach().requires_grad_(n) if t.is_floating_point() else t for t, n in zip(tensors, needs)]
+            targets = [leaf for leaf, n in zip(leaves, needs) if n]
+            grads = [torch.zeros_like(t) for t in targets]
+            world = job.world(dict(zip(job.names, leaves)))
+            g = grad_img.reshape(-1, 3)
+
+            def accumulate(loss):
+                if loss.requires_grad:
+                    gs = torch.autograd.grad(loss, targets, retain_graph=True, allow_unused=True)
+                    for k, gk in enumerate(gs):
+                        if gk is not None:
+                            grads[k] += gk
+
+            for (i0, i1), cached in zip(job.chunks(world), job.cache):
+                i, b, pix, px = job.samples(world, i0, i1)
+                L, _, _, _ = job.radiance(world, i, b, px, cached)
+                accumulate((L * g[pix]).sum() / job.spp)
+            if job.boundary:
+                accumulate(boundary_terms.boundary_loss(world, job, grad_img))
+        out, k = [], 0
+        for n in needs:
+            out.append(grads[k] if n else None)
+            k += int(n)
+        return (None, *out)
+
+
+def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),
+           boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
+           boundary_samples: int | None = None, max_depth: int | None = None) -> torch.Tensor | RenderOutput:
+    """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
+
+    Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
+    the re-evaluated hits, the boundary term (silhouettes, creases, shadow edges) by edge sampling when
+    `boundary` (dR/dtheta = int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
+    per pixel from counter-based random numbers keyed by `seed`. `boundary_samples`: edge samples per view and
+    estimator (default: 4 spp (H + W)). With `aovs` (any of depth, mask, normal, albedo, triangle_id) returns
+    a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV.
+    """
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator: expected one of {INTEGRATORS}, got {integrator!r}")
+    if not isinstance(spp, int) or isinstance(spp, bool) or spp < 1:
+        raise ValueError(f"spp: expected a positive integer, got {spp!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
+    aovs = tuple(aovs)
+    bad = [a for a in aovs if a not in AOVS]
+    if bad:
+        raise ValueError(f"aovs: unknown {bad}; expected any of {AOVS}")
+    if boundary_samples is not None and (not isinstance(boundary_samples, int) or boundary_samples < 0):
+        raise ValueError(f"boundary_samples: expected a non-negative integer, got {boundary_samples!r}")
+    if chunk_size < 1024:
+        raise ValueError(f"chunk_size: expected at least 1024 samples, got {chunk_size}")
+    P = scene.parameters()
+    names = list(P)
+    job = RenderJob(scene, names, spp, seed, bool(boundary), backend, int(chunk_size), aovs, boundary_samples)
+    img = _Render.apply(job, *[P[n] for n in names])
+    if scene.batch_size == 1 and not scene.batched:
+        img = img[0]
+        job.aov_out = {k: v[0] for k, v in job.aov_out.items()}
+    if not aovs:
+        return img
+    out = RenderOutput(image=img)
+    out.update(job.aov_out)
+    return out

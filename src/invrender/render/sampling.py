@@ -1,0 +1,58 @@
+"""Counter-based random numbers and sample warps.
+
+Every random number is a pure function of (seed, counter, dimension): u = h(h(h(seed) ^ counter) ^ dim) / 2^32
+with h a 32-bit integer mixing function, evaluated on int64 tensors. The same seed gives the same image to the
+bit; different seeds give independent images; the backward pass replays exactly the forward's samples.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+def _mix32(x: torch.Tensor) -> torch.Tensor:
+    """An avalanching 32-bit integer hash (xor-shift-multiply rounds) on int32 tensors, wrapping arithmetic.
+    The masks after each right shift make the arithmetic shift logical."""
+    x = x ^ ((x >> 16) & 0xFFFF)
+    x = x * 0x21F0AAAD
+    x = x ^ ((x >> 15) & 0x1FFFF)
+    x = x * 0x735A2D97
+    return x ^ ((x >> 15) & 0x1FFFF)
+
+
+def _to_int32(v: int) -> int:
+    v &= 0xFFFFFFFF
+    return v - (1 << 32) if v >= 1 << 31 else v
+
+
+def uniform(seed: int, counter: torch.Tensor, dim: int) -> torch.Tensor:
+    """U[0, 1) float32 samples for integer counters [N] (int64 or int32) in dimension `dim`."""
+    key = _to_int32(int(seed) * 0x9E3779B1 + 0x7F4A7C15)
+    if counter.dtype == torch.int64 and counter.numel() and int(counter.max()) >= 1 << 31:
+        lo = (counter & 0xFFFFFFFF).to(torch.int32)
+        hi = (counter >> 32).to(torch.int32)
+    else:
+        lo, hi = counter.to(torch.int32), None
+    h = _mix32(lo ^ _to_int32(_mix32(torch.tensor([key], dtype=torch.int32)).item()))
+    if hi is not None:
+        h = _mix32(h ^ hi)
+    h = _mix32(_mix32(h ^ _to_int32(dim * 0x85EBCA77 + 0x165667B1)))
+    return ((h >> 8) & 0xFFFFFF).to(torch.float32) * (1.0 / (1 << 24))
+
+
+def square_to_cosine_hemisphere(u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
+    """Malley's method: uniform disk lifted to the hemisphere z > 0; pdf = cos(theta) / pi. -> [N, 3] (local)."""
+    r = torch.sqrt(u1)
+    phi = 2 * math.pi * u2
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), torch.sqrt((1 - u1).clamp_min(0))], -1)
+
+
+def frame(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Orthonormal tangents (s, t) completing unit normals n [N, 3] (Duff et al. 2017's branchless basis)."""
+    sign = torch.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    s = torch.stack([1 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], -1)
+    t = torch.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], -1)
+    return s, t

@@ -1,0 +1,174 @@
+"""The scene as the renderer sees it: per-view world-space tensors built from named parameters.
+
+`build_world(scene, P)` reads every differentiable quantity from the dict P (name -> tensor, as given by
+Scene.parameters()), so that the backward pass can rebuild the same world from fresh leaves and replay.
+B is the number of views: cameras [B] and object poses [B] or [1] (broadcast).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..accel import RayAccel, make_accel
+from ..scene.camera import Camera
+from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
+from ..scene.pose import Rotation
+from ..scene.scene import Object, Scene
+
+
+@dataclass
+class ObjectWorld:
+    """One object in every view: R [Bp, 3, 3], t [Bp, 3] (object to world), Bp in {1, B}."""
+
+    source: Object
+    R: torch.Tensor
+    t: torch.Tensor
+    vertices: torch.Tensor  # [V, 3] object frame
+    vertex_normals: torch.Tensor | None  # [V, 3] object frame (smooth shading) or None (flat)
+    faces: torch.Tensor
+    accel: RayAccel
+
+    def view(self, b: torch.Tensor) -> torch.Tensor:
+        """Index of the pose used by views b [N]."""
+        return b if self.R.shape[0] > 1 else torch.zeros_like(b)
+
+    def triangles(self, b: torch.Tensor, prim: torch.Tensor) -> torch.Tensor:
+        """World-space triangles [N, 3 (corner), 3] of primitives prim [N] in views b [N]."""
+        v = self.vertices[self.faces[prim]]  # [N, 3, 3] object frame
+        bi = self.view(b)
+        return v @ self.R[bi].transpose(-1, -2) + self.t[bi][:, None, :]
+
+
+@dataclass
+class World:
+    B: int
+    H: int
+    W: int
+    fx: torch.Tensor  # [B]
+    fy: torch.Tensor
+    cx: torch.Tensor
+    cy: torch.Tensor
+    R_c: torch.Tensor  # [B, 3, 3] world to camera
+    t_c: torch.Tensor  # [B, 3]
+    objects: list[ObjectWorld]
+    lights: list[tuple[str, dict[str, torch.Tensor], object]]
+    extent: float  # scene size (m), for ray offsets
+    material_params: list[dict[str, torch.Tensor]]  # per object, from P
+
+    @property
+    def centers(self) -> torch.Tensor:
+        """Camera centres in world coordinates [B, 3], C = -R^T t."""
+        return -(self.R_c.transpose(-1, -2) @ self.t_c[..., None])[..., 0]
+
+    @property
+    def ray_eps(self) -> float:
+        return 1e-4 * self.extent
+
+    def environment(self) -> EnvironmentLight | None:
+        envs = [src for kind, _, src in self.lights if kind == "environment"]
+        return envs[0] if envs else None
+
+
+def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto") -> World:
+    """World from the scene structure and parameter tensors P (see Scene.parameters())."""
+    B = scene.batch_size
+    cams: list[Camera] = scene.cameras
+    prefix = ["camera"] if len(cams) == 1 and isinstance(scene.camera, Camera) else [f"cameras.{i}" for i in
+                                                                                       range(len(cams))]
+
+    def stack(key):
+        t = torch.stack([P[f"{p}.{key}"] for p in prefix])
+        return t.expand(B, *t.shape[1:]) if t.shape[0] == 1 else t
+
+    E = stack("extrinsics")
+    objects = []
+    lo, hi = [], []
+    for i, o in enumerate(scene.objects):
+        rot = Rotation(o.pose.rotation.kind, P[f"objects.{i}.pose.rotation"]).matrix
+        t = P[f"objects.{i}.pose.translation"]
+        R = rot.reshape(-1, 3, 3)
+        t = t.reshape(-1, 3)
+        Bp = max(R.shape[0], t.shape[0])
+        R, t = R.expand(Bp, 3, 3), t.expand(Bp, 3)
+        V = P[f"objects.{i}.mesh.vertices"]
+        mesh = o.mesh
+        if mesh.shading == "flat":
+            vn = None
+        elif mesh.normals is not None:
+            vn = mesh.normals
+        else:
+            vn = mesh.vertex_normals(V)
+        accel = make_accel(V, mesh.faces, backend)
+        objects.append(ObjectWorld(o, R, t, V, vn, mesh.faces, accel))
+        with torch.no_grad():
+            vw = V.detach()[None] @ R.detach().transpose(-1, -2) + t.detach()[:, None]
+            lo.append(vw.amin((0, 1)))
+            hi.append(vw.amax((0, 1)))
+    extent = float((torch.stack(hi).amax(0) - torch.stack(lo).amin(0)).norm()) or 1.0
+    lights = []
+    for i, light in enumerate(scene.lights):
+        kind = {PointLight: "point", DirectionalLight: "directional", EnvironmentLight: "environment"}[type(light)]
+        params = {k: P[f"lights.{i}.{k}"] for k in light.parameters()}
+        lights.append((kind, params, light))
+    material_params = [{k: P[f"objects.{i}.material.{k}"] for k in o.material.parameters()}
+                       for i, o in enumerate(scene.objects)]
+    return World(B, cams[0].height, cams[0].width, stack("fx"), stack("fy"), stack("cx"), stack("cy"),
+                 E[:, :3, :3], E[:, :3, 3], objects, lights, extent, material_params)
+
+
+def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rays through image points px [N, 2] (pixels, OpenCV) of views b [N]: origins, unit directions [N, 3]."""
+    dc = torch.stack([(px[:, 0] - world.cx[b]) / world.fx[b], (px[:, 1] - world.cy[b]) / world.fy[b],
+                      torch.ones_like(px[:, 0])], -1)
+    d = (world.R_c[b].transpose(-1, -2) @ dc[..., None])[..., 0]
+    d = d / d.norm(dim=-1, keepdim=True)
+    return world.centers[b], d
+
+
+def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """World points X [N, 3] seen in views b [N] -> pixels [N, 2], depth [N]."""
+    Xc = (world.R_c[b] @ X[..., None])[..., 0] + world.t_c[b]
+    z = Xc[:, 2]
+    zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
+    return torch.stack([world.fx[b] * Xc[:, 0] / zs + world.cx[b], world.fy[b] * Xc[:, 1] / zs + world.cy[b]], -1), z
+
+
+@torch.no_grad()
+def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
+          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Nearest hit of rays (world frame) of views b over all objects -> (s [N], object [N] (-1: miss), prim [N])."""
+    N = o.shape[0]
+    s_best = torch.full((N,), float("inf"), device=o.device)
+    obj = torch.full((N,), -1, dtype=torch.int64, device=o.device)
+    prim = torch.full((N,), -1, dtype=torch.int64, device=o.device)
+    for j, ow in enumerate(world.objects):
+        oo, dd = _to_object(ow, b, o.detach(), d.detach())
+        s, p = ow.accel.intersect(oo, dd, s_max)
+        better = s < s_best
+        s_best = torch.where(better, s, s_best)
+        obj = torch.where(better, torch.full_like(obj, j), obj)
+        prim = torch.where(better, p, prim)
+    return s_best, obj, prim
+
+
+@torch.no_grad()
+def occluded(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
+             ) -> torch.Tensor:
+    """bool [N]: the segment o + s d, 0 < s < s_max, hits any object."""
+    hit = torch.zeros(o.shape[0], dtype=torch.bool, device=o.device)
+    for ow in world.objects:
+        oo, dd = _to_object(ow, b, o.detach(), d.detach())
+        hit |= ow.accel.occluded(oo, dd, s_max)
+    return hit
+
+
+def _to_object(ow: ObjectWorld, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor):
+    """World rays to the object's frame: X_o = R^T (X - t) (rigid, so ray distances are unchanged)."""
+    R, t = ow.R.detach(), ow.t.detach()
+    if R.shape[0] == 1:
+        return (o - t[0]) @ R[0], d @ R[0]
+    bi = ow.view(b)
+    Rb = R[bi]
+    return ((o - t[bi])[:, None, :] @ Rb)[:, 0], (d[:, None, :] @ Rb)[:, 0]
