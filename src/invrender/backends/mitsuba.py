@@ -93,14 +93,14 @@ def _rgb(value: torch.Tensor) -> dict:
     return {"type": "rgb", "value": _np(value.reshape(-1).expand(3)).tolist()}
 
 
-def _texture(value: torch.Tensor, name: str) -> dict:
+def _texture(mi, value: torch.Tensor) -> dict:
     """A constant [3] as an rgb spectrum; a texture [H, W, C] as a raw (linear) bitmap with wrap-around."""
     if value.dim() == 1:
         return _rgb(value)
     data = _np(value).astype(np.float32)
     if data.shape[-1] == 1:
         data = np.repeat(data, 3, -1)
-    return {"type": "bitmap", "data": np.ascontiguousarray(data), "raw": True, "filter_type": "bilinear",
+    return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(data)), "raw": True, "filter_type": "bilinear",
             "wrap_mode": "repeat"}
 
 
@@ -110,14 +110,14 @@ def _scalar(value: torch.Tensor, name: str) -> float:
     return float(value.detach().reshape(()))
 
 
-def _bsdf(material: Diffuse | Microfacet) -> dict:
+def _bsdf(mi, material: Diffuse | Microfacet) -> dict:
     """Diffuse -> `diffuse`; Microfacet -> `principled` (same GGX lobe, alpha = roughness^2 and dielectric
     F0 = 0.08 specular, but Disney's diffuse lobe instead of a Lambertian one: expect small differences).
     Two-sided materials are wrapped in `twosided`."""
     if isinstance(material, Diffuse):
-        inner = {"type": "diffuse", "reflectance": _texture(material.albedo, "albedo")}
+        inner = {"type": "diffuse", "reflectance": _texture(mi, material.albedo)}
     else:
-        inner = {"type": "principled", "base_color": _texture(material.base_color, "base_color"),
+        inner = {"type": "principled", "base_color": _texture(mi, material.base_color),
                  "roughness": _scalar(material.roughness, "roughness"),
                  "metallic": _scalar(material.metallic, "metallic"),
                  "specular": _scalar(material.specular, "specular")}
@@ -141,7 +141,7 @@ def _mesh(mi, obj: Object, name: str, index: int):
     if textured and mesh.uv is None:
         raise ValueError(f"{name}: a textured material needs a mesh with uv coordinates")
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict(_bsdf(obj.material))
+    props["bsdf"] = mi.load_dict(_bsdf(mi, obj.material))
     m = mi.Mesh(name, V.shape[0], mesh.num_faces, props=props, has_vertex_normals=smooth,
                 has_vertex_texcoords=mesh.uv is not None)
     params = mi.traverse(m)
@@ -152,12 +152,13 @@ def _mesh(mi, obj: Object, name: str, index: int):
         N /= np.linalg.norm(N, axis=1, keepdims=True).clip(1e-20)
         params["vertex_normals"] = mi.Float(N.astype(np.float32).ravel())
     if mesh.uv is not None:
-        params["vertex_texcoords"] = mi.Float(_np(mesh.uv).astype(np.float32).ravel())
+        uv = _np(mesh.uv) * [1.0, -1.0] + [0.0, 1.0]  # ir's v points up the texture, Mitsuba's down it
+        params["vertex_texcoords"] = mi.Float(uv.astype(np.float32).ravel())
     params.update()
     return m
 
 
-def _emitter(light) -> dict:
+def _emitter(mi, light) -> dict:
     if isinstance(light, PointLight):
         return {"type": "point", "position": _np(light.position).tolist(), "intensity": _rgb(light.intensity)}
     if isinstance(light, DirectionalLight):
@@ -166,7 +167,7 @@ def _emitter(light) -> dict:
     if isinstance(light, EnvironmentLight):
         if light.radiance.dim() == 1:
             return {"type": "constant", "radiance": _rgb(light.radiance)}
-        return {"type": "envmap", "data": np.ascontiguousarray(_np(light.radiance).astype(np.float32))}
+        return {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(_np(light.radiance).astype(np.float32)))}
     raise ValueError(f"lights: unsupported light type {type(light).__name__}")
 
 
@@ -226,7 +227,7 @@ def scene_dict(scene: Scene, spp: int, integrator: str = "direct", camera_index:
         far = max(far, float(np.linalg.norm(corners - _np(camera.center), axis=1).max()))
     out["sensor"] = _sensor(mi, camera, spp, far_clip=4 * far)
     for i, light in enumerate(scene.lights):
-        out[f"light_{i}"] = _emitter(light)
+        out[f"light_{i}"] = _emitter(mi, light)
     return out
 
 

@@ -107,7 +107,8 @@ class DeepFeatures:
     state dict. layer: the last block ℓ of `features` applied, 0 … 18 (block ℓ has output stride 2, 4, 8, 16 or
     32 pixels: ℓ = 0 → 2, 1-3 → 4, 4-6 → 8, 7-13 → 16, 14-18 → 32). device: where the network runs.
 
-    Images are [H, W, C] / [B, H, W, C] linear radiance (C = 1 is replicated to RGB); M = C_ℓ · h_ℓ · w_ℓ.
+    Images are [H, W, C] / [B, H, W, C] linear radiance (C = 1 is replicated to RGB); M = C_ℓ · h_ℓ · w_ℓ,
+    channel-major (the activations [B, C_ℓ, h_ℓ, w_ℓ] flattened).
     The map is differentiable in the images; when the images do not require gradients (or grad mode is off) it
     runs under torch.inference_mode.
     """

@@ -5,9 +5,11 @@ One linearisation (solver iteration) fixes a set of K correspondences:
 1. detect and describe keypoints on the 8-bit sRGB grey reference (once) and on the nominal render R(θ);
 2. match nominal → reference descriptors: nearest neighbour j(i) with Lowe's ratio test d₁ < ratio · d₂, the
    mutual check i = argmin_i' d(i', j(i)), and RANSAC on the fundamental matrix (or a homography) to reject
-   outliers;
+   outliers; the fundamental matrix is used only from FUNDAMENTAL_MIN_MATCHES matches on (with few more than
+   its 8-point minimal set, RANSAC fits outliers too), a homography below;
 3. optionally refine each matched reference point to sub-pixel accuracy by Lucas-Kanade from the nominal
-   keypoint, started at the matched detection (kept only when it stays within ransac_threshold_px of it).
+   keypoint, started at the matched detection; a match whose refinement fails, or lands more than
+   ransac_threshold_px from the detection, is inconsistent and dropped.
 
 Then f_ref = (u₁, v₁, …, u_K, v_K) [2K] are the reference coordinates, and f(I) for each (perturbed) render I are
 the coordinates of the same K nominal keypoints tracked into I with cv2.calcOpticalFlowPyrLK, with a
@@ -29,6 +31,7 @@ from .base import FeatureError, check_image, to_gray8
 DETECTORS = ("orb", "sift", "akaze")
 TRACKINGS = ("flow",)
 RANSAC_MODELS = ("fundamental", "homography")
+FUNDAMENTAL_MIN_MATCHES = 16  # twice the 8-point minimal set, so that RANSAC has redundancy to find outliers
 
 
 def make_detector(name: str, max_keypoints: int) -> tuple[cv2.Feature2D, bool]:
@@ -86,7 +89,7 @@ class KeypointFeatures:
 
     detector: "orb" | "sift" | "akaze" ("surf" raises: not in OpenCV's free build). max_keypoints: the strongest
     kept per image. ratio: Lowe's ratio. mutual: mutual nearest-neighbour check. ransac: reject outliers with
-    RANSAC on `ransac_model` ("fundamental": general 3-D motion, falls back to "homography" below 8 matches),
+    RANSAC on `ransac_model` ("fundamental": general 3-D motion, falls back to "homography" below 16 matches),
     inlier threshold ransac_threshold_px pixels. tracking: "flow" (pyramidal Lucas-Kanade from the nominal render,
     window flow_window pixels, flow_levels pyramid levels, forward-backward error below max_fb_error_px).
     min_matches: fewer surviving correspondences raise FeatureError. refine_reference: sub-pixel reference
@@ -131,6 +134,7 @@ class KeypointFeatures:
         self._size: tuple[int, int] | None = None
         self._ref: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # grey [H, W], points [N, 2], descriptors
         self._nominal_gray: np.ndarray | None = None
+        self._device = torch.device("cpu")
         self._p_ref: np.ndarray | None = None  # matched reference points [K, 2] (OpenCV coordinates)
         self._p0: np.ndarray | None = None     # matched nominal points [K, 2] (OpenCV coordinates)
         self.weights: torch.Tensor | None = None
@@ -147,7 +151,7 @@ class KeypointFeatures:
 
     def _inliers(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """RANSAC inlier mask [K] bool of correspondences p → q [K, 2]."""
-        if self.ransac_model == "fundamental" and len(p) >= 8:
+        if self.ransac_model == "fundamental" and len(p) >= FUNDAMENTAL_MIN_MATCHES:
             _, mask = cv2.findFundamentalMat(p, q, cv2.FM_RANSAC, self.ransac_threshold_px, 0.999)
         elif len(p) >= 4:
             _, mask = cv2.findHomography(p, q, cv2.RANSAC, self.ransac_threshold_px)
@@ -196,16 +200,18 @@ class KeypointFeatures:
         if self.ransac and len(p) > 0:
             keep = self._inliers(p, q)
             p, q = p[keep], q[keep]
+        n_ransac = len(p)
+        if self.refine_reference and len(p) > 0:
+            q_lk, ok = self._track(gray, gray_ref, p, q)
+            ok &= np.linalg.norm(q_lk - q, axis=1) < self.ransac_threshold_px
+            p, q = p[ok], q_lk[ok]
         if len(p) < self.min_matches:
             raise FeatureError(
                 f"{self.detector}: only {len(p)} matches survived, min_matches={self.min_matches} needed "
                 f"({len(self._ref[1])} keypoints in the reference, {len(des)} in the nominal render, {n_ratio} after "
-                f"the ratio test, {n_mutual} after the mutual check, {len(p)} RANSAC inliers)")
-        if self.refine_reference:
-            q_lk, ok = self._track(gray, gray_ref, p, q)
-            ok &= np.linalg.norm(q_lk - q, axis=1) < self.ransac_threshold_px
-            q = np.where(ok[:, None], q_lk, q)
-        self._nominal_gray, self._p0, self._p_ref = gray, p, q
+                f"the ratio test, {n_mutual} after the mutual check, {n_ransac} after RANSAC, {len(p)} after the "
+                "sub-pixel refinement)")
+        self._nominal_gray, self._p0, self._p_ref, self._device = gray, p, q, nominal.device
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         """Coordinates f [B, 2K] (pixels, (u₁, v₁, …)) of the K matched nominal keypoints tracked into each image
@@ -220,10 +226,10 @@ class KeypointFeatures:
         return torch.from_numpy(p1.reshape(len(x), -1) + 0.5).to(device=x.device, dtype=torch.float32)
 
     def reference(self) -> torch.Tensor:
-        """f_ref [2K]: the reference coordinates of the K matches (pixels, (u₁, v₁, …))."""
+        """f_ref [2K]: the reference coordinates of the K matches (pixels, (u₁, v₁, …)), on the nominal's device."""
         if self._p_ref is None:
             raise RuntimeError("KeypointFeatures: call linearize(nominal) before reference()")
-        return torch.from_numpy(self._p_ref.reshape(-1) + 0.5).to(torch.float32)
+        return torch.from_numpy(self._p_ref.reshape(-1) + 0.5).to(device=self._device, dtype=torch.float32)
 
     @property
     def num_matches(self) -> int:

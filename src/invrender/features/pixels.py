@@ -139,7 +139,7 @@ class DenseFeatures:
         if self.kind == "gradient":
             return g
         e = torch.sqrt((g * g).sum(1, keepdim=True) + EDGE_EPS**2) - EDGE_EPS
-        return e * self._D_ref.to(e.dtype)
+        return e * self._D_ref.to(e)
 
     def _foreground(self, image: torch.Tensor) -> torch.Tensor:
         """Foreground [h, w] bool of one image [H, W, C]: luminance at the level > mask_threshold, dilated."""

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..optim.problem import LeastSquaresProblem
+if TYPE_CHECKING:
+    from ..optim.problem import LeastSquaresProblem
+
 
 
 @dataclass(frozen=True)
@@ -35,7 +37,8 @@ class JacobianSource(ABC):
 
     def step_result(self, accepted: bool) -> None:
         """Told by the solver after every trial step made with this source's last estimate whether the step
-        decreased the cost (stateless sources ignore it)."""
+        was accepted, i.e. decreased the cost (stateless sources ignore it)."""
+        del accepted
 
 
 def check_f0(f0: torch.Tensor) -> None:

@@ -13,12 +13,14 @@ Monte Carlo renderers must render the N_s views with the same seed as f_0 (commo
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..optim.problem import LeastSquaresProblem
 from .base import JacobianEstimate, JacobianSource, check_f0
+
+if TYPE_CHECKING:
+    from ..optim.problem import LeastSquaresProblem
 
 DESIGN_KINDS = ("axes", "symmetric", "random", "custom")
 
@@ -32,7 +34,13 @@ def _check_steps(steps: torch.Tensor, name: str) -> torch.Tensor:
 
 def pose_steps(distance: float, rotation: float = 1e-3, translation_fraction: float = 1e-3) -> torch.Tensor:
     """Per-DoF step sizes [6] for a pose, (rx, ry, rz) = `rotation` rad, (tx, ty, tz) = `translation_fraction`
-    × `distance` (the camera-object distance, scene units), float64."""
+    × `distance` (the camera-object distance, scene units), float64.
+
+    Steps that move the image by similar amounts keep the regression well balanced (a "random" design mixes
+    DoF, so the second-order term of a large step leaks into the columns of a small one): a rotation δr moves
+    the points of an object of radius ρ by about ρ δr, a translation δt by δt, so translation_fraction ≈
+    ρ · rotation / distance balances them.
+    """
     if not distance > 0:
         raise ValueError(f"distance: expected > 0, got {distance}")
     return torch.tensor([rotation] * 3 + [translation_fraction * distance] * 3, dtype=torch.float64)
@@ -47,7 +55,8 @@ class PerturbationDesign:
     kind: "axes": Δθ_k = m_k e_k (N_s = P, forward differences);
           "symmetric": ±m_k e_k (N_s = 2P; the least-squares J then equals central differences);
           "random": Δθ_i = √P m ⊙ u_i, u_i uniform on the unit sphere S^{P−1} (N_s = num_random ≥ P, default 2P;
-          each DoF moves by m_k in the mean square), drawn once from `seed`;
+          each DoF moves by m_k in the mean square), drawn once from `seed`; forward differences, first-order
+          accurate like "axes" but with the DoF mixed (balance the magnitudes, see `pose_steps`);
           "custom": the rows of `deltas` (see `from_deltas`).
     """
 

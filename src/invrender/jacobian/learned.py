@@ -27,12 +27,14 @@ change of the feature length M resets them.
 from __future__ import annotations
 
 from collections import deque
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..optim.problem import LeastSquaresProblem
 from .base import JacobianEstimate, JacobianSource, check_f0
+
+if TYPE_CHECKING:
+    from ..optim.problem import LeastSquaresProblem
 
 
 def relative_error(J_pred: torch.Tensor, J_ref: torch.Tensor, S: torch.Tensor) -> float:

@@ -42,7 +42,7 @@ def _craters(u: np.ndarray, rng: np.random.Generator, count: int, depth: float) 
 
 
 def asteroid(seed: int = 0, subdivisions: int = 4, radius: float = 250.0, roughness: float = 0.12,
-             craters: int = 10, crater_depth: float = 0.08, elongation: float = 0.3) -> Mesh:
+             craters: int = 12, crater_depth: float = 0.12, elongation: float = 0.3) -> Mesh:
     """A smooth-shaded, watertight asteroid of mean size about `radius` metres, deterministic in `seed`.
 
     subdivisions: icosphere level (20 * 4^s faces; 4 gives 5,120). roughness: amplitude of the noise relative

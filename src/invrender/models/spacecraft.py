@@ -30,7 +30,7 @@ def satellite(seed: int = 0, shading: str = "flat") -> Mesh:
     a mast and a thruster cone; a few hundred faces. `seed` varies the proportions and the array tilt.
     shading: "flat" (face normals, the default) or "smooth" (area-weighted vertex normals)."""
     rng = np.random.default_rng(seed)
-    j = lambda: 1 + rng.uniform(-0.1, 0.1)  # noqa: E731 (a 10 % jitter on each dimension)
+    j = lambda: 1 + rng.uniform(-0.1, 0.1)  # a 10 % jitter on each dimension
     bus = np.array([1.0 * j(), 1.2 * j(), 1.0 * j()])
     boom_len, panel = 0.25 * j(), np.array([1.1 * j(), 0.7 * j(), 0.03])
     tilt = rng.uniform(-0.5, 0.5)  # solar array rotation about x, radians

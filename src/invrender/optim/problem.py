@@ -47,7 +47,8 @@ class LeastSquaresProblem:
         if not isinstance(manifold, Manifold):
             raise ValueError(f"manifold: expected an optim.Manifold, got {type(manifold).__name__}")
         if not callable(f_ref) and not (isinstance(f_ref, torch.Tensor) and f_ref.dim() == 1 and f_ref.numel() > 0):
-            raise ValueError(f"f_ref: expected a non-empty tensor [M] or a callable, got {getattr(f_ref, 'shape', f_ref)}")
+            raise ValueError("f_ref: expected a non-empty tensor [M] or a callable, "
+                             f"got {getattr(f_ref, 'shape', f_ref)}")
         self._features = features
         self.manifold = manifold
         self._f_ref = f_ref

@@ -61,8 +61,10 @@ class RenderJob:
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
         return i, b, pix, px
 
-    def radiance(self, world: World, i, b, px, cached=None):
-        """Radiance [N, 3] of the camera samples; queries visibility unless `cached` (obj, prim, vis) is given."""
+    def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None):
+        """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
+        `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed (or seed_override)."""
+        seed = self.seed if seed_override is None else seed_override
         o, d = camera_rays(world, b, px)
         if cached is None:
             _, obj, prim = trace(world, b, o, d)
@@ -75,7 +77,7 @@ class RenderJob:
             idx = (obj == j).nonzero()[:, 0]
             if idx.numel() == 0:
                 continue
-            Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], self.seed,
+            Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], seed,
                               None if cached is None else cached[2][idx])
             L = L.index_copy(0, idx, Lj.to(L.dtype))
             vis[idx] = vj

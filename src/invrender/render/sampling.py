@@ -11,6 +11,7 @@ import math
 
 import torch
 
+
 def _mix32(x: torch.Tensor) -> torch.Tensor:
     """An avalanching 32-bit integer hash (xor-shift-multiply rounds) on int32 tensors, wrapping arithmetic.
     The masks after each right shift make the arithmetic shift logical."""

@@ -1,0 +1,1 @@
+"""User-facing checks: gradients against finite differences, aware of Monte Carlo noise."""

@@ -1,0 +1,50 @@
+"""The project's benchmark scenes: an object in front of a backdrop that catches its shadow from a point light.
+
+World frame (metres): the object is centred at the origin, the camera looks at it from +z (image up = world
++y), the backdrop is the plane z = -backdrop_distance facing the camera, and the point light sits up and to
+the right of the camera so that the shadow falls down and to the left of the object, beside it.
+scene.objects[0] is the object, scene.objects[1] the backdrop.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..scene.camera import Camera
+from ..scene.light import PointLight
+from ..scene.material import Diffuse
+from ..scene.mesh import Mesh
+from ..scene.pose import Pose, Rotation
+from ..scene.scene import Object, Scene
+from .primitives import backdrop, icosphere
+from .spacecraft import satellite
+
+
+def _object_on_backdrop(mesh: Mesh, pose: Pose, size: float, width: int, height: int, albedo) -> Scene:
+    """`mesh` of about `size` metres across, with a backdrop 0.9 size behind it and a point light whose
+    intensity gives the lit backdrop a radiance of about 0.5 (albedo 0.8)."""
+    distance = 3.0 * size  # camera to object centre
+    wall = 0.9 * size
+    light_pos = torch.tensor([0.45, 0.4, 1.0]) * (6 * size / math.sqrt(1.3625))
+    d2 = float((light_pos - torch.tensor([0.0, 0.0, -wall])).square().sum())
+    cos = float(light_pos[2] + wall) / math.sqrt(d2)
+    intensity = 0.5 * math.pi * d2 / (0.8 * cos)  # L = albedo I cos / (pi d^2) = 0.5 where the light lands
+    camera = Camera.look_at(eye=(0, 0, distance), target=(0, 0, 0), up=(0, 1, 0), fov_y_deg=40.0,
+                            width=width, height=height)
+    objects = [Object(mesh, Diffuse(albedo), pose), Object(backdrop(8 * size, -wall), Diffuse(0.8))]
+    return Scene(objects, [PointLight(light_pos, intensity)], camera)
+
+
+def sphere_on_backdrop(width: int = 256, height: int = 256, subdivisions: int = 5) -> Scene:
+    """Benchmark scene (a): a smooth unit icosphere (20,480 faces at subdivisions=5, radius 1 m) in front of
+    a backdrop catching its shadow, lit by a point light; camera 6 m away, 40 degrees vertical fov."""
+    return _object_on_backdrop(icosphere(subdivisions, 1.0), Pose(), 2.0, width, height, (0.8, 0.45, 0.3))
+
+
+def satellite_on_backdrop(width: int = 256, height: int = 256, seed: int = 0) -> Scene:
+    """Benchmark scene (b): the flat-shaded satellite (about 3.8 m across) turned to show three sides, in front
+    of a backdrop catching its shadow, lit by a point light."""
+    pose = Pose(Rotation.from_axis_angle(torch.tensor([0.35, -0.4, 0.1])))
+    return _object_on_backdrop(satellite(seed), pose, 3.0, width, height, (0.75, 0.72, 0.65))

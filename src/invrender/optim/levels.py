@@ -1,0 +1,41 @@
+"""Coarse-to-fine solving: one least-squares problem per pyramid level, coarse first, each level starting from
+the previous level's result."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from ..jacobian.base import JacobianSource
+from .lm import SolveResult, levenberg_marquardt
+from .problem import LeastSquaresProblem
+
+
+def solve_coarse_to_fine(problems: Sequence[LeastSquaresProblem], x0: Any,
+                         jacobian: JacobianSource | Sequence[JacobianSource], **options: Any) -> SolveResult:
+    """Run `levenberg_marquardt` on each of `problems` (coarse first) from the previous level's x.
+
+    jacobian: one source for all levels, or one per level; options: passed to every level (max_iters, eps, ...).
+    Returns the last level's x and convergence, the summed iterations and renders, and the histories
+    concatenated, each record with its `level` and its iteration, renders and seconds counted from the start.
+    A level that does not converge (or diverges) hands its best x on; its message is kept in the history.
+    """
+    if isinstance(problems, LeastSquaresProblem) or len(problems) == 0:
+        raise ValueError("problems: expected a non-empty list of LeastSquaresProblem, coarse first")
+    sources = [jacobian] * len(problems) if isinstance(jacobian, JacobianSource) else list(jacobian)
+    if len(sources) != len(problems):
+        raise ValueError(f"jacobian: expected one source or {len(problems)} (one per level), got {len(sources)}")
+    x, history, iterations, renders, seconds = x0, [], 0, 0, 0.0
+    result = None
+    for level, (problem, source) in enumerate(zip(problems, sources)):
+        result = levenberg_marquardt(problem, x, source, **options)
+        for entry in result.history:
+            history.append({**entry, "level": level, "iteration": entry["iteration"] + iterations,
+                             "renders": entry["renders"] + renders, "seconds": entry["seconds"] + seconds,
+                             "message": result.message})
+        x = result.x
+        iterations += result.iterations
+        renders += result.renders
+        seconds = history[-1]["seconds"] if history else seconds
+    return SolveResult(x=x, converged=result.converged, iterations=iterations, renders=renders,
+                       history=history, message=result.message)
