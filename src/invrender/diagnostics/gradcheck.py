@@ -42,10 +42,27 @@ class GradcheckResult:
         rows = [f"gradcheck {self.parameter}: {'PASS' if self.passed else 'FAIL'} ({self.seeds} seeds, {self.spp} spp,"
                 f" h={self.step:g})", "  k   autodiff (interior + boundary)        finite differences      z    rel"]
         for k in range(len(self.autodiff)):
-            rows.append(f"  {k}  {self.autodiff[k]:+11.4g} ({self.interior[k]:+.4g} {self.boundary[k]:+.4g})  "
+            rows.append(f"  {k}  {self.autodiff[k]:+11.4g} +- {self.autodiff_se[k]:.2g} ({self.interior[k]:+.4g} "
+                        f"{self.boundary[k]:+.4g})  "
                         f"{self.finite_difference[k]:+11.4g} +- {self.finite_difference_se[k]:.2g}  "
                         f"{self.z[k]:5.2f}  {self.relative_error[k]:6.2%}")
         return "\n".join(rows)
+
+
+def smooth_weights(shape: torch.Size, cycles: int = 3, seed: int = 1234) -> torch.Tensor:
+    """A fixed smooth random weight image [..., H, W, C] in [0, 1]: a few random sinusoids of at most `cycles`
+    periods across the image. Smooth weights keep L(theta) smooth at the pixel scale, so that central
+    differences with steps of a pixel's motion estimate dL/dtheta (white-noise weights make L kinked at every
+    pixel border an edge crosses, and finite differences then disagree with any exact derivative)."""
+    gen = torch.Generator().manual_seed(seed)
+    H, W = shape[-3], shape[-2]
+    y, x = torch.meshgrid(torch.arange(H) / H, torch.arange(W) / W, indexing="ij")
+    w = torch.zeros(*shape)
+    for _ in range(6):
+        f = (torch.rand(2, generator=gen) * 2 - 1) * cycles
+        phase = torch.rand(shape[-1], generator=gen) * 6.2832
+        w = w + torch.cos(6.2832 * (f[0] * x + f[1] * y)[..., None] + phase) / 6
+    return 0.5 + 0.5 * w
 
 
 def _loss(scene: Scene, weights: torch.Tensor, spp: int, seed: int, boundary: bool, **kw) -> torch.Tensor:
@@ -74,8 +91,7 @@ def gradcheck(scene: Scene, parameter: str, integrator: str = "direct", spp: int
     h = step if step is not None else 1e-2 * max(1.0, float(base.abs().max()))
     probe = render(scene, spp=1, seed=0, boundary=False, **render_kw)
     if weights is None:
-        gen = torch.Generator().manual_seed(1234)
-        weights = torch.rand(probe.shape, generator=gen)
+        weights = smooth_weights(probe.shape)
     if weights.shape != probe.shape:
         raise ValueError(f"weights: expected shape {list(probe.shape)}, got {list(weights.shape)}")
     ad, ad_int, fd = [], [], []

@@ -22,7 +22,7 @@ import torch
 from .sampling import uniform
 from .world import World, project, trace
 
-EPS_PX = 1e-3  # side offset of the two radiance evaluations, in pixels
+EPS_PX = 1e-2  # side offset of the two radiance evaluations, in pixels
 STREAM_PRIMARY, STREAM_SHADOW = 0x5EED0001, 0x5EED0002
 
 
@@ -237,13 +237,23 @@ def _shadow_term(world, job, g, b, l_idx, j, E, a, inv_pdf, counter, seed):
             else:
                 dy = e3 - (nr * e3).sum(-1, keepdim=True) / denom * dd
             dx = _project_jacobian(world, bv[ridx], y.detach(), dy)
-            ok = (z.detach() > 0) & torch.isfinite(dx).all(-1)
+            ok = (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach())
         if not bool(ok.any()):
             continue
         sub = ok.nonzero()[:, 0]
         weight = inv_pdf[ridx][sub] * dx[sub].norm(dim=-1)
         total = total + _edge_term(world, job, g, bv[ridx][sub], x[sub], dx[sub], weight, counter[ridx][sub], seed)
     return total
+
+
+def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """bool [N]: the camera's first hit along its ray towards y [N, 3] is y itself (the shadow edge on the
+    receiver is what the image shows there, not something in front of it)."""
+    C = world.centers[b].detach()
+    d = y - C
+    dist = d.norm(dim=-1)
+    s, _, _ = trace(world, b, C, d / dist[:, None])
+    return (s - dist).abs() <= 1e-3 * dist + 4 * world.ray_eps
 
 
 def _project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:

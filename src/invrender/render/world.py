@@ -64,7 +64,7 @@ class World:
 
     @property
     def ray_eps(self) -> float:
-        return 1e-4 * self.extent
+        return 2e-5 * self.extent
 
     def environment(self) -> EnvironmentLight | None:
         envs = [src for kind, _, src in self.lights if kind == "environment"]

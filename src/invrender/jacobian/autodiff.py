@@ -1,0 +1,109 @@
+"""The exact feature Jacobian from the renderer's own derivatives (boundary terms included), for dense
+differentiable features.
+
+For the pose of object i held as (R₀, t₀) and the local step δ = (δω, δt) of the manifold (R ← exp([δω]×) R₀,
+t ← t₀ + δt), the tangents of the scene parameters along the P = 6 axes e_k are
+
+    ∂R/∂δω_k = [e_k]× R₀,   ∂t/∂δt_k = e_k                                         (the retraction at δ = 0)
+
+`ir.render_derivatives` gives the image I(x) and its K = 6 directional derivatives ∂I/∂δ_k (interior term by
+forward-mode autodiff of the integrand, boundary term by edge sampling), and the chain rule through the
+features f = F(I) gives the columns
+
+    J[:, k] = ∂F/∂I · ∂I/∂δ_k,
+
+computed as one Jacobian-vector product of the (batched) feature map at the K-fold repeated image, whose
+tangent batch is the K derivative images (each image of a batch is featurised on its own).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from ..scene.pose import Pose, Rotation, hat
+from ..scene.scene import Object, Scene
+from .base import JacobianEstimate, JacobianSource, check_f0
+
+if TYPE_CHECKING:
+    from ..features.base import Features
+    from ..optim.problem import LeastSquaresProblem
+
+
+def render_derivatives_available() -> bool:
+    """True when this build of invrender has `ir.render_derivatives` (forward-mode render derivatives)."""
+    import invrender
+
+    return hasattr(invrender, "render_derivatives")
+
+
+def pose_directions(scene: Scene, object_index: int) -> list[dict[str, torch.Tensor]]:
+    """The K = 6 tangent directions of the pose step δ = (δω, δt) at the object's pose, for render_derivatives:
+    dω = e_k -> {rotation: [e_k]× R₀ [3, 3]}, dt = e_k -> {translation: e_k [3]}, with the rotation held as a
+    matrix (Rotation kind "matrix"). The unused parameter of each direction gets a zero tangent."""
+    pose = scene.objects[object_index].pose
+    if pose.rotation.kind != "matrix":
+        raise ValueError(f"scene: object {object_index}'s rotation must be held as a matrix, got {pose.rotation.kind}")
+    R0, t0 = pose.R, pose.translation
+    rot, trans = f"objects.{object_index}.pose.rotation", f"objects.{object_index}.pose.translation"
+    E = torch.eye(3, dtype=R0.dtype, device=R0.device)
+    dR = hat(E) @ R0                                                   # [e_k]× R₀ [3, 3, 3]
+    zR, zt = torch.zeros_like(R0), torch.zeros_like(t0)
+    return ([{rot: dR[k], trans: zt} for k in range(3)]
+            + [{rot: zR, trans: E[k].to(t0.dtype)} for k in range(3)])
+
+
+class AutodiffJacobian(JacobianSource):
+    """J = ∂F/∂I ∂I/∂δ [M, 6] from ir.render_derivatives (see the module docstring), for the pose problem of
+    `scene.objects[object_index]`.
+
+    scene: the ir.Scene the problem renders (e.g. `InvrenderBackend.scene`); only the moving object's pose
+        is replaced by x at each call. features: the problem's extractor (the same object, so that it is
+        linearised at x as the problem is); it must be torch-differentiable (`features.differentiable`).
+    spp, seed: the render's samples per pixel and seed (the problem's own, for the same image noise).
+    `renders` counts one differentiable render pass per call (the K derivative images come with it).
+    """
+
+    def __init__(self, scene: Scene, features: Features, object_index: int = 0, spp: int = 8, seed: int = 0,
+                 boundary: bool = True):
+        if not isinstance(scene, Scene):
+            raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
+        if not isinstance(object_index, int) or not 0 <= object_index < len(scene.objects):
+            raise ValueError(f"object_index: expected an index in [0, {len(scene.objects)}), got {object_index!r}")
+        if not getattr(features, "differentiable", False):
+            raise ValueError(f"features: {type(features).__name__} is not torch-differentiable; the autodiff "
+                             "Jacobian needs dense features (intensity, rgb, gradient, edge_distance, mobilenet_v2)")
+        if not render_derivatives_available():
+            raise ValueError("jacobian: 'autodiff' needs ir.render_derivatives, which this build of invrender "
+                             "does not have; use 'lstsq', 'central' or 'learned'")
+        self.scene, self.features, self.object_index = scene, features, object_index
+        self.spp, self.seed, self.boundary = spp, seed, boundary
+
+    def scene_at(self, x: Pose) -> Scene:
+        """The scene with the moving object at the single pose x, its rotation held as a matrix."""
+        if not isinstance(x, Pose) or x.batch_size is not None:
+            raise ValueError(f"x: expected a single (unbatched) ir.Pose, got {x!r:.80}")
+        obj = self.scene.objects[self.object_index]
+        dtype = obj.mesh.vertices.dtype
+        pose = Pose(Rotation("matrix", x.R.detach().to(dtype)), x.translation.detach().to(dtype))
+        objects = list(self.scene.objects)
+        objects[self.object_index] = Object(obj.mesh, obj.material, pose)
+        return Scene(objects, self.scene.lights, self.scene.camera)
+
+    def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
+        import invrender
+
+        check_f0(f0)
+        if problem.num_params != 6:
+            raise ValueError(f"problem: expected a pose problem with 6 DoF, got {problem.num_params}")
+        scene = self.scene_at(x)
+        image, d_images = invrender.render_derivatives(scene, pose_directions(scene, self.object_index),
+                                                       spp=self.spp, seed=self.seed, boundary=self.boundary)
+        K = d_images.shape[0]
+        primal = image.detach().expand(K, *image.shape).contiguous()    # [K, H, W, 3]
+        _, df = torch.func.jvp(self.features, (primal,), (d_images.detach().to(primal.dtype),))   # [K, M]
+        J = df.T                                                        # J[:, k] = ∂F/∂I ∂I/∂δ_k [M, 6]
+        if J.shape[0] != f0.numel():
+            raise ValueError(f"features: the Jacobian has {J.shape[0]} rows, f0 {f0.numel()}")
+        return JacobianEstimate(J.to(f0.dtype), renders=1)

@@ -1,0 +1,236 @@
+"""6-DoF pose estimation with any renderer (Bhaskara et al. 2022): render, featurise, estimate the feature
+Jacobian, and solve f_ref ≈ f(x) by Levenberg-Marquardt on the pose manifold.
+
+The unknown is the object's pose x = (R, t) (object-to-camera, or object-to-world when the camera has
+extrinsics; X = R X_o + t). The solver steps δ = (δω [rad], δt [scene units]) with R ← exp([δω]×) R, t ← t + δt,
+and minimises ½ Σ w_i r_i², r = f_ref − F(R(x)), with the LM step (JᵀWJ + λ diag(JᵀWJ)) Δθ = JᵀW r, J = ∂f/∂δ
+from one of four sources:
+
+- "lstsq":   J = ΔF ΔΘᵀ (ΔΘ ΔΘᵀ)⁻¹ over the 6 axis perturbations, rendered as one batch (6 renders);
+- "central": (f(x ⊕ h e_k) − f(x ⊕ −h e_k)) / 2h, one batch of 12 renders;
+- "learned": a regressor G_w trained online on the "lstsq" Jacobians, which answers with no render once trusted;
+- "autodiff": ∂F/∂I ∂I/∂δ from ir.render_derivatives (the invrender backend and differentiable features only).
+
+Perturbation sizes are chosen in pixels: a step of `step_px` moves the image of the object by about that many
+pixels of the finest pyramid level. With the object's centre at depth d, its radius ρ and the focal length f
+(pixels), that is δω = step_px d / (f ρ) for rotations, δt_x,y = step_px d / f across the line of sight and
+δt_z = step_px d² / (f ρ) along it (the silhouette grows by ρ f δt_z / d²). Monte Carlo renderers need steps of
+a fraction of a pixel or more: below that, a few samples crossing an edge dominate ΔF.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from ..backends.base import RendererBackend
+from ..features import make_features
+from ..features.base import Features
+from ..jacobian import CentralDifferenceJacobian, LearnedJacobian, LeastSquaresJacobian, PerturbationDesign
+from ..jacobian.base import JacobianSource
+from ..optim import RenderedProblem, pose_manifold, solve_coarse_to_fine
+from ..optim.lm import METHODS
+from ..optim.robust import ROBUST_KINDS
+from ..scene.camera import Camera
+from ..scene.mesh import Mesh
+from ..scene.pose import Pose, so3_log
+
+JACOBIANS = ("lstsq", "central", "learned", "autodiff")
+
+
+@dataclass
+class PoseResult:
+    """pose: the estimate (the best pose found); iterations: LM trial steps over all pyramid levels;
+    converged: the last level's step fell below eps; renders: images rendered by the solver; seconds: wall
+    time; message: why it stopped; history: one record per iteration (cost, lambda, step_norm, accepted,
+    renders, seconds, level, and rot_deg / trans_m against the truth when it was given)."""
+
+    pose: Pose
+    iterations: int
+    converged: bool
+    renders: int
+    seconds: float
+    message: str
+    history: list[dict] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        """{"pose": {"R", "t"}, "iterations", "converged", "renders", "seconds", "message", "history"}, with
+        non-finite numbers (a rejected step's gain ratio) as null so that the file is strict JSON."""
+        return {"pose": self.pose.to_json(), "iterations": self.iterations, "converged": self.converged,
+                "renders": self.renders, "seconds": self.seconds, "message": self.message,
+                "history": [{k: _json_number(v) for k, v in h.items()} for h in self.history]}
+
+
+def _json_number(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def pose_errors(x: Pose, truth: Pose) -> dict[str, float]:
+    """{"rot_deg": geodesic angle between R and R_truth (deg, log map in float64, exact at small angles),
+    "trans_m": ‖t − t_truth‖ (scene units)}."""
+    dR = truth.R.detach().double().T @ x.R.detach().double()
+    return {"rot_deg": math.degrees(float(so3_log(dR).norm())),
+            "trans_m": float((x.translation.detach().double() - truth.translation.detach().double()).norm())}
+
+
+def render_pose(backend: RendererBackend, pose: Pose) -> torch.Tensor:
+    """The backend's image [H, W, 3] of one pose."""
+    return backend.render(pose)[0]
+
+
+# ---- validation -------------------------------------------------------------------------------------------
+
+def _camera_and_points(backend: RendererBackend, camera: Camera | None,
+                       mesh: Mesh | None) -> tuple[Camera | None, torch.Tensor | None]:
+    """The camera and the object-frame vertices [V, 3] for the geometric checks: given, or the backend's."""
+    camera = camera if camera is not None else getattr(backend, "camera", None)
+    if mesh is None:
+        mesh = getattr(getattr(backend, "object", None), "mesh", None)
+    return camera, (None if mesh is None else mesh.vertices.detach().to(torch.float64))
+
+
+def check_in_view(pose: Pose, camera: Camera, points: torch.Tensor, name: str = "init") -> None:
+    """Raise ValueError(name: ...) unless some of the object's points [V, 3] at `pose` lie in front of the
+    camera and project inside the image."""
+    X = points @ pose.R.detach().double().T + pose.translation.detach().double()
+    Xc = X @ camera.R.detach().double().T + camera.t.detach().double()
+    front = Xc[:, 2] > camera.near
+    if not bool(front.any()):
+        raise ValueError(f"{name}: the pose puts the model behind the camera (all vertices at depth <= 0); "
+                         f"t = {pose.translation.detach().tolist()}")
+    z = Xc[front, 2]
+    u = float(camera.fx) * Xc[front, 0] / z + float(camera.cx)
+    v = float(camera.fy) * Xc[front, 1] / z + float(camera.cy)
+    inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    if not bool(inside.any()):
+        raise ValueError(f"{name}: the pose puts the model out of view (no vertex projects into the "
+                         f"{camera.width}x{camera.height} image); t = {pose.translation.detach().tolist()}")
+
+
+def check_reference(image: torch.Tensor, backend: RendererBackend) -> torch.Tensor:
+    """The reference image as float [H, W, C], checked against the backend's image size."""
+    if not isinstance(image, torch.Tensor) or image.dim() != 3 or image.shape[-1] not in (1, 3):
+        raise ValueError(f"reference_image: expected an image [H, W, 3], got {getattr(image, 'shape', image)}")
+    W, H = backend.width, backend.height
+    if W is not None and H is not None and tuple(image.shape[:2]) != (H, W):
+        raise ValueError(f"reference_image: the image is {image.shape[1]}x{image.shape[0]} pixels but the "
+                         f"camera renders {W}x{H}")
+    if not bool(torch.isfinite(image).all()):
+        raise ValueError("reference_image: contains NaN or infinite values")
+    return image.to(torch.float32)
+
+
+# ---- perturbation steps -----------------------------------------------------------------------------------
+
+def pixel_steps(init: Pose, camera: Camera, points: torch.Tensor, step_px: float) -> torch.Tensor:
+    """Per-DoF steps [6] (rad, rad, rad, m, m, m) moving the image by about `step_px` pixels (module docstring):
+    δω = p d / (f ρ), δt_x,y = p d / f, δt_z = p d² / (f ρ), d the depth of the object's origin, ρ the radius of
+    its vertices about it, f the mean focal length."""
+    t_c = camera.R.detach().double() @ init.translation.detach().double() + camera.t.detach().double()
+    d = float(t_c[2]) if float(t_c[2]) > 0 else float(t_c.norm())
+    rho = float(points.norm(dim=1).max())
+    f = 0.5 * (float(camera.fx) + float(camera.fy))
+    p = float(step_px)
+    return torch.tensor([p * d / (f * rho)] * 3 + [p * d / f] * 2 + [p * d * d / (f * rho)], dtype=torch.float64)
+
+
+def _source(kind: str, steps: torch.Tensor, backend: RendererBackend, features: Features) -> JacobianSource:
+    if kind == "lstsq":
+        return LeastSquaresJacobian(PerturbationDesign(steps, "axes"))
+    if kind == "central":
+        return CentralDifferenceJacobian(steps)
+    if kind == "learned":
+        return LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(steps, "axes")))
+    from ..backends.invrender_backend import InvrenderBackend
+    from ..jacobian.autodiff import AutodiffJacobian
+
+    if not isinstance(backend, InvrenderBackend):
+        raise ValueError(f"jacobian: 'autodiff' needs the invrender backend (exact render derivatives), got "
+                         f"{type(backend).__name__}")
+    return AutodiffJacobian(backend.scene, features, backend.object_index, backend.spp, backend.seed)
+
+
+# ---- the task ---------------------------------------------------------------------------------------------
+
+def estimate_pose(backend: RendererBackend, features: str | Features, reference_image: torch.Tensor,
+                  init_pose: Pose, jacobian: str = "lstsq", method: str = "lm", max_iters: int = 10,
+                  pyramid: Sequence[int] | None = (0,), robust: str | None = None, truth: Pose | None = None,
+                  progress: bool = True, step_px: float = 1.0, eps_px: float = 0.02, blur_sigma: float = 2.0,
+                  camera: Camera | None = None, mesh: Mesh | None = None,
+                  feature_options: dict | None = None) -> PoseResult:
+    """Estimate the pose of the backend's object in `reference_image` from `init_pose`.
+
+    backend: a RendererBackend (InvrenderBackend, MitsubaPoseBackend, ExternalCommandBackend) rendering
+        [B, H, W, 3] linear images of a batch of poses, with common random numbers.
+    features: a name for `features.make_features` ("intensity", "gradient", "orb", ...), built once per
+        pyramid level with `level`, `blur_sigma` (dense kinds) and `feature_options`; or an extractor
+        instance (a single level; `pyramid` is then ignored). Its reference is set here.
+    reference_image: the observed image [H, W, 3], linear radiance, of the backend's image size.
+    init_pose: the starting pose (single, unbatched); it must put the model in view.
+    jacobian: "lstsq" | "central" | "learned" | "autodiff" (module docstring); method: "lm" | "gauss_newton".
+    max_iters: LM trial steps per pyramid level. pyramid: the feature pyramid levels, coarse first (level ℓ
+        halves the image ℓ times), e.g. (1, 0). robust: None | "huber" | "cauchy".
+    truth: the true pose, for rot_deg / trans_m in the history. progress: a tqdm bar with the cost per level.
+    step_px: the finite-difference step, in pixels of image motion at the finest level (2^ℓ times larger at
+        level ℓ); eps_px: the solver stops when its step moves the image by less than about this many pixels.
+    camera, mesh: the camera and the object's mesh for the in-view check and the step sizes (default: the
+        backend's `camera` and `object.mesh`, which InvrenderBackend has; without them the steps assume an
+        object radius of 10 % of its distance and a 60° field of view and the in-view check is skipped).
+    Raises ValueError (naming the argument) on bad input; a diverging solve returns converged=False with the
+    best pose so far.
+    """
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian: expected one of {JACOBIANS}, got {jacobian!r}")
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if robust not in ROBUST_KINDS:
+        raise ValueError(f"robust: expected one of {ROBUST_KINDS}, got {robust!r}")
+    if not isinstance(init_pose, Pose) or init_pose.batch_size is not None:
+        raise ValueError(f"init: expected a single ir.Pose, got {init_pose!r:.80}")
+    if truth is not None and not isinstance(truth, Pose):
+        raise ValueError(f"truth: expected an ir.Pose or None, got {type(truth).__name__}")
+    if not (step_px > 0 and eps_px > 0):
+        raise ValueError(f"step_px, eps_px: expected > 0, got {step_px}, {eps_px}")
+    image = check_reference(reference_image, backend)
+    cam, points = _camera_and_points(backend, camera, mesh)
+    if cam is not None and points is not None:
+        check_in_view(init_pose, cam, points, "init")
+        steps = pixel_steps(init_pose, cam, points, 1.0)
+    else:
+        d = float(init_pose.translation.detach().double().norm())
+        f = 0.5 * image.shape[0] / math.tan(math.radians(30))
+        steps = torch.tensor([10 / f] * 3 + [d / f] * 2 + [10 * d / f], dtype=torch.float64)
+
+    if isinstance(features, str):
+        levels = list(pyramid) if pyramid is not None else [0]
+        if not levels or any(not isinstance(lv, int) or lv < 0 for lv in levels):
+            raise ValueError(f"pyramid: expected pyramid levels >= 0, coarse first, got {pyramid!r}")
+        options = dict(feature_options or {})
+        dense = features.lower() in ("intensity", "rgb", "gradient", "edge_distance")
+        extractors = [make_features(features, **({"level": lv, "blur_sigma": blur_sigma} if dense else {}),
+                                    **options) for lv in levels]
+    elif hasattr(features, "set_reference") and hasattr(features, "linearize"):
+        levels, extractors = [getattr(features, "level", 0)], [features]
+    else:
+        raise ValueError(f"features: expected a feature name or a features.Features extractor, got {features!r:.80}")
+    for extractor in extractors:
+        extractor.set_reference(image)
+
+    error_fn = None if truth is None else (lambda x: pose_errors(x, truth))
+    problems, sources = [], []
+    for lv, extractor in zip(levels, extractors):
+        problems.append(RenderedProblem(backend.render, extractor, pose_manifold(), error_fn=error_fn))
+        sources.append(_source(jacobian, steps * (step_px * 2 ** lv), backend, extractor))
+    eps = float(eps_px * steps.min())
+    start = time.perf_counter()
+    res = solve_coarse_to_fine(problems, init_pose, sources, max_iters=max_iters, eps=eps, method=method,
+                               robust=robust, progress=progress)
+    seconds = time.perf_counter() - start
+    return PoseResult(pose=res.x.detach(), iterations=res.iterations, converged=res.converged, renders=res.renders,
+                      seconds=seconds, message=res.message, history=res.history)
