@@ -17,10 +17,14 @@ L-/L+ come from camera rays through x -/+ eps n, so occluded or inactive edges g
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
+from .direct import shade
+from .interaction import ray_triangle
 from .sampling import uniform
-from .world import World, project, trace
+from .world import World, camera_rays, project, trace
 
 EPS_PX = 1e-2  # side offset of the two radiance evaluations, in pixels
 STREAM_PRIMARY, STREAM_SHADOW = 0x5EED0001, 0x5EED0002
@@ -28,15 +32,29 @@ STREAM_PRIMARY, STREAM_SHADOW = 0x5EED0001, 0x5EED0002
 
 def boundary_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     """Scalar whose gradient w.r.t. the world's parameters is the boundary term of sum(grad_img * image)."""
-    g = grad_img.reshape(world.B, world.H, world.W, 3)
-    M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
-    if M == 0:
-        return torch.zeros(())
-    total = primary_boundary(world, job, g, M)
-    for l_idx, (kind, _, _) in enumerate(world.lights):
-        if kind in ("point", "directional"):
-            total = total + shadow_boundary(world, job, g, M, l_idx)
+    g = grad_img.reshape(-1, 3)
+    total = torch.zeros(())
+    for S in all_samples(world, job):
+        pix, inside = S.pixels(world)
+        w = (g[pix] * S.coef).sum(-1) * inside
+        total = total + (w.detach() * S.normal_motion()).sum()
     return total
+
+
+def _stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """M points spread over the concatenated edges by stratified sampling of arc length: the k-th point lies
+    at s_k = (k + xi_k) / M * sum(lengths). Each point's density is uniform in length (pdf = 1 / sum(lengths)),
+    and every stretch of edge receives its proportional share, so that the large opposite-signed
+    contributions of a closed outline cancel in the estimate instead of adding variance.
+    -> (edge index [M], position along that edge in [0, 1] [M])."""
+    cum = torch.cumsum(lengths.double(), 0)
+    total = cum[-1]
+    s = (torch.arange(M, dtype=torch.float64) + uniform(seed, counter, 0).double()) / M * total
+    pick = torch.searchsorted(cum, s, right=True).clamp_max(lengths.shape[0] - 1)
+    before = cum[pick] - lengths[pick].double()
+    u = ((s - before) / lengths[pick].double().clamp_min(1e-30)).clamp(0, 1)
+    return pick, u.to(lengths.dtype)
 
 
 # ---- candidate edges -----------------------------------------------------------------------------------------
@@ -56,7 +74,8 @@ def _facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, dire
 
 def _candidates(world: World, j: int, b: int, eye=None, direction=None, creases: bool = False):
     """Edges [E', 2] of object j in view b that can bound a discontinuity seen from `eye` (or along
-    `direction`): silhouettes and boundaries, plus creases (adjacent face normals differ) when asked."""
+    `direction`): silhouettes and boundaries, plus creases (adjacent face normals differ) when asked;
+    with their adjacent faces [E', 2] (-1: none)."""
     ow = world.objects[j]
     edges, adj = ow.source.mesh.edges()
     with torch.no_grad():
@@ -69,24 +88,24 @@ def _candidates(world: World, j: int, b: int, eye=None, direction=None, creases:
         if creases:
             nn = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
             keep |= (nn[f0] * nn[f1c]).sum(-1) < 1 - 1e-5
-    return edges[keep]
+    return edges[keep], adj[keep]
 
 
 # ---- primary visibility ------------------------------------------------------------------------------------------
-def primary_boundary(world: World, job, g: torch.Tensor, M: int) -> torch.Tensor:
-    total = torch.zeros(())
+def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
+    """Edge samples of the projected silhouettes, boundaries and creases in every view."""
+    out = []
     for b in range(world.B):
         eye = world.centers[b].detach()
         segs = []  # (object j, edge vertex indices [E, 2], clipped 3D params [E, 2], screen params [E, 2], len)
         for j, ow in enumerate(world.objects):
-            E = _candidates(world, j, b, eye=eye, creases=ow.source.mesh.shading == "flat")
+            E, F = _candidates(world, j, b, eye=eye, creases=ow.source.mesh.shading == "flat")
             if E.shape[0] == 0:
                 continue
             with torch.no_grad():
                 V = _world_vertices(world, j, b).detach()
                 clip = _clip_near_and_image(world, b, V[E[:, 0]], V[E[:, 1]])
-            if clip is not None:
-                segs.append((j, E[clip[0]], *clip[1:]))
+            segs.append((j, E[clip[0]], F[clip[0]], *clip[1:]))
         if not segs:
             continue
         lengths = torch.cat([s[-1] for s in segs])
@@ -95,11 +114,9 @@ def primary_boundary(world: World, job, g: torch.Tensor, M: int) -> torch.Tensor
         total_len = lengths.sum()
         counter = torch.arange(M, dtype=torch.int64) + b * M
         seed = job.seed ^ STREAM_PRIMARY
-        pick = torch.searchsorted(torch.cumsum(lengths, 0) / total_len, uniform(seed, counter, 0).double()
-                                  .to(lengths.dtype)).clamp_max(lengths.shape[0] - 1)
-        u = uniform(seed, counter, 1)
+        pick, u = _stratified_pick(lengths, M, seed, counter)
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, E, beta, alpha, _) in enumerate(segs):
+        for k, (j, E, F, beta, alpha, _) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
             if not bool(sel.any()):
                 continue
@@ -112,9 +129,10 @@ def primary_boundary(world: World, job, g: torch.Tensor, M: int) -> torch.Tensor
             pB, _ = project(world, bv, Bq)
             a = alpha[e, :1] + u[sel][:, None] * (alpha[e, 1:] - alpha[e, :1])
             x = pA + a * (pB - pA)  # differentiable image-plane point of the moving edge
-            total = total + _edge_term(world, job, g, bv, x, (pB - pA).detach(), total_len / M,
-                                       counter[sel], seed)
-    return total
+            n = _normal(pB - pA)
+            dL = _primary_jump(world, job, bv, j, E[e], F[e], x.detach(), n, counter[sel], seed)
+            out.append(EdgeSamples(bv, x, n, dL * (total_len / M)))
+    return out
 
 
 def _clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tensor):
@@ -150,9 +168,10 @@ def _clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tenso
 
 
 # ---- shadows -----------------------------------------------------------------------------------------------------
-def shadow_boundary(world: World, job, g: torch.Tensor, M: int, l_idx: int) -> torch.Tensor:
+def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
+    """Edge samples of the shadows cast by light l_idx's silhouette edges, in every view."""
     kind, params, _ = world.lights[l_idx]
-    total = torch.zeros(())
+    out = []
     for b in range(world.B):
         if kind == "point":
             eye, direction = params["position"].detach(), None
@@ -160,7 +179,7 @@ def shadow_boundary(world: World, job, g: torch.Tensor, M: int, l_idx: int) -> t
             eye, direction = None, params["direction"].detach()
         segs = []
         for j in range(len(world.objects)):
-            E = _candidates(world, j, b, eye=eye, direction=direction)
+            E, _ = _candidates(world, j, b, eye=eye, direction=direction)
             if E.shape[0]:
                 with torch.no_grad():
                     V = _world_vertices(world, j, b).detach()
@@ -173,9 +192,8 @@ def shadow_boundary(world: World, job, g: torch.Tensor, M: int, l_idx: int) -> t
             continue
         counter = torch.arange(M, dtype=torch.int64) + (b * len(world.lights) + l_idx) * M
         seed = job.seed ^ STREAM_SHADOW
-        pick = torch.searchsorted(torch.cumsum(lengths, 0) / total_len, uniform(seed, counter, 0)
-                                  ).clamp_max(lengths.shape[0] - 1)
-        u = uniform(seed, counter, 1)[:, None]
+        pick, u = _stratified_pick(lengths, M, seed, counter)
+        u = u[:, None]
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
         for k, (j, E, lens) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
@@ -183,12 +201,11 @@ def shadow_boundary(world: World, job, g: torch.Tensor, M: int, l_idx: int) -> t
                 continue
             e = pick[sel] - starts[k]
             a = u[sel]
-            total = total + _shadow_term(world, job, g, b, l_idx, j, E[e], a, total_len / (lens[e] * M),
-                                         counter[sel], seed)
-    return total
+            out += _shadow_samples(world, job, b, l_idx, j, E[e], a, total_len / (lens[e] * M), counter[sel], seed)
+    return out
 
 
-def _shadow_term(world, job, g, b, l_idx, j, E, a, inv_pdf, counter, seed):
+def _shadow_samples(world, job, b, l_idx, j, E, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
     kind, params, _ = world.lights[l_idx]
     n = E.shape[0]
     bv = torch.full((n,), b, dtype=torch.int64)
@@ -205,9 +222,9 @@ def _shadow_term(world, job, g, b, l_idx, j, E, a, inv_pdf, counter, seed):
         s, obj, prim = trace(world, bv, qd + w * eps, w)
         hit = obj >= 0
     if not bool(hit.any()):
-        return torch.zeros(())
+        return []
     idx = hit.nonzero()[:, 0]
-    total = torch.zeros(())
+    out = []
     for r in range(len(world.objects)):
         ridx = idx[obj[idx] == r]
         if ridx.numel() == 0:
@@ -220,8 +237,6 @@ def _shadow_term(world, job, g, b, l_idx, j, E, a, inv_pdf, counter, seed):
         else:
             dirn = (params["direction"] / params["direction"].norm()).expand(ridx.shape[0], 3)
             origin = q[ridx]
-        from .interaction import ray_triangle
-
         sr, _, _ = ray_triangle(origin, dirn, tri)
         y = origin + sr[:, None] * dirn  # receiver point, differentiable in light, occluder and receiver
         x, z = project(world, bv[ridx], y)
@@ -242,8 +257,11 @@ def _shadow_term(world, job, g, b, l_idx, j, E, a, inv_pdf, counter, seed):
             continue
         sub = ok.nonzero()[:, 0]
         weight = inv_pdf[ridx][sub] * dx[sub].norm(dim=-1)
-        total = total + _edge_term(world, job, g, bv[ridx][sub], x[sub], dx[sub], weight, counter[ridx][sub], seed)
-    return total
+        n = _normal(dx[sub])
+        bs = bv[ridx][sub]
+        dL = _side_jump(world, job, bs, x[sub].detach(), n, counter[ridx][sub], seed)
+        out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
+    return out
 
 
 def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -266,26 +284,129 @@ def _project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.
     return torch.stack([du, dv], -1).detach()
 
 
-# ---- the common estimator ----------------------------------------------------------------------------------------
-def _edge_term(world: World, job, g, b, x, tangent, weight, counter, seed) -> torch.Tensor:
-    """sum_k stopgrad(w(x_k) . (L- - L+) weight_k) (n_k . x_k(theta)) for image-plane curve points x [N, 2]
-    (differentiable) with tangents [N, 2]; n = the tangent turned by +90 degrees."""
-    with torch.no_grad():
-        xd = x.detach()
-        t = tangent / tangent.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-        n = torch.stack([-t[:, 1], t[:, 0]], -1)
-        inside = (xd[:, 0] >= 0) & (xd[:, 0] < world.W) & (xd[:, 1] >= 0) & (xd[:, 1] < world.H)
-        inside &= torch.isfinite(xd).all(-1)
-        if not bool(inside.any()):
-            return torch.zeros(())
-        k = inside.nonzero()[:, 0]
-        bk, xk, nk = b[k], xd[k], n[k]
-        both = torch.cat([xk - EPS_PX * nk, xk + EPS_PX * nk])
-        bb = torch.cat([bk, bk])
-        cc = torch.cat([counter[k] * 2, counter[k] * 2 + 1])
-        L, _, _, _ = job.radiance(world, cc, bb, both, seed_override=seed)
-        dL = L[: k.shape[0]] - L[k.shape[0]:]  # L- - L+
-        px = xk.floor().long()
-        w = g[bk, px[:, 1], px[:, 0]]
-        coef = (w * dL).sum(-1) * (weight[k] if torch.is_tensor(weight) and weight.dim() else weight)
-    return (coef * (nk * x[k]).sum(-1)).sum()
+# ---- the jumps L- - L+ ---------------------------------------------------------------------------------------------
+def _normal(tangent: torch.Tensor) -> torch.Tensor:
+    """Unit image-plane normals n [N, 2]: the tangents turned by +90 degrees."""
+    t = tangent.detach()
+    t = t / t.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    return torch.stack([-t[:, 1], t[:, 0]], -1)
+
+
+def _inside(world: World, x: torch.Tensor) -> torch.Tensor:
+    return (x[:, 0] >= 0) & (x[:, 0] < world.W) & (x[:, 1] >= 0) & (x[:, 1] < world.H) & torch.isfinite(x).all(-1)
+
+
+@torch.no_grad()
+def _side_jump(world: World, job, b, x, n, counter, seed) -> torch.Tensor:
+    """L(x - eps n) - L(x + eps n) [N, 3] from two camera rays (used for shadow edges on receivers)."""
+    dL = torch.zeros(x.shape[0], 3)
+    k = _inside(world, x).nonzero()[:, 0]
+    if k.numel() == 0:
+        return dL
+    both = torch.cat([x[k] - EPS_PX * n[k], x[k] + EPS_PX * n[k]])
+    L, _, _, _ = job.radiance(world, torch.cat([counter[k] * 2, counter[k] * 2 + 1]), torch.cat([b[k], b[k]]), both,
+                              seed_override=seed)
+    dL[k] = L[: k.shape[0]] - L[k.shape[0]:]
+    return dL
+
+
+@torch.no_grad()
+def _primary_jump(world: World, job, b, j, E, F, x, n, counter, seed) -> torch.Tensor:
+    """L- - L+ [N, 3] across projected edges of object j at image points x [N, 2], evaluated exactly on the
+    edge: each side shows the adjacent face that projects there (the nearer one if both do), or, where no
+    adjacent face lies, whatever the camera sees behind the edge. Edges hidden behind other surfaces give 0.
+    (Offsetting two rays by a small eps instead double counts slivers thinner than eps near silhouettes.)"""
+    N = x.shape[0]
+    dL = torch.zeros(N, 3)
+    ok = _inside(world, x)
+    o, d = camera_rays(world, b, x)
+    V = _world_vertices(world, j, int(b[0])).detach() if N else None
+    if N == 0:
+        return dL
+    P0, P1 = V[E[:, 0]], V[E[:, 1]]
+    # the point of the edge line closest to the ray: X_e = o + s_e d
+    u = P1 - P0
+    w0 = o - P0
+    a_, b_, c_ = (d * d).sum(-1), (d * u).sum(-1), (u * u).sum(-1)
+    d_, e_ = (d * w0).sum(-1), (u * w0).sum(-1)
+    den = (a_ * c_ - b_ * b_).clamp_min(1e-30)
+    s_e = (b_ * e_ - c_ * d_) / den
+    s_hit, obj_hit, prim_hit = trace(world, b, o, d)
+    adjacent = (obj_hit == j) & ((prim_hit == F[:, 0]) | (prim_hit == F[:, 1]))
+    # visible: the ray through x first meets one of the edge's own faces, or nothing before the edge (a sliver of
+    # another face a hair in front still hides it, so the depth tolerance is tight)
+    ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - 1e-5)))
+    faces = world.objects[j].faces
+    # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
+    sides, depth = [], []
+    for c in range(2):
+        f = F[:, c].clamp_min(0)
+        tri = V[faces[f]]
+        third = (tri.sum(1) - P0 - P1)
+        p3, _ = project(world, b, third)
+        side = torch.sign(((p3 - x) * n).sum(-1))
+        side = torch.where(F[:, c] >= 0, side, torch.zeros_like(side))
+        sides.append(side)
+        ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        _, dp = camera_rays(world, b, x + 1e-2 * side[:, None] * n)
+        den = (dp * ng).sum(-1)
+        s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+        depth.append(torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf"))))  # a plane met behind: not seen
+    L_side = []
+    for sigma in (-1.0, 1.0):
+        L = torch.zeros(N, 3)
+        on = [(sides[c] == sigma) & ok for c in range(2)]
+        use1 = on[1] & (~on[0] | (depth[1] < depth[0]))
+        use0 = on[0] & ~use1
+        for c, use in ((0, use0), (1, use1)):
+            k = use.nonzero()[:, 0]
+            if k.numel():
+                Lk, _, _ = shade(world, j, b[k], o[k], d[k], F[k, c], counter[k] * 3 + c, seed)
+                L[k] = Lk
+        # no adjacent face on this side: what lies behind the edge
+        k = (ok & ~on[0] & ~on[1]).nonzero()[:, 0]
+        if k.numel():
+            ob, db = camera_rays(world, b[k], x[k] + 1e-3 * sigma * n[k])
+            start = ob + (s_e[k] + 4 * world.ray_eps)[:, None] * db
+            Lb, _, _, _ = job.radiance_from(world, counter[k] * 3 + 2, b[k], start, db, seed)
+            L[k] = Lb
+        L_side.append(L)
+    return L_side[0] - L_side[1]
+
+
+# ---- the estimator ------------------------------------------------------------------------------------------------
+@dataclass
+class EdgeSamples:
+    """Boundary samples of one estimator: views b [N], differentiable image points x [N, 2], normals n [N, 2]
+    (detached) and the weighted jumps coef [N, 3] = (L- - L+) / pdf. Their contribution to
+    d(sum_p w_p I_p)/dtheta is sum_k w(x_k) . coef_k (n_k . dx_k/dtheta)."""
+
+    b: torch.Tensor
+    x: torch.Tensor
+    n: torch.Tensor
+    coef: torch.Tensor
+
+    def pixels(self, world: World) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat pixel index (over all views) of each sample, and the mask of samples inside the image."""
+        xd = self.x.detach()
+        inside = _inside(world, xd)
+        px = xd.floor().long()
+        px[:, 0] = px[:, 0].clamp(0, world.W - 1)
+        px[:, 1] = px[:, 1].clamp(0, world.H - 1)
+        return (self.b * world.H + px[:, 1]) * world.W + px[:, 0], inside
+
+    def normal_motion(self) -> torch.Tensor:
+        """n . x(theta) [N]: its derivative is the normal velocity of the curve at each sample."""
+        return (self.n * self.x).sum(-1)
+
+
+def all_samples(world: World, job) -> list[EdgeSamples]:
+    """Every boundary estimator's samples: primary edges, then the shadow edges of each point/directional light."""
+    M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
+    if M == 0:
+        return []
+    out = primary_boundary(world, job, M)
+    for l_idx, (kind, _, _) in enumerate(world.lights):
+        if kind in ("point", "directional"):
+            out += shadow_boundary(world, job, M, l_idx)
+    return out

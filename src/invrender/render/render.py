@@ -64,8 +64,12 @@ class RenderJob:
     def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed (or seed_override)."""
-        seed = self.seed if seed_override is None else seed_override
         o, d = camera_rays(world, b, px)
+        return self.radiance_from(world, i, b, o, d, self.seed if seed_override is None else seed_override, cached)
+
+    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None):
+        """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
+        (object, primitive, visibility bits), the surface interactions by object, and d."""
         if cached is None:
             _, obj, prim = trace(world, b, o, d)
         else:
