@@ -112,7 +112,7 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
         if float(lengths.sum()) <= 0:
             continue
         total_len = lengths.sum()
-        counter = torch.arange(M, dtype=torch.int64) + b * M
+        counter = torch.arange(M, dtype=torch.int64)
         seed = job.seed ^ STREAM_PRIMARY
         pick, u = _stratified_pick(lengths, M, seed, counter)
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
@@ -190,7 +190,7 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
         total_len = lengths.sum()
         if float(total_len) <= 0:
             continue
-        counter = torch.arange(M, dtype=torch.int64) + (b * len(world.lights) + l_idx) * M
+        counter = torch.arange(M, dtype=torch.int64) + l_idx * M
         seed = job.seed ^ STREAM_SHADOW
         pick, u = _stratified_pick(lengths, M, seed, counter)
         u = u[:, None]

@@ -51,12 +51,14 @@ class RenderJob:
             yield i0, min(total, i0 + self.chunk)
 
     def samples(self, world: World, i0: int, i1: int):
-        """Counters i, view b, flat pixel index (over all views) and image-plane points px [N, 2] of a chunk."""
-        i = torch.arange(i0, i1, dtype=torch.int64)
+        """Counters i (within the view), view b, flat pixel index (over all views) and image-plane points px [N, 2]
+        of a chunk. Views of a batch share their random numbers: common random numbers across perturbed views."""
+        g = torch.arange(i0, i1, dtype=torch.int64)
         HW = world.H * world.W
-        pix = i // self.spp
+        pix = g // self.spp
         b = pix // HW
         p = pix % HW
+        i = g % (HW * self.spp)  # the counter within the view: every view of a batch replays the same numbers
         u, v = uniform(self.seed, i, 0), uniform(self.seed, i, 1)
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
         return i, b, pix, px

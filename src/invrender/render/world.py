@@ -165,10 +165,12 @@ def occluded(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_
 
 
 def _to_object(ow: ObjectWorld, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor):
-    """World rays to the object's frame: X_o = R^T (X - t) (rigid, so ray distances are unchanged)."""
-    R, t = ow.R.detach(), ow.t.detach()
-    if R.shape[0] == 1:
-        return (o - t[0]) @ R[0], d @ R[0]
+    """World rays to the object's frame, X_o = R^-1 (X - t). The map is affine, so the ray parameter s is the
+    same in both frames (exactly, even for a matrix that is not quite a rotation, e.g. a finite-difference step)."""
+    Rinv = torch.linalg.inv(ow.R.detach()).transpose(-1, -2)  # rows: (R^-1)^T, for row vectors
+    t = ow.t.detach()
+    if Rinv.shape[0] == 1:
+        return (o - t[0]) @ Rinv[0], d @ Rinv[0]
     bi = ow.view(b)
-    Rb = R[bi]
+    Rb = Rinv[bi]
     return ((o - t[bi])[:, None, :] @ Rb)[:, 0], (d[:, None, :] @ Rb)[:, 0]

@@ -42,11 +42,13 @@ def as_tensor(value: TensorLike, name: str, shape: tuple[int | None, ...] | None
 
 def as_rgb(value: TensorLike, name: str, nonnegative: bool = True) -> torch.Tensor:
     """A scalar, an RGB triple [3] or a texture [H, W, C] with C in {1, 3}; scalars become [3]."""
+    given = isinstance(value, torch.Tensor)
     t = as_tensor(value, name, nonnegative=nonnegative)
-    if t.dim() == 0:
-        return t.expand(3)
-    if t.dim() == 1 and t.shape[0] in (1, 3):
-        return t.expand(3) if t.shape[0] == 1 else t
+    if t.dim() == 0 or (t.dim() == 1 and t.shape[0] == 1):
+        # a caller's tensor stays connected (its .grad sums the three channels); plain numbers get their own [3]
+        return t.reshape(1).expand(3) if given else t.reshape(1).repeat(3)
+    if t.dim() == 1 and t.shape[0] == 3:
+        return t
     if t.dim() == 3 and t.shape[-1] in (1, 3) and t.shape[0] > 0 and t.shape[1] > 0:
         return t
     raise ValueError(f"{name}: expected a number, an RGB triple [3] or a texture [H, W, 1|3], "

@@ -1,0 +1,162 @@
+"""Autodiff gradients of ir.render against central finite differences with common random numbers.
+
+Every case goes through ir.gradcheck: seed means +- standard errors of both estimates, and a verdict that a
+component passes when z = |AD - FD| / se <= 4 or the relative error is <= 2%. Cases where visibility moves
+(silhouettes, creases, shadows) also check that the interior term alone would fail, so a broken boundary
+estimator cannot pass unnoticed.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import invrender as ir
+from invrender.diagnostics.gradcheck import gradcheck
+from invrender.models import backdrop, box, icosphere
+from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
+
+H = 32
+
+
+def _camera():
+    return ir.Camera.look_at((0, 0, 6), (0, 0, 0), (0, 1, 0), 40.0, H, H)
+
+
+def _interior_would_fail(result) -> bool:
+    """The interior term alone is outside the tolerance for at least one component."""
+    fd = torch.tensor(result.finite_difference)
+    se = torch.tensor(result.finite_difference_se) + torch.tensor(result.autodiff_se)
+    interior = torch.tensor(result.interior)
+    return bool((((interior - fd).abs() / se.clamp_min(1e-9)) > 6).any())
+
+
+def _check(scene, name, spp=32, seeds=4, step=0.05, visibility=True):
+    result = gradcheck(scene, name, spp=spp, seeds=seeds, step=step)
+    assert result.passed, str(result)
+    if visibility:
+        assert _interior_would_fail(result), "the boundary term made no measurable difference:\n" + str(result)
+    return result
+
+
+def test_flat_box_translation_and_rotation_point_light():
+    t = torch.tensor([0.3, 0.2, 1.5])
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.5, 0.6, 0.1]))
+    scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8), ir.Pose(rot, t))], [ir.PointLight((2.0, 2.0, 6.0), 30.0)],
+                     _camera())
+    _check(scene, "objects.0.pose.translation")
+    _check(scene, "objects.0.pose.rotation", step=0.02)
+
+
+def test_smooth_sphere_against_backdrop_casting_shadow():
+    t = torch.tensor([0.3, 0.2, 1.5])
+    scene = ir.Scene([ir.Object(icosphere(3), ir.Diffuse((0.7, 0.5, 0.3)), ir.Pose(translation=t)),
+                      ir.Object(backdrop(8.0), ir.Diffuse(0.8))], [ir.PointLight((2.0, 2.0, 6.0), 30.0)], _camera())
+    _check(scene, "objects.0.pose.translation")
+
+
+def test_flat_sphere_terminator_directional_light():
+    """Fine facets, a visible terminator and sub-pixel slivers at the silhouette."""
+    t = torch.tensor([0.3, 0.2, 1.5])
+    sphere = icosphere(3)
+    flat = ir.Mesh(sphere.vertices, sphere.faces, shading="flat")
+    scene = ir.Scene([ir.Object(flat, ir.Diffuse((0.7, 0.5, 0.3)), ir.Pose(translation=t))],
+                     [ir.DirectionalLight((-1.0, -1.0, -1.0), 3.0)], _camera())
+    _check(scene, "objects.0.pose.translation")
+
+
+def _shadow_scene(light):
+    occluder = ir.Mesh(torch.tensor([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0.0]]),
+                       torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    t = torch.tensor([0.0, 2.5, 1.5])  # above the view: only its shadow is seen
+    return ir.Scene([ir.Object(occluder, ir.Diffuse(0.5), ir.Pose(translation=t)),
+                     ir.Object(backdrop(8.0), ir.Diffuse(0.8))], [light], _camera())
+
+
+def test_shadow_edge_moves_with_occluder_and_point_light():
+    scene = _shadow_scene(ir.PointLight(torch.tensor([0.0, 5.0, 4.0]), 40.0))
+    _check(scene, "objects.0.pose.translation")
+    _check(scene, "lights.0.position")
+
+
+def test_shadow_edge_moves_with_sun_direction():
+    scene = _shadow_scene(ir.DirectionalLight(torch.tensor([0.0, -1.0, -1.0]), 3.0))
+    _check(scene, "lights.0.direction", step=0.02)
+
+
+def test_camera_intrinsics():
+    scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8),
+                                ir.Pose(ir.Rotation.from_axis_angle([0.5, 0.6, 0.1]), [0.3, 0.2, 1.5]))],
+                     [ir.PointLight((2.0, 2.0, 6.0), 30.0)], _camera())
+    _check(scene, "camera.fx", step=0.5)
+    _check(scene, "camera.cx", step=1.0, seeds=6)
+
+
+def test_texel_and_light_intensity_interior_terms():
+    tex = torch.rand(4, 4, 3, generator=torch.Generator().manual_seed(0))
+    quad = ir.Mesh(torch.tensor([[-4, -4, 0], [4, -4, 0], [4, 4, 0], [-4, 4, 0.0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]),
+                   uv=torch.tensor([[0, 0], [1, 0], [1, 1], [0, 1.0]]))
+    scene = ir.Scene([ir.Object(quad, ir.Diffuse(tex))], [ir.PointLight((1.0, 1.0, 5.0), 30.0)], _camera())
+    texel = scene.parameters()["objects.0.material.albedo"]
+    img = ir.render(scene, spp=4, seed=0)
+    w = torch.rand(img.shape, generator=torch.Generator().manual_seed(1))
+    texel.requires_grad_(True)
+    (img.new_zeros(()) + (ir.render(scene, spp=4, seed=0) * w).sum()).backward()
+    ad = texel.grad.clone()
+    texel.requires_grad_(False)
+    # the image is linear in the texels: one central difference per texel is exact up to float rounding
+    for idx in [(0, 0, 0), (1, 2, 1), (3, 3, 2)]:
+        with torch.no_grad():
+            texel[idx] += 0.1
+            up = (ir.render(scene, spp=4, seed=0) * w).sum()
+            texel[idx] -= 0.2
+            down = (ir.render(scene, spp=4, seed=0) * w).sum()
+            texel[idx] += 0.1
+        assert float(ad[idx]) == pytest.approx(float((up - down) / 0.2), rel=1e-3, abs=1e-3)
+    _check(scene, "lights.0.intensity", spp=4, seeds=2, step=1.0, visibility=False)
+
+
+def test_vertex_positions_of_a_crease():
+    """A tent of two flat faces: moving its vertices moves the ridge crease and the outline."""
+    V = torch.tensor([[-1, -1, 0], [0, -1, 0.5], [1, -1, 0], [-1, 1, 0], [0, 1, 0.5], [1, 1, 0.0]])
+    tent = ir.Mesh(V, torch.tensor([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4]]), shading="flat")
+    scene = ir.Scene([ir.Object(tent, ir.Diffuse(0.8), ir.Pose(ir.Rotation.from_axis_angle([0.2, 0.1, 0.3]),
+                                                               [0.3, 0.2, 1.5]))],
+                     [ir.DirectionalLight((-1.0, 0.0, -0.3), 3.0)], _camera())
+    _check(scene, "objects.0.mesh.vertices", spp=32, seeds=5, step=0.03)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("make", [sphere_on_backdrop, satellite_on_backdrop], ids=["sphere", "satellite"])
+def test_benchmark_scenes_translation(make):
+    scene = make(64, 64)
+    _check(scene, "objects.0.pose.translation", spp=16, seeds=4, step=0.05)
+
+
+def test_boundary_false_gives_the_interior_term():
+    t = torch.tensor([0.3, 0.2, 1.5], requires_grad=True)
+    scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8), ir.Pose(translation=t))],
+                     [ir.DirectionalLight((0.0, 0.0, -1.0), 3.0)], _camera())
+    ir.render(scene, spp=8, seed=0, boundary=False).sum().backward()
+    # a flat box under a directional light has constant radiance per face: no interior term at all
+    assert float(t.grad.abs().max()) < 1e-4
+    t.grad = None
+    ir.render(scene, spp=8, seed=0).sum().backward()
+    assert float(t.grad[2].abs()) > 10
+
+
+def test_batched_views_share_random_numbers_and_gradients():
+    """A batch of B poses renders what B single renders give, and its gradient is their sum."""
+    ts = torch.tensor([[0.3, 0.2, 1.5], [0.1, -0.2, 1.0]], requires_grad=True)
+    scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8), ir.Pose(translation=ts))],
+                     [ir.PointLight((2.0, 2.0, 6.0), 30.0)], _camera())
+    batch = ir.render(scene, spp=8, seed=3)
+    batch.sum().backward()
+    for k in range(2):
+        tk = ts.detach()[k].clone().requires_grad_(True)
+        single_scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8), ir.Pose(translation=tk))],
+                                [ir.PointLight((2.0, 2.0, 6.0), 30.0)], _camera())
+        single = ir.render(single_scene, spp=8, seed=3)
+        assert torch.allclose(single, batch[k].detach(), atol=1e-5)
+        single.sum().backward()
+        assert torch.allclose(tk.grad, ts.grad[k], rtol=1e-4, atol=1e-3)
