@@ -13,6 +13,8 @@ __version__ = "0.1.0"
 __all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
            "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]
 
+from .diagnostics.gradcheck import gradcheck  # noqa: E402
+from .render.derivatives import render_derivatives  # noqa: E402
 from .render.render import render  # noqa: E402
 
-__all__ += ["render"]
+__all__ += ["gradcheck", "render", "render_derivatives"]

@@ -78,7 +78,7 @@ def _check_image(img, name: str = "img") -> np.ndarray:
     return a
 
 
-def _atomic_write(path: str | Path, write) -> Path:
+def atomic_write(path: str | Path, write) -> Path:
     """Call write(tmp_path) on a temporary file next to `path`, then move it into place."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -99,7 +99,7 @@ def write_png(path: str | Path, img: torch.Tensor) -> Path:
 
     a = _check_image(img)
     encoded = (linear_to_srgb(torch.from_numpy(a)).numpy() * 255 + 0.5).astype(np.uint8)
-    return _atomic_write(path, lambda tmp: iio.imwrite(tmp, encoded[..., 0] if a.shape[-1] == 1 else encoded,
+    return atomic_write(path, lambda tmp: iio.imwrite(tmp, encoded[..., 0] if a.shape[-1] == 1 else encoded,
                                                        extension=".png"))
 
 
@@ -111,7 +111,7 @@ def write_npy(path: str | Path, img: torch.Tensor) -> Path:
         with open(tmp, "wb") as f:
             np.save(f, a)
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write)
 
 
 # ---- OpenEXR (scanline) -----------------------------------------------------------------------------------
@@ -167,7 +167,7 @@ def write_exr(path: str | Path, img: torch.Tensor) -> Path:
         with open(tmp, "wb") as f:
             f.write(header + offsets.astype("<i8").tobytes() + np.concatenate([prefix, rows], 1).tobytes())
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write)
 
 
 def _read_exr(path: Path) -> np.ndarray:
@@ -223,3 +223,20 @@ def _read_exr(path: Path) -> np.ndarray:
     names = [n for n, _ in channels]
     order = [n for n in ("R", "G", "B", "A") if n in names] or names[:1]
     return np.stack([out[n] for n in order], -1)
+
+
+def write_json(path: str | Path, data) -> Path:
+    """Write `data` as indented strict JSON (NaN not allowed), atomically."""
+    import json
+
+    text = json.dumps(data, indent=2, allow_nan=False)
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text + "\n"))
+
+
+def save_figure(path: str | Path, fig, dpi: int = 90) -> Path:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    out = atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+    plt.close(fig)
+    return out

@@ -9,12 +9,12 @@ seed means with z = |mean_AD - mean_FD| / sqrt(se_AD^2 + se_FD^2).
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
+from ..render.derivatives import render_derivatives
 from ..render.render import render
 from ..scene.scene import Scene
 
@@ -141,13 +141,18 @@ def gradcheck(scene: Scene, parameter: str, integrator: str = "direct", spp: int
 
 def _write_report(out: Path, result: GradcheckResult, scene: Scene, parameter: str, fd_images: torch.Tensor,
                   spp: int, render_kw: dict) -> None:
-    """gradcheck.json, and gradcheck.png: per component, the FD derivative image next to the autodiff one
-    (the autodiff image of component k is the gradient of sum_p I_p(channel-summed) w.r.t. ... per pixel
-    obtained from the finite-difference-free interior + boundary estimator via one backward per pixel block
-    would be too slow; it is estimated as the FD image of the linearised renderer instead)."""
-    from ..imageio_utils import atomic_write_text
+    """gradcheck.json and gradcheck.png: for each component k, the finite-difference derivative image next to
+    the autodiff one (forward mode, render_derivatives, interior + boundary) and their difference."""
+    from ..imageio_utils import write_json
     from .plots import derivative_figure
 
+    theta = scene.parameters()[parameter]
+    directions = []
+    for k in range(theta.numel()):
+        e = torch.zeros(theta.numel())
+        e[k] = 1.0
+        directions.append({parameter: e.reshape(theta.shape)})
+    _, ad_images = render_derivatives(scene, directions, spp=spp, seed=0, **render_kw)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "gradcheck.json", json.dumps(result.to_json(), indent=2))
-    derivative_figure(out / "gradcheck.png", fd_images, result)
+    write_json(out / "gradcheck.json", result.to_json())
+    derivative_figure(out / "gradcheck.png", fd_images, ad_images, result)

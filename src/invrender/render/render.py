@@ -119,14 +119,13 @@ def _aov_accumulate(job: RenderJob, world: World, acc: dict, pix, obj, prim, sur
             acc["triangle_id"][p[first], 0] = prim[idx][first].to(torch.int64) + offsets[j]
 
 
-class _Render(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, job: RenderJob, *tensors):
-        P = dict(zip(job.names, tensors))
-        world = job.world(P)
-        img = torch.zeros(world.B * world.H * world.W, 3)
-        acc: dict = {}
-        job.cache = []
+def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The image [B, H, W, 3] without an autograd graph; fills job.cache (the replay record) and job.aov_out."""
+    world = job.world(P)
+    img = torch.zeros(world.B * world.H * world.W, 3)
+    acc: dict = {}
+    job.cache = []
+    with torch.no_grad():
         for i0, i1 in job.chunks(world):
             i, b, pix, px = job.samples(world, i0, i1)
             L, cached, surfaces, _ = job.radiance(world, i, b, px)
@@ -134,14 +133,21 @@ class _Render(torch.autograd.Function):
             job.cache.append(cached)
             if job.aovs:
                 _aov_accumulate(job, world, acc, pix, cached[0].to(torch.int64), cached[1], surfaces, i)
-        shape = (world.B, world.H, world.W)
-        for k, v in acc.items():
-            if k == "depth":
-                v = torch.where(acc["mask"] > 0, v / acc["mask"].clamp_min(1e-12), v) if "mask" in acc else v
-            job.aov_out[k] = v.reshape(*shape, v.shape[-1])
+    shape = (world.B, world.H, world.W)
+    for k, v in acc.items():
+        if k == "depth":
+            v = torch.where(acc["mask"] > 0, v / acc["mask"].clamp_min(1e-12), v) if "mask" in acc else v
+        job.aov_out[k] = v.reshape(*shape, v.shape[-1])
+    return img.reshape(*shape, 3)
+
+
+class _Render(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, job: RenderJob, *tensors):
+        img = forward_pass(job, dict(zip(job.names, tensors)))
         ctx.job = job
         ctx.save_for_backward(*tensors)
-        return img.reshape(*shape, 3)
+        return img
 
     @staticmethod
     def backward(ctx, grad_img):
@@ -177,18 +183,9 @@ class _Render(torch.autograd.Function):
         return (None, *out)
 
 
-def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),
-           boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
-           boundary_samples: int | None = None, max_depth: int | None = None) -> torch.Tensor | RenderOutput:
-    """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
-
-    Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
-    the re-evaluated hits, the boundary term (silhouettes, creases, shadow edges) by edge sampling when
-    `boundary` (dR/dtheta = int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
-    per pixel from counter-based random numbers keyed by `seed`. `boundary_samples`: edge samples per view and
-    estimator (default: 4 spp (H + W)). With `aovs` (any of depth, mask, normal, albedo, triangle_id) returns
-    a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV.
-    """
+def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str, ...], boundary: bool,
+             backend: str, chunk_size: int, boundary_samples: int | None) -> RenderJob:
+    """Validate the arguments of a render and bundle them."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
     if integrator not in INTEGRATORS:
@@ -205,10 +202,25 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
         raise ValueError(f"boundary_samples: expected a non-negative integer, got {boundary_samples!r}")
     if chunk_size < 1024:
         raise ValueError(f"chunk_size: expected at least 1024 samples, got {chunk_size}")
+    return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
+                     boundary_samples)
+
+
+def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),
+           boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
+           boundary_samples: int | None = None) -> torch.Tensor | RenderOutput:
+    """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
+
+    Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
+    the re-evaluated hits, the boundary term (silhouettes, creases, shadow edges) by edge sampling when
+    `boundary` (dR/dtheta = int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
+    per pixel from counter-based random numbers keyed by `seed`. `boundary_samples`: edge samples per view and
+    estimator (default: 4 spp (H + W)). With `aovs` (any of depth, mask, normal, albedo, triangle_id) returns
+    a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV.
+    """
+    job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples)
     P = scene.parameters()
-    names = list(P)
-    job = RenderJob(scene, names, spp, seed, bool(boundary), backend, int(chunk_size), aovs, boundary_samples)
-    img = _Render.apply(job, *[P[n] for n in names])
+    img = _Render.apply(job, *[P[n] for n in job.names])
     if scene.batch_size == 1 and not scene.batched:
         img = img[0]
         job.aov_out = {k: v[0] for k, v in job.aov_out.items()}

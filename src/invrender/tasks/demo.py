@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from ..backends.invrender_backend import InvrenderBackend
-from ..imageio_utils import _atomic_write
+from ..imageio_utils import save_figure
 from ..jacobian.autodiff import render_derivatives_available
 from ..models import asteroid, satellite
 from ..render.render import render
@@ -143,9 +143,7 @@ def plot_summary(path: Path, rows: list[dict]) -> Path:
         ax.grid(True, axis="y", alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
-    out = _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
-    plt.close(fig)
-    return out
+    return save_figure(path, fig)
 
 
 def add_demo_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -21,7 +21,7 @@ import torch
 
 from ..backends.invrender_backend import InvrenderBackend
 from ..features import NAMES as FEATURE_NAMES
-from ..imageio_utils import _atomic_write, read_image, srgb_to_linear, write_png
+from ..imageio_utils import read_image, save_figure, srgb_to_linear, write_json, write_png
 from ..scene.camera import Camera
 from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
 from ..scene.material import Diffuse
@@ -130,12 +130,6 @@ def false_colour(diff: torch.Tensor, vmax: float | None = None) -> torch.Tensor:
     return srgb_to_linear(torch.from_numpy(rgb.astype(np.float32)))
 
 
-def write_json(path: str | Path, data) -> Path:
-    """Write `data` as indented strict JSON, atomically."""
-    text = json.dumps(data, indent=2, allow_nan=False)
-    return _atomic_write(path, lambda tmp: Path(tmp).write_text(text + "\n"))
-
-
 def plot_convergence(path: str | Path, history: list[dict], title: str = "") -> Path:
     """convergence.png: the cost per iteration (log scale) and, when the history has them, the rotation
     (deg) and translation errors against the truth."""
@@ -160,9 +154,7 @@ def plot_convergence(path: str | Path, history: list[dict], title: str = "") -> 
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out = _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
-    plt.close(fig)
-    return out
+    return save_figure(path, fig)
 
 
 def write_report(out: str | Path, result: PoseResult, target: torch.Tensor, initial: torch.Tensor,

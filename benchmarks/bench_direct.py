@@ -1,0 +1,192 @@
+"""Direct lighting, side by side with Mitsuba 3 in one process: forward time, forward + backward time of a
+translation gradient with visibility (boundary) terms, peak memory, and each renderer's gradient error against
+central finite differences of its own forward renders (common random numbers).
+
+Scenes (the issue's): a 20,480-face smooth icosphere before a backdrop that catches its shadow, and the
+flat-shaded procedural satellite before a backdrop; point light; 256x256, 16 spp. Mitsuba: `direct` for the
+forward, `direct_projective` for forward + backward.
+
+    .venv/bin/python benchmarks/bench_direct.py [--size 256] [--spp 16] [--repeats 3] [--fd-seeds 4]
+
+Writes benchmarks/results/bench_direct.json and .md (a table with machine and date).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import invrender as ir
+from invrender.diagnostics.gradcheck import smooth_weights
+from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
+
+SCENES = {"sphere (20,480 faces, smooth)": sphere_on_backdrop, "satellite (flat)": satellite_on_backdrop}
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up (BVH builds, JIT compilation)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _rel_err(ad: np.ndarray, fd: np.ndarray) -> float:
+    return float(np.linalg.norm(ad - fd) / max(np.linalg.norm(fd), 1e-12))
+
+
+# ---- invrender ----------------------------------------------------------------------------------------------
+def bench_invrender(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: float) -> dict:
+    t = scene.objects[0].pose.translation
+    w = smooth_weights((scene.cameras[0].height, scene.cameras[0].width, 3))
+
+    def forward():
+        with torch.no_grad():
+            return ir.render(scene, spp=spp, seed=0)
+
+    def forward_backward(seed=0):
+        t.grad = None
+        t.requires_grad_(True)
+        (ir.render(scene, spp=spp, seed=seed) * w).sum().backward()
+        t.requires_grad_(False)
+        return t.grad.clone()
+
+    f = _median_time(forward, repeats)
+    fb = _median_time(forward_backward, repeats)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    ad = np.stack([forward_backward(s).numpy() for s in range(fd_seeds)]).mean(0)
+    base = t.detach().clone()
+    fd = np.zeros(3)
+    with torch.no_grad():
+        for s in range(fd_seeds):
+            for k in range(3):
+                e = torch.zeros(3)
+                e[k] = h
+                t.copy_(base + e)
+                plus = float((ir.render(scene, spp=spp, seed=s) * w).sum())
+                t.copy_(base - e)
+                minus = float((ir.render(scene, spp=spp, seed=s) * w).sum())
+                fd[k] += (plus - minus) / (2 * h) / fd_seeds
+        t.copy_(base)
+    return {"forward_s": f, "forward_backward_s": fb, "peak_rss_mib": rss, "grad": ad.tolist(), "fd": fd.tolist(),
+            "grad_rel_err": _rel_err(ad, fd)}
+
+
+# ---- Mitsuba 3 --------------------------------------------------------------------------------------------
+def bench_mitsuba(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: float) -> dict:
+    from invrender.backends.mitsuba import load_mitsuba, scene_dict
+
+    mi = load_mitsuba()
+    import drjit as dr
+
+    w_np = smooth_weights((scene.cameras[0].height, scene.cameras[0].width, 3)).numpy()
+    weights = mi.TensorXf(w_np)
+    fwd_scene = mi.load_dict(scene_dict(scene, spp, integrator="direct"))
+    proj_scene = mi.load_dict(scene_dict(scene, spp, integrator="direct_projective"))
+
+    def forward():
+        img = mi.render(fwd_scene, spp=spp, seed=0)
+        dr.eval(img)
+        return img
+
+    params = mi.traverse(proj_scene)
+    key = "object_0.vertex_positions"
+    v0 = dr.unravel(mi.Point3f, params[key])
+    v0 = mi.Point3f(np.array(v0.x), np.array(v0.y), np.array(v0.z))  # a detached copy
+
+    def forward_backward(seed=0):
+        tr = mi.Vector3f(0.0)
+        dr.enable_grad(tr)
+        params[key] = dr.ravel(v0 + tr)
+        params.update()
+        img = mi.render(proj_scene, params, spp=spp, seed=seed, seed_grad=seed + 1000)
+        loss = dr.sum(img * weights, axis=None)
+        dr.backward(loss)
+        g = dr.grad(tr)
+        return np.array([g.x[0], g.y[0], g.z[0]])
+
+    f = _median_time(forward, repeats)
+    fb = _median_time(forward_backward, repeats)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    ad = np.stack([forward_backward(s) for s in range(fd_seeds)]).mean(0)
+    fparams = mi.traverse(fwd_scene)
+    fv0 = dr.unravel(mi.Point3f, fparams[key])
+    fv0 = mi.Point3f(np.array(fv0.x), np.array(fv0.y), np.array(fv0.z))
+    fd = np.zeros(3)
+    for s in range(fd_seeds):
+        for k in range(3):
+            vals = []
+            for sign in (1, -1):
+                d = [0.0, 0.0, 0.0]
+                d[k] = sign * h
+                fparams[key] = dr.ravel(fv0 + mi.Vector3f(*d))
+                fparams.update()
+                img = mi.render(fwd_scene, fparams, spp=spp, seed=s)
+                vals.append(float(np.sum(np.array(img) * w_np)))
+            fd[k] += (vals[0] - vals[1]) / (2 * h) / fd_seeds
+    fparams[key] = dr.ravel(fv0)
+    fparams.update()
+    return {"forward_s": f, "forward_backward_s": fb, "peak_rss_mib": rss, "grad": ad.tolist(), "fd": fd.tolist(),
+            "grad_rel_err": _rel_err(ad, fd)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--fd-seeds", type=int, default=4)
+    ap.add_argument("--step", type=float, default=0.02, help="FD step of the translation (m)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = ap.parse_args()
+    rows = []
+    for name, make in SCENES.items():
+        row = {"scene": name, "invrender": bench_invrender(make(args.size, args.size), args.spp, args.repeats,
+                                                            args.fd_seeds, args.step)}
+        try:
+            row["mitsuba"] = bench_mitsuba(make(args.size, args.size), args.spp, args.repeats, args.fd_seeds,
+                                           args.step)
+        except Exception as exc:  # Mitsuba missing or its LLVM backend unavailable: report, keep invrender's row
+            row["mitsuba"] = {"error": f"{type(exc).__name__}: {exc}"}
+        rows.append(row)
+        print(json.dumps(row, indent=1), flush=True)
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    date = datetime.date.today().isoformat()
+    lines = [f"Direct lighting, {args.size}x{args.size}, {args.spp} spp, point light; {machine}; {date}.", "",
+             "| scene | renderer | forward (s) | fwd+bwd with visibility (s) | peak RSS (MiB) | "
+             "translation grad error vs FD |", "|---|---|---|---|---|---|"]
+    for row in rows:
+        for who in ("invrender", "mitsuba"):
+            r = row[who]
+            if "error" in r:
+                lines.append(f"| {row['scene']} | {who} | n/a | n/a | n/a | {r['error'][:60]} |")
+                continue
+            label = who if who == "invrender" else "Mitsuba 3 (direct / direct_projective)"
+            lines.append(f"| {row['scene']} | {label} | {r['forward_s']:.3f} | {r['forward_backward_s']:.3f} | "
+                         f"{r['peak_rss_mib']:.0f} | {100 * r['grad_rel_err']:.1f}% |")
+        if "error" not in row["mitsuba"]:
+            m, i = row["mitsuba"], row["invrender"]
+            lines.append(f"| {row['scene']} | ratio invrender / Mitsuba | {i['forward_s'] / m['forward_s']:.2f}x | "
+                         f"{i['forward_backward_s'] / m['forward_backward_s']:.2f}x | | |")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_direct.json").write_text(json.dumps({"machine": machine, "date": date, "args": vars(args),
+                                                       "rows": rows}, indent=2))
+    (out / "bench_direct.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

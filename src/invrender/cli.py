@@ -1,0 +1,142 @@
+"""The `invrender` command: demo, render, gradcheck, pose. Each writes its results into --out."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from .diagnostics.gradcheck import gradcheck
+from .imageio_utils import write_json, write_npy, write_png
+from .models.scenes import satellite_on_backdrop, sphere_on_backdrop
+from .render.render import AOVS, render
+from .scene.camera import Camera
+from .scene.material import Diffuse
+from .scene.mesh import load_mesh
+from .scene.pose import Pose
+from .scene.scene import Object, Scene
+from .tasks.demo import add_demo_arguments, run_demo
+from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, parse_light, run_pose
+
+BUILTIN = {"sphere": sphere_on_backdrop, "satellite": satellite_on_backdrop}
+
+
+def _scene_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", default="satellite", help=f"a built-in scene {sorted(BUILTIN)} (default satellite), "
+                   "used unless --mesh is given")
+    p.add_argument("--size", type=int, default=128, help="image size of a built-in scene (pixels)")
+    p.add_argument("--mesh", help="mesh file (OBJ, PLY, STL, GLB/glTF) instead of a built-in scene")
+    p.add_argument("--camera", help="camera JSON (with --mesh)")
+    p.add_argument("--light", help="light JSON (with --mesh)")
+    p.add_argument("--pose", help="object pose JSON {R, t} (with --mesh; default identity)")
+    p.add_argument("--albedo", default="0.7", help="diffuse albedo, a number or r,g,b (with --mesh)")
+    p.add_argument("--spp", type=int, default=16, help="samples per pixel")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--out", required=True, help="output folder")
+
+
+def scene_from_args(args: argparse.Namespace) -> Scene:
+    """A built-in scene, or the one the --mesh/--camera/--light/--pose/--albedo files describe."""
+    if args.mesh is None:
+        if args.scene not in BUILTIN:
+            raise ValueError(f"scene: expected one of {sorted(BUILTIN)}, got {args.scene!r}")
+        return BUILTIN[args.scene](args.size, args.size)
+    if args.camera is None or args.light is None:
+        raise ValueError("camera, light: --mesh needs --camera and --light JSON files")
+    camera = Camera.load(args.camera)
+    lights = parse_light(_read_json(args.light, "light"))
+    pose = Pose.from_json(_read_json(args.pose, "pose")) if args.pose else Pose()
+    return Scene([Object(load_mesh(args.mesh), Diffuse(parse_albedo(args.albedo)), pose)], lights, camera)
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    scene = scene_from_args(args)
+    aovs = tuple(a for a in str(args.aovs).split(",") if a)
+    t0 = time.perf_counter()
+    out = render(scene, spp=args.spp, seed=args.seed, aovs=aovs or ("mask",))
+    seconds = time.perf_counter() - t0
+    folder = Path(args.out)
+    img = out["image"]
+    if img.dim() == 3:
+        img = img[None]
+    for b in range(img.shape[0]):
+        suffix = "" if img.shape[0] == 1 else f"_{b}"
+        write_png(folder / f"image{suffix}.png", img[b])
+        write_npy(folder / f"image{suffix}.npy", img[b])
+        for k in aovs:
+            a = out[k] if out[k].dim() == 4 else out[k][None]
+            a = a[b].to(torch.float32)
+            if k == "normal":
+                a = a * 0.5 + 0.5
+            elif k in ("depth", "triangle_id"):
+                a = a / a.max().clamp_min(1e-12)
+            write_png(folder / f"{k}{suffix}.png", a.clamp(0, 1).expand(*a.shape[:2], 3))
+    write_json(folder / "render.json", {"seconds": seconds, "spp": args.spp, "seed": args.seed,
+                                        "shape": list(out["image"].shape), "aovs": list(aovs)})
+    print(f"rendered {list(out['image'].shape)} in {seconds:.3f} s -> {folder}")
+    return 0
+
+
+def cmd_gradcheck(args: argparse.Namespace) -> int:
+    scene = scene_from_args(args)
+    result = gradcheck(scene, args.parameter, spp=args.spp, seeds=args.seeds, step=args.step, out=args.out)
+    print(result)
+    print(f"report: {args.out}/gradcheck.json, {args.out}/gradcheck.png")
+    return 0 if result.passed else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The main job: render the built-in satellite scene, check its gradients, then run the pose demo."""
+    out = Path(args.out)
+    scene = satellite_on_backdrop(64, 64)
+    print("1/3 render: procedural satellite before a backdrop (64x64, 32 spp)")
+    t0 = time.perf_counter()
+    rendered = render(scene, spp=32, seed=0, aovs=("mask", "depth"))
+    write_png(out / "render" / "image.png", rendered["image"])
+    write_json(out / "render" / "render.json", {"seconds": time.perf_counter() - t0, "spp": 32})
+    print("2/3 gradcheck: d(image)/d(translation), silhouettes + creases + shadow edges vs finite differences")
+    result = gradcheck(scene, "objects.0.pose.translation", spp=16, seeds=4, step=0.05, out=out / "gradcheck")
+    print(result)
+    print("3/3 pose estimation with each Jacobian source")
+    args.out = str(out / "pose")
+    code = run_demo(args)
+    print(f"demo report: {out}/render, {out}/gradcheck (gradcheck.json, gradcheck.png), {out}/pose")
+    return code if result.passed else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="invrender", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("demo", help="the main job on built-in procedural scenes (what `make demo` runs)")
+    add_demo_arguments(p)
+    p.set_defaults(func=cmd_demo)
+    p = sub.add_parser("render", help="render a scene to PNG/NPY (and AOVs)")
+    _scene_arguments(p)
+    p.add_argument("--aovs", default="", help=f"comma-separated AOVs from {AOVS}")
+    p.set_defaults(func=cmd_render)
+    p = sub.add_parser("gradcheck", help="autodiff vs finite differences for one scene parameter")
+    _scene_arguments(p)
+    p.add_argument("--parameter", default="objects.0.pose.translation", help="a name of Scene.parameters()")
+    p.add_argument("--seeds", type=int, default=4, help="independent seeds for the standard errors")
+    p.add_argument("--step", type=float, default=None, help="finite-difference step (parameter units)")
+    p.set_defaults(func=cmd_gradcheck)
+    p = sub.add_parser("pose", help="estimate an object's pose from one image (Gauss-Newton / LM)")
+    add_pose_arguments(p)
+    p.set_defaults(func=run_pose)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ValueError as exc:  # bad input: one clear line, no traceback
+        print(f"invrender {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,66 @@
+"""Per-pixel derivative images dI/dtheta . v along tangent directions v, by forward-mode autodiff.
+
+The same replay as the reverse pass (render.py), with dual numbers instead of a backward: the forward pass fixes
+the samples and their visibility, then each direction re-evaluates the hits with tangents attached, and the edge
+samples add their boundary contributions coef_k (n_k . dx_k/dtheta . v) to the pixels they land in. This is what
+an exact Jacobian of image features needs (one pass per parameter, any number of pixels), and what gradcheck
+shows next to its finite differences.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.autograd.forward_ad as fwAD
+
+from ..scene.scene import Scene
+from . import boundary as boundary_terms
+from .render import forward_pass, make_job
+
+
+def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], spp: int = 16, seed: int = 0,
+                       boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
+                       boundary_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The image I(theta) and its directional derivatives dI/dtheta . v_k.
+
+    directions: K dicts {parameter name (see Scene.parameters()) -> tangent tensor of that parameter's shape};
+    parameters a direction leaves out do not move. Returns (image [..., H, W, 3], d_images [K, ..., H, W, 3]),
+    the leading view dim present as in ir.render. Interior and (with `boundary`) boundary terms are included;
+    same samples as ir.render(scene, spp=spp, seed=seed).
+    """
+    if not isinstance(directions, (list, tuple)) or not all(isinstance(d, dict) for d in directions):
+        raise ValueError("directions: expected a list of {parameter name: tangent tensor} dicts")
+    job = make_job(scene, "direct", spp, seed, (), boundary, backend, chunk_size, boundary_samples)
+    P = {k: v.detach() for k, v in scene.parameters().items()}
+    for k, d in enumerate(directions):
+        for name, v in d.items():
+            if name not in P:
+                raise ValueError(f"directions[{k}]: {name!r} is not a scene parameter; expected one of {sorted(P)}")
+            if not isinstance(v, torch.Tensor) or v.shape != P[name].shape:
+                raise ValueError(f"directions[{k}][{name!r}]: expected a tensor of shape {list(P[name].shape)}, "
+                                 f"got {getattr(v, 'shape', type(v).__name__)}")
+    image = forward_pass(job, P)
+    out = []
+    for d in directions:
+        with fwAD.dual_level():
+            Pd = {n: fwAD.make_dual(P[n], d[n].to(P[n].dtype)) if n in d else P[n] for n in P}
+            world = job.world(Pd)
+            dI = torch.zeros(world.B * world.H * world.W, 3)
+            for (i0, i1), cached in zip(job.chunks(world), job.cache):
+                i, b, pix, px = job.samples(world, i0, i1)
+                L, _, _, _ = job.radiance(world, i, b, px, cached)
+                tangent = fwAD.unpack_dual(L).tangent
+                if tangent is not None:
+                    dI.index_add_(0, pix, tangent / job.spp)
+            if job.boundary:
+                for S in boundary_terms.all_samples(world, job):
+                    motion = fwAD.unpack_dual(S.normal_motion()).tangent
+                    if motion is None:
+                        continue
+                    pix, inside = S.pixels(world)
+                    coef = fwAD.unpack_dual(S.coef).primal
+                    dI.index_add_(0, pix[inside], coef[inside] * motion[inside, None])
+        out.append(dI.reshape(image.shape))
+    d_images = torch.stack(out) if out else torch.zeros(0, *image.shape)
+    if scene.batch_size == 1 and not scene.batched:
+        return image[0], d_images[:, 0]
+    return image, d_images
