@@ -51,9 +51,6 @@ def test_mesh_bad_geometry(vertices, faces, match):
         ir.Mesh(vertices, faces)
 
 
-@pytest.mark.xfail(reason="Mesh.__init__ passes faces to torch.as_tensor unguarded: non-numeric faces raise "
-                          "torch's own 'too many dimensions' ValueError / a TypeError, not naming faces",
-                   strict=True)
 @pytest.mark.parametrize("faces", [[["a", "b", "c"]], "abc"], ids=["strings", "string"])
 def test_mesh_non_numeric_faces(faces):
     with pytest.raises(ValueError, match="^faces"):
@@ -262,9 +259,6 @@ def test_camera_from_json_bad_values():
         ir.Camera.from_json({**GOOD_CAMERA, "extrinsics": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]})
 
 
-@pytest.mark.xfail(reason="Camera.from_json calls int() on width/height: 16.5 is silently truncated to 16, None "
-                          "raises TypeError, 'abc' gives 'camera.invalid literal for int()' without naming height",
-                   strict=True)
 @pytest.mark.parametrize("height", [16.5, None, "abc"], ids=["fraction", "null", "string"])
 def test_camera_from_json_non_integer_height(height):
     with pytest.raises(ValueError, match=r"^camera\.height"):
@@ -284,9 +278,6 @@ def test_camera_load_missing_and_corrupt(tmp_path):
         ir.Camera.load(listed)
 
 
-@pytest.mark.xfail(reason="Camera.load catches OSError and JSONDecodeError only: a file that is not UTF-8 text "
-                          "raises a bare UnicodeDecodeError ('utf-8 codec can't decode ...') naming neither the "
-                          "camera nor the path", strict=True)
 def test_camera_load_binary_garbage(tmp_path):
     bad = tmp_path / "garbage.json"
     bad.write_bytes(bytes([0x89, 0xFF, 0xFE, 0x00, 0x82]) * 40)

@@ -490,9 +490,6 @@ def test_load_mesh_normal_modes(tmp_path):
     assert b.shading == "flat" and b.normals is None
 
 
-@pytest.mark.xfail(reason="load_mesh: trimesh falls back to charset_normalizer for text that is not UTF-8, and "
-                          "that package is not a declared dependency: a valid OBJ with a Latin-1 comment fails with "
-                          "ValueError('... No module named charset_normalizer')", strict=True)
 def test_load_mesh_obj_with_latin1_comment(tmp_path):
     path = tmp_path / "tri.obj"
     path.write_bytes(b"# mod\xe8le caf\xe9\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")

@@ -194,7 +194,9 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
         raise ValueError(f"spp: expected a positive integer, got {spp!r}")
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
-    aovs = tuple(aovs)
+    if aovs is None:
+        aovs = ()
+    aovs = (aovs,) if isinstance(aovs, str) else tuple(aovs)
     bad = [a for a in aovs if a not in AOVS]
     if bad:
         raise ValueError(f"aovs: unknown {bad}; expected any of {AOVS}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -25,8 +26,9 @@ class Camera:
     def __init__(self, fx: TensorLike, fy: TensorLike, cx: TensorLike, cy: TensorLike, width: int, height: int,
                  extrinsics: TensorLike | None = None, near: float = 1e-4):
         for name, v in (("width", width), ("height", height)):
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"{name}: expected a positive integer number of pixels, got {v!r}")
+        width, height = int(width), int(height)
         self.fx = as_tensor(fx, "fx", positive=True)
         self.fy = as_tensor(fy, "fy", positive=True)
         self.cx = as_tensor(cx, "cx")
@@ -140,8 +142,14 @@ class Camera:
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
         if missing:
             raise ValueError(f"{name}: missing keys {missing}")
+        size = {}
+        for k in ("width", "height"):
+            v = data[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or float(v) != int(v):
+                raise ValueError(f"{name}.{k}: expected a positive integer number of pixels, got {v!r}")
+            size[k] = int(v)
         try:
-            return Camera(data["fx"], data["fy"], data["cx"], data["cy"], int(data["width"]), int(data["height"]),
+            return Camera(data["fx"], data["fy"], data["cx"], data["cy"], size["width"], size["height"],
                           data.get("extrinsics"))
         except ValueError as exc:
             raise ValueError(f"{name}.{exc}") from None
@@ -151,7 +159,7 @@ class Camera:
         """Read a camera JSON file (one object, or a list of them)."""
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"camera: cannot read camera JSON {str(path)!r}: {exc}") from None
         if isinstance(data, list):
             return [Camera.from_json(d, f"camera[{i}]") for i, d in enumerate(data)]

@@ -46,6 +46,8 @@ class Diffuse:
 
     def __init__(self, albedo: TensorLike = 0.5, two_sided: bool = True):
         self.albedo = as_rgb(albedo, "albedo")
+        if bool((self.albedo.detach() > 1).any()):
+            raise ValueError("albedo: expected reflectances in [0, 1] (energy conservation), got values above 1")
         self.two_sided = bool(two_sided)
 
     def parameters(self) -> dict[str, torch.Tensor]:

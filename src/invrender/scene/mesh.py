@@ -26,7 +26,10 @@ class Mesh:
         self.vertices = as_tensor(vertices, "vertices", (3,))
         if self.vertices.dim() != 2 or self.vertices.shape[0] < 3:
             raise ValueError(f"vertices: expected [V, 3] with V >= 3, got {list(self.vertices.shape)}")
-        f = torch.as_tensor(faces)
+        try:
+            f = torch.as_tensor(faces)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"faces: expected a [F, 3] integer array, got {type(faces).__name__}") from None
         if f.dim() != 2 or f.shape[-1] != 3 or f.shape[0] == 0:
             raise ValueError(f"faces: expected a non-empty [F, 3] integer array, got {list(f.shape)}")
         if f.is_floating_point():

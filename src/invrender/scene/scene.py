@@ -43,6 +43,8 @@ class Scene:
     """Objects, lights and one camera (or a list of cameras with the same image size: a multi-view batch)."""
 
     def __init__(self, objects: Sequence[Object], lights: Sequence[Light], camera: Camera | Sequence[Camera]):
+        if isinstance(objects, Object):
+            raise ValueError("objects: expected a list of ir.Object, got a single ir.Object (wrap it in a list)")
         self.objects = list(objects)
         if not self.objects or not all(isinstance(o, Object) for o in self.objects):
             raise ValueError("objects: expected a non-empty list of ir.Object")
@@ -57,6 +59,7 @@ class Scene:
             raise ValueError("camera: all cameras of a multi-view batch must have the same width and height")
         self.camera = camera
         self.cameras = cams
+        self.batch_size  # raises on batch sizes that do not match
 
     @property
     def batched(self) -> bool:
