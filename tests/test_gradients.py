@@ -94,14 +94,14 @@ def test_camera_intrinsics():
 
 def test_texel_and_light_intensity_interior_terms():
     tex = torch.rand(4, 4, 3, generator=torch.Generator().manual_seed(0))
-    quad = ir.Mesh(torch.tensor([[-4, -4, 0], [4, -4, 0], [4, 4, 0], [-4, 4, 0.0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]),
-                   uv=torch.tensor([[0, 0], [1, 0], [1, 1], [0, 1.0]]))
+    quad = ir.Mesh(torch.tensor([[-4, -4, 0], [4, -4, 0], [4, 4, 0], [-4, 4, 0.0]]),
+                   torch.tensor([[0, 1, 2], [0, 2, 3]]), uv=torch.tensor([[0, 0], [1, 0], [1, 1], [0, 1.0]]))
     scene = ir.Scene([ir.Object(quad, ir.Diffuse(tex))], [ir.PointLight((1.0, 1.0, 5.0), 30.0)], _camera())
     texel = scene.parameters()["objects.0.material.albedo"]
     img = ir.render(scene, spp=4, seed=0)
     w = torch.rand(img.shape, generator=torch.Generator().manual_seed(1))
     texel.requires_grad_(True)
-    (img.new_zeros(()) + (ir.render(scene, spp=4, seed=0) * w).sum()).backward()
+    (ir.render(scene, spp=4, seed=0) * w).sum().backward()
     ad = texel.grad.clone()
     texel.requires_grad_(False)
     # the image is linear in the texels: one central difference per texel is exact up to float rounding

@@ -59,7 +59,7 @@ class Scene:
             raise ValueError("camera: all cameras of a multi-view batch must have the same width and height")
         self.camera = camera
         self.cameras = cams
-        self.batch_size  # raises on batch sizes that do not match
+        _ = self.batch_size  # raises on batch sizes that do not match
 
     @property
     def batched(self) -> bool:
