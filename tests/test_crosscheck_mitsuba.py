@@ -197,17 +197,6 @@ def scene_env_image(env: torch.Tensor, eye, up) -> ir.Scene:
     return ir.Scene([ir.Object(icosphere(3, 0.7), ir.Diffuse(0.8))], [ir.EnvironmentLight(env)], cam)
 
 
-ENV_U_REASON = (
-    "ir.EnvironmentLight.eval (src/invrender/scene/light.py) maps a direction to u = (1 + atan2(d_x, -d_z)/pi)/2, "
-    "Mitsuba 3's envmap to u = atan2(d_x, -d_z)/(2 pi) mod 1: the sky is turned half a turn about +y "
-    "(rel RMSE ~ 0.6-1.2; rolling the image by W/2 columns makes ir agree with Mitsuba to noise)")
-ENV_V_REASON = (
-    "Mitsuba 3's envmap puts texel row r at v = acos(d_y)/pi = r/(H-1) (rows 0 and H-1 on the poles, clamped), "
-    "ir.EnvironmentLight.eval samples with sample_texture (src/invrender/scene/material.py): row r at "
-    "v = (r + 0.5)/H with vertical wrap-around, so near the poles ir blends the top and bottom rows")
-
-
-@pytest.mark.xfail(reason=ENV_U_REASON, strict=True)
 def test_env_image_azimuth_matches_mitsuba():
     """An environment map varying in azimuth only (every row the same: the vertical convention cannot matter),
     seen horizontally along -z."""
@@ -219,7 +208,6 @@ def test_env_image_azimuth_matches_mitsuba():
     assert rel < TOLERANCE, f"rel RMSE {rel:.4f} >= {TOLERANCE} (max |diff| {max_abs:.4f})"
 
 
-@pytest.mark.xfail(reason=ENV_V_REASON, strict=True)
 def test_env_image_elevation_matches_mitsuba():
     """An environment map varying in elevation only (every column the same: the azimuth convention cannot
     matter), seen from above looking down towards the -y pole."""

@@ -60,8 +60,7 @@ def _stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Te
 # ---- candidate edges -----------------------------------------------------------------------------------------
 def _world_vertices(world: World, j: int, b: int) -> torch.Tensor:
     ow = world.objects[j]
-    k = b if ow.R.shape[0] > 1 else 0
-    return ow.vertices @ ow.R[k].T + ow.t[k]
+    return ow.world_vertices[b if ow.R.shape[0] > 1 else 0]
 
 
 def _facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direction: torch.Tensor | None):

@@ -48,7 +48,7 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
         ns = ng
     else:
         n_obj = (ow.vertex_normals[ow.faces[prim]] * bary[..., None]).sum(1)
-        ns = (ow.R[ow.view(b)] @ n_obj[..., None])[..., 0]
+        ns = ow.rotate(b, n_obj)
         ns = ns / ns.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     back = (ng * d).sum(-1) > 0
     flip = torch.where(back, -1.0, 1.0)[:, None]

@@ -29,6 +29,7 @@ class ObjectWorld:
     vertex_normals: torch.Tensor | None  # [V, 3] object frame (smooth shading) or None (flat)
     faces: torch.Tensor
     accel: RayAccel
+    world_vertices: torch.Tensor  # [Bp, V, 3], X = R X_o + t
 
     def view(self, b: torch.Tensor) -> torch.Tensor:
         """Index of the pose used by views b [N]."""
@@ -36,9 +37,16 @@ class ObjectWorld:
 
     def triangles(self, b: torch.Tensor, prim: torch.Tensor) -> torch.Tensor:
         """World-space triangles [N, 3 (corner), 3] of primitives prim [N] in views b [N]."""
-        v = self.vertices[self.faces[prim]]  # [N, 3, 3] object frame
-        bi = self.view(b)
-        return v @ self.R[bi].transpose(-1, -2) + self.t[bi][:, None, :]
+        Vw = self.world_vertices
+        if Vw.shape[0] == 1:
+            return Vw[0][self.faces[prim]]
+        return Vw[self.view(b)[:, None], self.faces[prim]]
+
+    def rotate(self, b: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        """Object-frame vectors n [N, 3] of views b to world coordinates, R n."""
+        if self.R.shape[0] == 1:
+            return n @ self.R[0].T
+        return (self.R[self.view(b)] @ n[..., None])[..., 0]
 
 
 @dataclass
@@ -101,11 +109,10 @@ def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto")
         else:
             vn = mesh.vertex_normals(V)
         accel = make_accel(V, mesh.faces, backend)
-        objects.append(ObjectWorld(o, R, t, V, vn, mesh.faces, accel))
-        with torch.no_grad():
-            vw = V.detach()[None] @ R.detach().transpose(-1, -2) + t.detach()[:, None]
-            lo.append(vw.amin((0, 1)))
-            hi.append(vw.amax((0, 1)))
+        Vw = V[None] @ R.transpose(-1, -2) + t[:, None, :]
+        objects.append(ObjectWorld(o, R, t, V, vn, mesh.faces, accel, Vw))
+        lo.append(Vw.detach().amin((0, 1)))
+        hi.append(Vw.detach().amax((0, 1)))
     extent = float((torch.stack(hi).amax(0) - torch.stack(lo).amin(0)).norm()) or 1.0
     lights = []
     for i, light in enumerate(scene.lights):
@@ -120,6 +127,11 @@ def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto")
 
 def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rays through image points px [N, 2] (pixels, OpenCV) of views b [N]: origins, unit directions [N, 3]."""
+    if world.B == 1:  # one view: broadcast instead of gathering a camera per ray
+        dc = torch.stack([(px[:, 0] - world.cx[0]) / world.fx[0], (px[:, 1] - world.cy[0]) / world.fy[0],
+                          torch.ones_like(px[:, 0])], -1)
+        d = dc @ world.R_c[0]
+        return world.centers[0].expand_as(d), d / d.norm(dim=-1, keepdim=True)
     dc = torch.stack([(px[:, 0] - world.cx[b]) / world.fx[b], (px[:, 1] - world.cy[b]) / world.fy[b],
                       torch.ones_like(px[:, 0])], -1)
     d = (world.R_c[b].transpose(-1, -2) @ dc[..., None])[..., 0]
@@ -129,7 +141,10 @@ def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.
 
 def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """World points X [N, 3] seen in views b [N] -> pixels [N, 2], depth [N]."""
-    Xc = (world.R_c[b] @ X[..., None])[..., 0] + world.t_c[b]
+    if world.B == 1:
+        Xc = X @ world.R_c[0].T + world.t_c[0]
+    else:
+        Xc = (world.R_c[b] @ X[..., None])[..., 0] + world.t_c[b]
     z = Xc[:, 2]
     zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
     return torch.stack([world.fx[b] * Xc[:, 0] / zs + world.cx[b], world.fy[b] * Xc[:, 1] / zs + world.cy[b]], -1), z

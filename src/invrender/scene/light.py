@@ -7,7 +7,6 @@ import math
 import torch
 
 from .checks import TensorLike, as_rgb, as_tensor
-from .material import sample_texture
 
 
 class PointLight:
@@ -43,8 +42,8 @@ class DirectionalLight:
 
 class EnvironmentLight:
     """Light from infinitely far away: a constant radiance (number or RGB [3]) or an equirectangular
-    radiance image [H, W, 3] indexed like Mitsuba's `envmap` (y up: u = (1 + atan2(d_x, -d_z)/pi)/2,
-    v = acos(d_y)/pi). Shading points see it through their hemisphere, with visibility."""
+    radiance image [H, W, 3] laid out like Mitsuba's `envmap` (y up; see _latlong_lookup). Shading points
+    see it through their hemisphere, with visibility."""
 
     def __init__(self, radiance: TensorLike = 1.0):
         self.radiance = as_rgb(radiance, "radiance")
@@ -58,6 +57,25 @@ class EnvironmentLight:
         L = self.radiance if radiance is None else radiance
         if L.dim() == 1:
             return L.expand(d.shape[0], 3)
-        u = (1 + torch.atan2(d[:, 0], -d[:, 2]) / math.pi) / 2
-        v = torch.acos(d[:, 1].clamp(-1, 1)) / math.pi
-        return sample_texture(L, torch.stack([u, 1 - v], -1))
+        return _latlong_lookup(L, d)
+
+
+def _latlong_lookup(L: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup of an equirectangular map L [H, W, C] in directions d [N, 3], Mitsuba's envmap layout:
+    u = atan2(d_x, -d_z) / 2 pi (mod 1), columns centred at (c + 0.5) / W and wrapping; v = acos(d_y) / pi,
+    row r at v = r / (H - 1) (the first and last rows lie on the poles), clamped."""
+    H, W, C = L.shape
+    u = torch.remainder(torch.atan2(d[:, 0], -d[:, 2]) / (2 * math.pi), 1.0)
+    v = torch.acos(d[:, 1].clamp(-1, 1)) / math.pi
+    x = u * W - 0.5
+    y = (v * (H - 1)).clamp(0, H - 1)
+    x0, y0 = torch.floor(x), torch.floor(y).clamp_max(max(H - 2, 0))
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    xi, yi = x0.long(), y0.long()
+    flat = L.reshape(-1, C)
+
+    def at(r, c):
+        return flat[r.clamp(0, H - 1) * W + torch.remainder(c, W)]
+
+    return ((1 - fy) * ((1 - fx) * at(yi, xi) + fx * at(yi, xi + 1))
+            + fy * ((1 - fx) * at(yi + 1, xi) + fx * at(yi + 1, xi + 1)))
