@@ -24,9 +24,8 @@ import torch
 from .direct import shade
 from .interaction import ray_triangle
 from .sampling import uniform
-from .world import World, camera_rays, project, trace
+from .world import World, camera_rays, occluded, project, trace
 
-EPS_PX = 1e-2  # side offset of the two radiance evaluations, in pixels
 STREAM_PRIMARY, STREAM_SHADOW = 0x5EED0001, 0x5EED0002
 
 
@@ -178,14 +177,14 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
             eye, direction = None, params["direction"].detach()
         segs = []
         for j in range(len(world.objects)):
-            E, _ = _candidates(world, j, b, eye=eye, direction=direction)
+            E, F = _candidates(world, j, b, eye=eye, direction=direction)
             if E.shape[0]:
                 with torch.no_grad():
                     V = _world_vertices(world, j, b).detach()
-                    segs.append((j, E, (V[E[:, 1]] - V[E[:, 0]]).norm(dim=-1)))
+                    segs.append((j, E, F, (V[E[:, 1]] - V[E[:, 0]]).norm(dim=-1)))
         if not segs:
             continue
-        lengths = torch.cat([s[2] for s in segs])
+        lengths = torch.cat([s[3] for s in segs])
         total_len = lengths.sum()
         if float(total_len) <= 0:
             continue
@@ -194,17 +193,18 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
         pick, u = _stratified_pick(lengths, M, seed, counter)
         u = u[:, None]
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, E, lens) in enumerate(segs):
+        for k, (j, E, F, lens) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
             if not bool(sel.any()):
                 continue
             e = pick[sel] - starts[k]
             a = u[sel]
-            out += _shadow_samples(world, job, b, l_idx, j, E[e], a, total_len / (lens[e] * M), counter[sel], seed)
+            out += _shadow_samples(world, job, b, l_idx, j, E[e], F[e], a, total_len / (lens[e] * M), counter[sel],
+                                   seed)
     return out
 
 
-def _shadow_samples(world, job, b, l_idx, j, E, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
+def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
     kind, params, _ = world.lights[l_idx]
     n = E.shape[0]
     bv = torch.full((n,), b, dtype=torch.int64)
@@ -258,9 +258,53 @@ def _shadow_samples(world, job, b, l_idx, j, E, a, inv_pdf, counter, seed) -> li
         weight = inv_pdf[ridx][sub] * dx[sub].norm(dim=-1)
         n = _normal(dx[sub])
         bs = bv[ridx][sub]
-        dL = _side_jump(world, job, bs, x[sub].detach(), n, counter[ridx][sub], seed)
+        k = ridx[sub]
+        third = (V[world.objects[j].faces[F[k, 0]]].sum(1) - V[E[k, 0]] - V[E[k, 1]]).detach()
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], third, tri[sub].detach(), x[sub].detach(), n,
+                          counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
     return out
+
+
+@torch.no_grad()
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, third, tri_r, x, n, counter, seed) -> torch.Tensor:
+    """L- - L+ [N, 3] across the shadow that the edge point q casts on receiver triangles tri_r (object r),
+    seen at image points x with normals n: +-(light l_idx's contribution at the receiver), lit on the side
+    away from the occluder face (whose third vertex, cast from the light onto the receiver plane, marks the
+    shadowed side), and 0 where something else shadows the lit side too."""
+    kind, params, _ = world.lights[l_idx]
+    eps = world.ray_eps
+    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
+    if kind == "point":  # the ray light -> third vertex, met with the receiver plane
+        origin = params["position"].detach().expand_as(third)
+        ray = third - origin
+    else:
+        w = (params["direction"] / params["direction"].norm()).detach().expand_as(third)
+        origin, ray = third, w
+    den = (nr * ray).sum(-1)
+    den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+    y3 = origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray
+    x3, _ = project(world, b, y3)
+    shadow_side = torch.sign(((x3 - x) * n).sum(-1))  # +1: the shadow lies along +n
+    o, d = camera_rays(world, b, x)
+    bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
+    bits[:, l_idx] = True
+    L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
+    # the lit side really is lit: nothing between the receiver and q, nor between q (just off the occluder) and
+    # the light
+    y = S.x
+    to_q = q - y
+    dist_q = to_q.norm(dim=-1)
+    free = ~occluded(world, b, y + S.ng * eps, to_q / dist_q[:, None], dist_q * (1 - 1e-3) - 2 * eps)
+    out_dir = q - third
+    q_out = q + out_dir / out_dir.norm(dim=-1, keepdim=True).clamp_min(1e-30) * 4 * eps
+    if kind == "point":
+        to_l = params["position"].detach() - q_out
+        dist_l = to_l.norm(dim=-1)
+        free &= ~occluded(world, b, q_out, to_l / dist_l[:, None], dist_l - 2 * eps)
+    else:
+        free &= ~occluded(world, b, q_out, -w, None)
+    return L_l * (free * shadow_side)[:, None]
 
 
 def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -293,20 +337,6 @@ def _normal(tangent: torch.Tensor) -> torch.Tensor:
 
 def _inside(world: World, x: torch.Tensor) -> torch.Tensor:
     return (x[:, 0] >= 0) & (x[:, 0] < world.W) & (x[:, 1] >= 0) & (x[:, 1] < world.H) & torch.isfinite(x).all(-1)
-
-
-@torch.no_grad()
-def _side_jump(world: World, job, b, x, n, counter, seed) -> torch.Tensor:
-    """L(x - eps n) - L(x + eps n) [N, 3] from two camera rays (used for shadow edges on receivers)."""
-    dL = torch.zeros(x.shape[0], 3)
-    k = _inside(world, x).nonzero()[:, 0]
-    if k.numel() == 0:
-        return dL
-    both = torch.cat([x[k] - EPS_PX * n[k], x[k] + EPS_PX * n[k]])
-    L, _, _, _ = job.radiance(world, torch.cat([counter[k] * 2, counter[k] * 2 + 1]), torch.cat([b[k], b[k]]), both,
-                              seed_override=seed)
-    dL[k] = L[: k.shape[0]] - L[k.shape[0]:]
-    return dL
 
 
 @torch.no_grad()
