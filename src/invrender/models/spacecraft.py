@@ -35,20 +35,23 @@ def satellite(seed: int = 0, shading: str = "flat") -> Mesh:
     boom_len, panel = 0.25 * j(), np.array([1.1 * j(), 0.7 * j(), 0.03])
     tilt = rng.uniform(-0.5, 0.5)  # solar array rotation about x, radians
     parts: list[Part] = [box_part(bus)]
+    # attached parts sink `overlap` into what carries them, as CAD parts do: faces that merely touch would be
+    # coplanar, and a contact seam of coplanar faces is no mesh edge the boundary sampler could find
+    overlap = 0.02
     for side in (-1.0, 1.0):
-        root = side * bus[0] / 2
-        parts.append(box_part((boom_len, 0.06, 0.06), (root + side * boom_len / 2, 0, 0)))
+        root = side * (bus[0] / 2 - overlap)
+        parts.append(box_part((boom_len + overlap, 0.06, 0.06), (root + side * (boom_len + overlap) / 2, 0, 0)))
         wing = transform(box_part(panel), rotation("x", tilt))
         parts.append(transform(wing, None, (root + side * (boom_len + panel[0] / 2), 0, 0)))
     mast = 0.18 * j()
     top = bus[2] / 2
-    parts.append(box_part((0.08, 0.08, mast), (0, 0, top + mast / 2)))
+    parts.append(box_part((0.08, 0.08, mast + overlap), (0, 0, top + (mast - overlap) / 2)))
     dish_r = 0.45 * j()
     dish = _paraboloid_part(dish_r, focal=0.35 * dish_r / 0.45, rings=6, segments=24)
     # tip the dish off the z axis a little so that it reads as a dish from the front
     parts.append(transform(dish, rotation("x", 0.25 * rng.uniform(-1, 1)), (0, 0, top + mast)))
     nozzle = lathe_part([0.2, 0.08, 0.05], [-0.3, -0.08, 0.0], 16, cap_start=True, cap_end=True)
-    parts.append(transform(nozzle, None, (0, 0, -bus[2] / 2)))
+    parts.append(transform(nozzle, None, (0, 0, -bus[2] / 2 + overlap)))
     return to_mesh(merge(parts), shading)
 
 

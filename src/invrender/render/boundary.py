@@ -219,7 +219,8 @@ def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) ->
             w = (params["direction"] / params["direction"].norm()).detach().expand_as(qd)
         eps = world.ray_eps
         s, obj, prim = trace(world, bv, qd + w * eps, w)
-        hit = obj >= 0
+        # a ray that grazes into one of the edge's own faces (a concave edge) casts no shadow edge
+        hit = (obj >= 0) & ~((obj == j) & ((prim == F[:, 0]) | (prim == F[:, 1])))
     if not bool(hit.any()):
         return []
     idx = hit.nonzero()[:, 0]
