@@ -252,7 +252,8 @@ def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) ->
             else:
                 dy = e3 - (nr * e3).sum(-1, keepdim=True) / denom * dd
             dx = _project_jacobian(world, bv[ridx], y.detach(), dy)
-            ok = (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach())
+            ok = (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
+                                                                                  qd[ridx])
         if not bool(ok.any()):
             continue
         sub = ok.nonzero()[:, 0]
@@ -260,33 +261,39 @@ def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) ->
         n = _normal(dx[sub])
         bs = bv[ridx][sub]
         k = ridx[sub]
-        third = (V[world.objects[j].faces[F[k, 0]]].sum(1) - V[E[k, 0]] - V[E[k, 1]]).detach()
-        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], third, tri[sub].detach(), x[sub].detach(), n,
-                          counter[k], seed)
+        faces = world.objects[j].faces
+        thirds = [(V[faces[F[k, c].clamp_min(0)]].sum(1) - V[E[k, 0]] - V[E[k, 1]]).detach() for c in range(2)]
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], thirds, F[k, 1] >= 0, tri[sub].detach(),
+                          x[sub].detach(), n, counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
     return out
 
 
 @torch.no_grad()
-def _shadow_jump(world: World, b, l_idx, r, prim_r, q, third, tri_r, x, n, counter, seed) -> torch.Tensor:
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, thirds, two_faces, tri_r, x, n, counter, seed
+                 ) -> torch.Tensor:
     """L- - L+ [N, 3] across the shadow that the edge point q casts on receiver triangles tri_r (object r),
     seen at image points x with normals n: +-(light l_idx's contribution at the receiver), lit on the side
-    away from the occluder face (whose third vertex, cast from the light onto the receiver plane, marks the
-    shadowed side), and 0 where something else shadows the lit side too."""
+    away from the occluder: the third vertices of the edge's faces, cast from the light onto the receiver
+    plane, land on the shadowed side (the one cast farther from the edge decides: a face seen edge-on from the
+    light casts onto the edge itself). 0 where something else shadows the lit side too."""
     kind, params, _ = world.lights[l_idx]
     eps = world.ray_eps
     nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
-    if kind == "point":  # the ray light -> third vertex, met with the receiver plane
-        origin = params["position"].detach().expand_as(third)
-        ray = third - origin
-    else:
-        w = (params["direction"] / params["direction"].norm()).detach().expand_as(third)
-        origin, ray = third, w
-    den = (nr * ray).sum(-1)
-    den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-    y3 = origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray
-    x3, _ = project(world, b, y3)
-    shadow_side = torch.sign(((x3 - x) * n).sum(-1))  # +1: the shadow lies along +n
+    offsets = []
+    for third in thirds:
+        if kind == "point":  # the ray light -> third vertex, met with the receiver plane
+            origin = params["position"].detach().expand_as(third)
+            ray = third - origin
+        else:
+            origin, ray = third, (params["direction"] / params["direction"].norm()).detach().expand_as(third)
+        den = (nr * ray).sum(-1)
+        den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+        x3, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
+        offsets.append(((x3 - x) * n).sum(-1))
+    second = two_faces & (offsets[1].abs() > offsets[0].abs())
+    shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
+    third = torch.where(second[:, None], thirds[1], thirds[0])
     o, d = camera_rays(world, b, x)
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
     bits[:, l_idx] = True
@@ -304,18 +311,25 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, third, tri_r, x, n, count
         dist_l = to_l.norm(dim=-1)
         free &= ~occluded(world, b, q_out, to_l / dist_l[:, None], dist_l - 2 * eps)
     else:
+        w = (params["direction"] / params["direction"].norm()).detach().expand_as(q_out)
         free &= ~occluded(world, b, q_out, -w, None)
     return L_l * (free * shadow_side)[:, None]
 
 
-def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     """bool [N]: the camera's first hit along its ray towards y [N, 3] is y itself (the shadow edge on the
-    receiver is what the image shows there, not something in front of it)."""
+    receiver is what the image shows there, not something in front of it), and that ray does not graze the
+    occluding edge point q (within a quarter pixel): there the shadow edge hides behind the occluder's own
+    silhouette (a light next to the camera), whose jump the primary estimator already counts."""
     C = world.centers[b].detach()
     d = y - C
     dist = d.norm(dim=-1)
-    s, _, _ = trace(world, b, C, d / dist[:, None])
-    return (s - dist).abs() <= 1e-3 * dist + 4 * world.ray_eps
+    u = d / dist[:, None]
+    s, _, _ = trace(world, b, C, u)
+    seen = (s - dist).abs() <= 1e-3 * dist + 4 * world.ray_eps
+    along = ((q - C) * u).sum(-1)
+    miss = (q - C - along[:, None] * u).norm(dim=-1)  # distance of q from the camera ray
+    return seen & ~((along > 0) & (along < dist) & (miss < 0.25 / world.fx[b] * along))
 
 
 def _project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
