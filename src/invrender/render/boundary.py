@@ -23,6 +23,7 @@ import torch
 
 from .direct import shade
 from .interaction import ray_triangle
+from .intersections import self_intersections
 from .sampling import uniform
 from .world import World, camera_rays, occluded, project, trace
 
@@ -90,20 +91,33 @@ def _candidates(world: World, j: int, b: int, eye=None, direction=None, creases:
 
 
 # ---- primary visibility ------------------------------------------------------------------------------------------
+def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
+    """Segments of object j in view b that can bound a discontinuity in the image: mesh edges (silhouettes,
+    boundaries, creases of flat shading) and the object's self-intersection curves. -> end points P0, P1
+    [E, 3] (world, differentiable), the two faces [E, 2], and whether each is an intersection curve [E]."""
+    ow = world.objects[j]
+    E, F = _candidates(world, j, b, eye=eye, creases=ow.source.mesh.shading == "flat")
+    V = _world_vertices(world, j, b)
+    cuts = self_intersections(ow.source.mesh, ow.vertices, ow.accel)
+    Q0, Q1 = cuts.endpoints(V, ow.faces)
+    P0, P1 = torch.cat([V[E[:, 0]], Q0]), torch.cat([V[E[:, 1]], Q1])
+    implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(Q0.shape[0], dtype=torch.bool)])
+    return P0, P1, torch.cat([F, cuts.faces]), implicit
+
+
 def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
-    """Edge samples of the projected silhouettes, boundaries and creases in every view."""
+    """Edge samples of the projected silhouettes, boundaries, creases and intersection curves in every view."""
     out = []
     for b in range(world.B):
         eye = world.centers[b].detach()
-        segs = []  # (object j, edge vertex indices [E, 2], clipped 3D params [E, 2], screen params [E, 2], len)
-        for j, ow in enumerate(world.objects):
-            E, F = _candidates(world, j, b, eye=eye, creases=ow.source.mesh.shading == "flat")
-            if E.shape[0] == 0:
+        segs = []  # (object j, end points, faces, implicit, clipped 3D params, image params, image length)
+        for j in range(len(world.objects)):
+            P0, P1, F, implicit = _primary_candidates(world, j, b, eye)
+            if P0.shape[0] == 0:
                 continue
             with torch.no_grad():
-                V = _world_vertices(world, j, b).detach()
-                clip = _clip_near_and_image(world, b, V[E[:, 0]], V[E[:, 1]])
-            segs.append((j, E[clip[0]], F[clip[0]], *clip[1:]))
+                keep, beta, alpha, length = _clip_near_and_image(world, b, P0.detach(), P1.detach())
+            segs.append((j, P0[keep], P1[keep], F[keep], implicit[keep], beta, alpha, length))
         if not segs:
             continue
         lengths = torch.cat([s[-1] for s in segs])
@@ -114,21 +128,21 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
         seed = job.seed ^ STREAM_PRIMARY
         pick, u = _stratified_pick(lengths, M, seed, counter)
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, E, F, beta, alpha, _) in enumerate(segs):
+        for k, (j, P0, P1, F, implicit, beta, alpha, _) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
             if not bool(sel.any()):
                 continue
             e = pick[sel] - starts[k]
-            V = _world_vertices(world, j, b)
-            A = V[E[e, 0]] + beta[e, :1] * (V[E[e, 1]] - V[E[e, 0]])  # near-clipped 3D end points
-            Bq = V[E[e, 0]] + beta[e, 1:] * (V[E[e, 1]] - V[E[e, 0]])
+            A = P0[e] + beta[e, :1] * (P1[e] - P0[e])  # near-clipped 3D end points
+            Bq = P0[e] + beta[e, 1:] * (P1[e] - P0[e])
             bv = torch.full((e.shape[0],), b, dtype=torch.int64)
             pA, _ = project(world, bv, A)
             pB, _ = project(world, bv, Bq)
             a = alpha[e, :1] + u[sel][:, None] * (alpha[e, 1:] - alpha[e, :1])
             x = pA + a * (pB - pA)  # differentiable image-plane point of the moving edge
             n = _normal(pB - pA)
-            dL = _primary_jump(world, job, bv, j, E[e], F[e], x.detach(), n, counter[sel], seed)
+            dL = _primary_jump(world, job, bv, j, P0[e].detach(), P1[e].detach(), F[e], implicit[e], x.detach(), n,
+                               counter[sel], seed)
             out.append(EdgeSamples(bv, x, n, dL * (total_len / M)))
     return out
 
@@ -355,19 +369,19 @@ def _inside(world: World, x: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _primary_jump(world: World, job, b, j, E, F, x, n, counter, seed) -> torch.Tensor:
-    """L- - L+ [N, 3] across projected edges of object j at image points x [N, 2], evaluated exactly on the
-    edge: each side shows the adjacent face that projects there (the nearer one if both do), or, where no
-    adjacent face lies, whatever the camera sees behind the edge. Edges hidden behind other surfaces give 0.
+def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, seed) -> torch.Tensor:
+    """L- - L+ [N, 3] across segments P0 P1 [N, 3] of object j (faces F [N, 2]) at image points x [N, 2],
+    evaluated exactly on the segment: each side shows the nearest of the faces that lie there (a mesh edge's
+    faces lie on the side of their third vertex, the two faces of an intersection curve on both sides), or,
+    where none lies, whatever the camera sees behind the edge. Segments hidden behind other surfaces give 0.
     (Offsetting two rays by a small eps instead double counts slivers thinner than eps near silhouettes.)"""
     N = x.shape[0]
     dL = torch.zeros(N, 3)
-    ok = _inside(world, x)
-    o, d = camera_rays(world, b, x)
-    V = _world_vertices(world, j, int(b[0])).detach() if N else None
     if N == 0:
         return dL
-    P0, P1 = V[E[:, 0]], V[E[:, 1]]
+    ok = _inside(world, x)
+    o, d = camera_rays(world, b, x)
+    V = _world_vertices(world, j, int(b[0])).detach()
     # the point of the edge line closest to the ray: X_e = o + s_e d
     u = P1 - P0
     w0 = o - P0
@@ -392,15 +406,18 @@ def _primary_jump(world: World, job, b, j, E, F, x, n, counter, seed) -> torch.T
         side = torch.where(F[:, c] >= 0, side, torch.zeros_like(side))
         sides.append(side)
         ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        _, dp = camera_rays(world, b, x + 1e-2 * side[:, None] * n)
-        den = (dp * ng).sum(-1)
-        s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-        depth.append(torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf"))))  # a plane met behind: not seen
+        depth_c = {}
+        for sigma in (-1.0, 1.0):  # depth of the face's plane along a probe ray just off the edge on each side
+            _, dp = camera_rays(world, b, x + 1e-2 * sigma * n)
+            den = (dp * ng).sum(-1)
+            s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+            depth_c[sigma] = torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf")))  # met behind: not seen
+        depth.append(depth_c)
     L_side = []
     for sigma in (-1.0, 1.0):
         L = torch.zeros(N, 3)
-        on = [(sides[c] == sigma) & ok for c in range(2)]
-        use1 = on[1] & (~on[0] | (depth[1] < depth[0]))
+        on = [((sides[c] == sigma) | implicit) & ok for c in range(2)]
+        use1 = on[1] & (~on[0] | (depth[1][sigma] < depth[0][sigma]))
         use0 = on[0] & ~use1
         for c, use in ((0, use0), (1, use1)):
             k = use.nonzero()[:, 0]

@@ -1,0 +1,91 @@
+"""Where a mesh passes through itself: the curves along which two of its triangles intersect.
+
+CAD models of spacecraft are assemblies of parts that sink into each other (a boom into the bus, a mast into
+a dish). Where part A's faces pierce part B's, the image shows a discontinuity (A's shading against B's) that
+lies on no mesh edge. These segments are found once per mesh, in its own frame, with the ray queries: every
+edge (a, b) is traced from a to b; a hit on a triangle h that shares no vertex with the edge is a crossing
+point p = a + s (b - a), s = n_h . (v_h - a) / n_h . (b - a). Each crossing is an end point of the segment of
+(f, h) for both faces f of the edge; a face pair with exactly two end points is a segment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..accel import RayAccel
+from ..scene.mesh import Mesh
+
+
+@dataclass
+class Intersections:
+    """Segments [S] of triangle pairs faces [S, 2]; end point k of segment i is where the edge
+    (ends[i, k, 0], ends[i, k, 1]) crosses the plane of face ends[i, k, 2]."""
+
+    faces: torch.Tensor
+    ends: torch.Tensor
+
+    def endpoints(self, V: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """End points [S, 3] x 2 from vertex positions V [V, 3] (differentiable in V)."""
+        out = []
+        for k in range(2):
+            a, b, h = V[self.ends[:, k, 0]], V[self.ends[:, k, 1]], self.ends[:, k, 2]
+            tri = V[faces[h]]
+            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            den = (n * (b - a)).sum(-1)
+            den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+            s = ((n * (tri[:, 0] - a)).sum(-1) / den)[:, None]
+            out.append(a + s * (b - a))
+        return out[0], out[1]
+
+
+_CACHE: dict = {}
+
+
+@torch.no_grad()
+def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersections:
+    """The self-intersection segments of `mesh` with object-frame vertices V [V, 3] (cached per geometry)."""
+    from ..accel.base import _fingerprint
+
+    key = (id(mesh), _fingerprint(V))
+    if key in _CACHE:
+        return _CACHE[key]
+    V = V.detach()
+    faces = mesh.faces
+    E, adj = mesh.edges()
+    a, b = V[E[:, 0]], V[E[:, 1]]
+    d = b - a
+    start = 1e-4
+    _, h = accel.intersect(a + start * d, d, torch.full((E.shape[0],), 1 - 2 * start))
+    hit = h >= 0
+    hc = h.clamp_min(0)
+    shares = (faces[hc] == E[:, :1]).any(-1) | (faces[hc] == E[:, 1:]).any(-1)
+    hit &= ~shares
+    e_idx = hit.nonzero()[:, 0]
+    none = Intersections(torch.zeros(0, 2, dtype=torch.int64), torch.zeros(0, 2, 3, dtype=torch.int64))
+    if e_idx.numel() == 0:
+        _CACHE[key] = none
+        return none
+    # each crossing (edge e, face h) is an end point of the segments (f, h), f a face of e
+    f = adj[e_idx]  # [C, 2]
+    rec = []
+    for c in range(2):
+        ok = f[:, c] >= 0
+        fe, he = f[ok, c], h[e_idx[ok]]
+        rec.append((torch.minimum(fe, he), torch.maximum(fe, he), E[e_idx[ok], 0], E[e_idx[ok], 1], he))
+    lo, hi, ea, eb, ph = (torch.cat(t) for t in zip(*rec))
+    F = faces.shape[0]
+    code = lo * F + hi
+    order = torch.argsort(code, stable=True)
+    code, ea, eb, ph, lo, hi = code[order], ea[order], eb[order], ph[order], lo[order], hi[order]
+    _, inverse, counts = torch.unique_consecutive(code, return_inverse=True, return_counts=True)
+    first = torch.cumsum(counts, 0) - counts
+    pair = (counts == 2).nonzero()[:, 0]
+    i0, i1 = first[pair], first[pair] + 1
+    ends = torch.stack([torch.stack([ea[i0], eb[i0], ph[i0]], -1), torch.stack([ea[i1], eb[i1], ph[i1]], -1)], 1)
+    out = Intersections(torch.stack([lo[i0], hi[i0]], -1), ends)
+    if len(_CACHE) > 32:
+        _CACHE.clear()
+    _CACHE[key] = out
+    return out
