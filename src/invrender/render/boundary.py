@@ -312,14 +312,14 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, thirds, two_faces, tri_r,
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
     bits[:, l_idx] = True
     L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
-    # the lit side really is lit: nothing between the receiver and q, nor between q (just off the occluder) and
-    # the light
+    # the lit side really is lit: the light path through q_out, just off the occluder's edge on the lit side, is
+    # free from the receiver to q_out and from q_out to the light (aiming at q itself would graze the occluder)
     y = S.x
-    to_q = q - y
-    dist_q = to_q.norm(dim=-1)
-    free = ~occluded(world, b, y + S.ng * eps, to_q / dist_q[:, None], dist_q * (1 - 1e-3) - 2 * eps)
     out_dir = q - third
     q_out = q + out_dir / out_dir.norm(dim=-1, keepdim=True).clamp_min(1e-30) * 4 * eps
+    to_q = q_out - y
+    dist_q = to_q.norm(dim=-1)
+    free = ~occluded(world, b, y + S.ng * eps, to_q / dist_q[:, None], dist_q - 2 * eps)
     if kind == "point":
         to_l = params["position"].detach() - q_out
         dist_l = to_l.norm(dim=-1)
