@@ -277,16 +277,17 @@ def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) ->
         k = ridx[sub]
         faces = world.objects[j].faces
         thirds = [(V[faces[F[k, c].clamp_min(0)]].sum(1) - V[E[k, 0]] - V[E[k, 1]]).detach() for c in range(2)]
-        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], thirds, F[k, 1] >= 0, tri[sub].detach(),
-                          x[sub].detach(), n, counter[k], seed)
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], (V[E[k, 1]] - V[E[k, 0]]).detach(), thirds,
+                          F[k, 1] >= 0, tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
     return out
 
 
 @torch.no_grad()
-def _shadow_jump(world: World, b, l_idx, r, prim_r, q, thirds, two_faces, tri_r, x, n, counter, seed
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, tri_r, x, n, counter, seed
                  ) -> torch.Tensor:
-    """L- - L+ [N, 3] across the shadow that the edge point q casts on receiver triangles tri_r (object r),
+    """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an edge (direction edge [N, 3]) casts on receiver
+    triangles tri_r (object r),
     seen at image points x with normals n: +-(light l_idx's contribution at the receiver), lit on the side
     away from the occluder: the third vertices of the edge's faces, cast from the light onto the receiver
     plane, land on the shadowed side (the one cast farther from the edge decides: a face seen edge-on from the
@@ -307,26 +308,29 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, thirds, two_faces, tri_r,
         offsets.append(((x3 - x) * n).sum(-1))
     second = two_faces & (offsets[1].abs() > offsets[0].abs())
     shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
-    third = torch.where(second[:, None], thirds[1], thirds[0])
     o, d = camera_rays(world, b, x)
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
     bits[:, l_idx] = True
     L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
-    # the lit side really is lit: the light path through q_out, just off the occluder's edge on the lit side, is
-    # free from the receiver to q_out and from q_out to the light (aiming at q itself would graze the occluder)
-    y = S.x
-    out_dir = q - third
-    q_out = q + out_dir / out_dir.norm(dim=-1, keepdim=True).clamp_min(1e-30) * 4 * eps
-    to_q = q_out - y
-    dist_q = to_q.norm(dim=-1)
-    free = ~occluded(world, b, y + S.ng * eps, to_q / dist_q[:, None], dist_q - 2 * eps)
+    # the lit side really is lit: the light path that passes just outside the edge (q_out, moved off q across
+    # the plane of the edge and the light ray, away from the occluder's faces) is free all the way from the
+    # light to the receiver. Moving across that plane, not within a face, keeps the path off faces seen edge-on.
+    third = torch.where(second[:, None], thirds[1], thirds[0])
     if kind == "point":
-        to_l = params["position"].detach() - q_out
-        dist_l = to_l.norm(dim=-1)
-        free &= ~occluded(world, b, q_out, to_l / dist_l[:, None], dist_l - 2 * eps)
+        w = q - params["position"].detach()
+        dist_l = w.norm(dim=-1)
+        w = w / dist_l[:, None]
     else:
-        w = (params["direction"] / params["direction"].norm()).detach().expand_as(q_out)
-        free &= ~occluded(world, b, q_out, -w, None)
+        w = (params["direction"] / params["direction"].norm()).detach().expand_as(q)
+        dist_l = None
+    across = torch.linalg.cross(edge, w)
+    across = across / across.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    away = -torch.sign(((third - q) * across).sum(-1, keepdim=True))
+    q_out = q + away * across * (4 * eps)
+    free = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
+    dist_r = (S.x - q).norm(dim=-1)
+    s_r, _, _ = trace(world, b, q_out, w)
+    free &= s_r >= dist_r * (1 - 1e-3) - 4 * eps
     return L_l * (free * shadow_side)[:, None]
 
 
