@@ -20,12 +20,7 @@ X0 = torch.tensor([0.3, -1.0, 2.0, 0.5], dtype=torch.float64)
 MAGNITUDES = torch.tensor([1e-3, 2e-3, 1e-2, 5e-4])
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def linear_problem(matrix: torch.Tensor = A) -> LeastSquaresProblem:

@@ -34,13 +34,7 @@ TRUTH = ir.Pose(ir.Rotation.from_axis_angle(torch.tensor([0.2, -0.3, 0.1])), tor
 STEPS = pose_steps(distance=2.0, translation_fraction=2e-4)          # balanced: radius 0.3 × 1e-3 rad / 2 m
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The test machine's cores are shared: one intra-op thread keeps the many tiny torch ops fast."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def blob_images(pose: ir.Pose, size: int = H, sigma: float = 2.0) -> torch.Tensor:
