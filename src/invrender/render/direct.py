@@ -11,6 +11,7 @@ import math
 
 import torch
 
+from ..vecmath import dot
 from .interaction import Surface, surface
 from .sampling import frame, square_to_cosine_hemisphere, uniform
 from .world import World, occluded
@@ -23,7 +24,7 @@ def shadow_ray(world: World, S: Surface, kind: str, params: dict[str, torch.Tens
     """Direction to the light wi [N, 3] (unit), incident radiance scale L_i [N, 3 or 1], distance [N]."""
     if kind == "point":
         wi = params["position"] - S.x
-        r2 = (wi * wi).sum(-1, keepdim=True)
+        r2 = dot(wi, wi)[:, None]
         r = torch.sqrt(r2)
         return wi / r, params["intensity"] / r2, r[:, 0]
     direction = params["direction"]
@@ -35,7 +36,7 @@ def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: t
     """V(x, wi) [N] bool for shadow rays leaving x on the side of its geometric normal that faces wi."""
     with torch.no_grad():
         eps = world.ray_eps
-        side = torch.where((S.ng * wi).sum(-1, keepdim=True) >= 0, 1.0, -1.0)
+        side = torch.where(dot(S.ng, wi)[:, None] >= 0, 1.0, -1.0)
         origin = S.x.detach() + S.ng.detach() * side * eps
         s_max = torch.where(torch.isfinite(dist), dist.detach() - 2 * eps, torch.full_like(dist, 1e30))
         return ~occluded(world, b, origin, wi.detach(), s_max)

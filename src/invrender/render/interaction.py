@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..vecmath import dot, normalize
 from .world import World
 
 
@@ -16,11 +17,11 @@ def ray_triangle(o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor
     x = (1 - b1 - b2) v0 + b1 v1 + b2 v2 = o + s d, differentiable in o, d and the vertices."""
     v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     p = torch.linalg.cross(d, e2)
-    det = (e1 * p).sum(-1)
+    det = dot(e1, p)
     det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
     sv = o - v0
     q = torch.linalg.cross(sv, e1)
-    return (e2 * q).sum(-1) / det, (sv * p).sum(-1) / det, (d * q).sum(-1) / det
+    return dot(e2, q) / det, dot(sv, p) / det, dot(d, q) / det
 
 
 @dataclass
@@ -43,14 +44,14 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     bary = torch.stack([1 - b1 - b2, b1, b2], -1)
     x = o + s[:, None] * d
     ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    ng = ng / ng.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    ng = normalize(ng)
     if ow.vertex_normals is None:
         ns = ng
     else:
         n_obj = (ow.vertex_normals[ow.faces[prim]] * bary[..., None]).sum(1)
         ns = ow.rotate(b, n_obj)
-        ns = ns / ns.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    back = (ng * d).sum(-1) > 0
+        ns = normalize(ns)
+    back = dot(ng, d) > 0
     flip = torch.where(back, -1.0, 1.0)[:, None]
     uv = None
     mesh = ow.source.mesh

@@ -53,15 +53,16 @@ class RenderJob:
     def samples(self, world: World, i0: int, i1: int):
         """Counters i (within the view), view b, flat pixel index (over all views) and image-plane points px [N, 2]
         of a chunk. Views of a batch share their random numbers: common random numbers across perturbed views."""
-        g = torch.arange(i0, i1, dtype=torch.int64)
         HW = world.H * world.W
+        # int32 arithmetic where the counters fit (it is about twice as fast as int64 on a CPU)
+        g = torch.arange(i0, i1, dtype=torch.int32 if i1 < 2**31 else torch.int64)
         pix = g // self.spp
         b = pix // HW
         p = pix % HW
         i = g % (HW * self.spp)  # the counter within the view: every view of a batch replays the same numbers
         u, v = uniform(self.seed, i, 0), uniform(self.seed, i, 1)
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
-        return i, b, pix, px
+        return i, b.long(), pix.long(), px
 
     def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless

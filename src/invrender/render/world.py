@@ -16,6 +16,7 @@ from ..scene.camera import Camera
 from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
 from ..scene.pose import Rotation
 from ..scene.scene import Object, Scene
+from ..vecmath import normalize
 
 
 @dataclass
@@ -131,12 +132,11 @@ def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.
         dc = torch.stack([(px[:, 0] - world.cx[0]) / world.fx[0], (px[:, 1] - world.cy[0]) / world.fy[0],
                           torch.ones_like(px[:, 0])], -1)
         d = dc @ world.R_c[0]
-        return world.centers[0].expand_as(d), d / d.norm(dim=-1, keepdim=True)
+        return world.centers[0].expand_as(d), normalize(d)
     dc = torch.stack([(px[:, 0] - world.cx[b]) / world.fx[b], (px[:, 1] - world.cy[b]) / world.fy[b],
                       torch.ones_like(px[:, 0])], -1)
     d = (world.R_c[b].transpose(-1, -2) @ dc[..., None])[..., 0]
-    d = d / d.norm(dim=-1, keepdim=True)
-    return world.centers[b], d
+    return world.centers[b], normalize(d)
 
 
 def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -185,6 +185,8 @@ def _to_object(ow: ObjectWorld, b: torch.Tensor, o: torch.Tensor, d: torch.Tenso
     Rinv = torch.linalg.inv(ow.R.detach()).transpose(-1, -2)  # rows: (R^-1)^T, for row vectors
     t = ow.t.detach()
     if Rinv.shape[0] == 1:
+        if o.shape[0] and o.stride(0) == 0:  # one shared origin (camera rays): transform it once
+            return ((o[:1] - t[0]) @ Rinv[0]).expand_as(o), d @ Rinv[0]
         return (o - t[0]) @ Rinv[0], d @ Rinv[0]
     bi = ow.view(b)
     Rb = Rinv[bi]

@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from ..vecmath import dot, normalize
 from .checks import TensorLike, as_rgb, as_tensor
 
 
@@ -61,7 +62,7 @@ class Diffuse:
         """f(wi, wo) cos(theta_i) for unit shading normal n_s [N, 3], light direction wi, view direction wo
         (both pointing away from the surface) -> [N, 3]. params: tensors replacing parameters() (the renderer's
         replay passes fresh leaves)."""
-        cos_i = (n_s * wi).sum(-1, keepdim=True).clamp_min(0)
+        cos_i = dot(n_s, wi)[:, None].clamp_min(0)
         return self.albedo_at(uv, n_s.shape[0], params) * (cos_i / math.pi)
 
 
@@ -100,13 +101,13 @@ class Microfacet:
         metal = evaluate_value(p["metallic"], uv, n, 1)
         spec = evaluate_value(p["specular"], uv, n, 1)
         a = (rough * rough).clamp_min(1e-4)
-        cos_i = (n_s * wi).sum(-1, keepdim=True)
-        cos_o = (n_s * wo).sum(-1, keepdim=True)
+        cos_i = dot(n_s, wi)[:, None]
+        cos_o = dot(n_s, wo)[:, None]
         valid = (cos_i > 0) & (cos_o > 0)
         ci, co = cos_i.clamp_min(1e-6), cos_o.clamp_min(1e-6)
         h = wi + wo
-        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        cos_h = (n_s * h).sum(-1, keepdim=True).clamp_min(0)
+        h = normalize(h, 1e-12)
+        cos_h = dot(n_s, h)[:, None].clamp_min(0)
         a2 = a * a
         D = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
 
@@ -114,7 +115,7 @@ class Microfacet:
             return 2 * c / (c + torch.sqrt(a2 + (1 - a2) * c * c))
 
         F0 = (0.08 * spec) * (1 - metal) + base * metal
-        F = F0 + (1 - F0) * (1 - (wo * h).sum(-1, keepdim=True).clamp(0, 1)) ** 5
+        F = F0 + (1 - F0) * (1 - dot(wo, h)[:, None].clamp(0, 1)) ** 5
         specular = D * g1(ci) * g1(co) * F / (4 * ci * co)
         diffuse = (1 - metal) * (1 - F) * base / math.pi
         return torch.where(valid, (diffuse + specular) * ci, torch.zeros_like(base))
