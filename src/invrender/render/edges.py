@@ -1,0 +1,96 @@
+"""Edge samples, the currency of the boundary estimators: where on a moving image-plane curve a sample lies,
+its normal, and the jump it carries; plus the candidate-edge selection and the stratified arc-length sampling
+that the primary (camera) and shadow estimators share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .sampling import uniform
+from .world import World
+
+
+def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """M points spread over the concatenated edges by stratified sampling of arc length: the k-th point lies
+    at s_k = (k + xi_k) / M * sum(lengths). Each point's density is uniform in length (pdf = 1 / sum(lengths)),
+    and every stretch of edge receives its proportional share, so that the large opposite-signed
+    contributions of a closed outline cancel in the estimate instead of adding variance.
+    -> (edge index [M], position along that edge in [0, 1] [M])."""
+    cum = torch.cumsum(lengths.double(), 0)
+    total = cum[-1]
+    s = (torch.arange(M, dtype=torch.float64) + uniform(seed, counter, 0).double()) / M * total
+    pick = torch.searchsorted(cum, s, right=True).clamp_max(lengths.shape[0] - 1)
+    before = cum[pick] - lengths[pick].double()
+    u = ((s - before) / lengths[pick].double().clamp_min(1e-30)).clamp(0, 1)
+    return pick, u.to(lengths.dtype)
+
+
+def view_vertices(world: World, j: int, b: int) -> torch.Tensor:
+    ow = world.objects[j]
+    return ow.world_vertices[b if ow.R.shape[0] > 1 else 0]
+
+
+def facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direction: torch.Tensor | None):
+    """Face normals [F, 3] and the sign of n . (c - eye) (or n . direction): which side the viewer sees."""
+    tri = V[faces]
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    view = (tri.mean(1) - eye) if eye is not None else direction.expand_as(n)
+    return n, (n * view).sum(-1) > 0
+
+
+def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, creases: bool = False):
+    """Edges [E', 2] of object j in view b that can bound a discontinuity seen from `eye` (or along
+    `direction`): silhouettes and boundaries, plus creases (adjacent face normals differ) when asked;
+    with their adjacent faces [E', 2] (-1: none)."""
+    ow = world.objects[j]
+    edges, adj = ow.source.mesh.edges()
+    with torch.no_grad():
+        V = view_vertices(world, j, b).detach()
+        n, front = facing(V, ow.faces, eye, direction)
+        f0, f1 = adj[:, 0], adj[:, 1]
+        open_edge = f1 < 0
+        f1c = f1.clamp_min(0)
+        keep = open_edge | (front[f0] != front[f1c])
+        if creases:
+            nn = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+            keep |= (nn[f0] * nn[f1c]).sum(-1) < 1 - 1e-5
+    return edges[keep], adj[keep]
+
+
+def turned_normal(tangent: torch.Tensor) -> torch.Tensor:
+    """Unit image-plane normals n [N, 2]: the tangents turned by +90 degrees."""
+    t = tangent.detach()
+    t = t / t.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    return torch.stack([-t[:, 1], t[:, 0]], -1)
+
+
+def inside_image(world: World, x: torch.Tensor) -> torch.Tensor:
+    return (x[:, 0] >= 0) & (x[:, 0] < world.W) & (x[:, 1] >= 0) & (x[:, 1] < world.H) & torch.isfinite(x).all(-1)
+
+
+@dataclass
+class EdgeSamples:
+    """Boundary samples of one estimator: views b [N], differentiable image points x [N, 2], normals n [N, 2]
+    (detached) and the weighted jumps coef [N, 3] = (L- - L+) / pdf. Their contribution to
+    d(sum_p w_p I_p)/dtheta is sum_k w(x_k) . coef_k (n_k . dx_k/dtheta)."""
+
+    b: torch.Tensor
+    x: torch.Tensor
+    n: torch.Tensor
+    coef: torch.Tensor
+
+    def pixels(self, world: World) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat pixel index (over all views) of each sample, and the mask of samples inside the image."""
+        xd = self.x.detach()
+        inside = inside_image(world, xd)
+        px = xd.floor().long()
+        px[:, 0] = px[:, 0].clamp(0, world.W - 1)
+        px[:, 1] = px[:, 1].clamp(0, world.H - 1)
+        return (self.b * world.H + px[:, 1]) * world.W + px[:, 0], inside
+
+    def normal_motion(self) -> torch.Tensor:
+        """n . x(theta) [N]: its derivative is the normal velocity of the curve at each sample."""
+        return (self.n * self.x).sum(-1)

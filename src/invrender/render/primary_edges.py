@@ -1,0 +1,168 @@
+"""Primary boundary term: projected silhouettes, open boundaries, creases of flat shading and self-intersection
+curves, with the jump L- - L+ evaluated exactly on the edge (see boundary.py for the estimator)."""
+
+from __future__ import annotations
+
+import torch
+
+from .direct import shade
+from .edges import EdgeSamples, candidate_edges, inside_image, stratified_pick, turned_normal, view_vertices
+from .intersections import self_intersections
+from .world import World, camera_rays, project, trace
+
+STREAM_PRIMARY = 0x5EED0001
+
+
+def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
+    """Segments of object j in view b that can bound a discontinuity in the image: mesh edges (silhouettes,
+    boundaries, creases of flat shading) and the object's self-intersection curves. -> end points P0, P1
+    [E, 3] (world, differentiable), the two faces [E, 2], and whether each is an intersection curve [E]."""
+    ow = world.objects[j]
+    E, F = candidate_edges(world, j, b, eye=eye, creases=ow.source.mesh.shading == "flat")
+    V = view_vertices(world, j, b)
+    cuts = self_intersections(ow.source.mesh, ow.vertices, ow.accel)
+    Q0, Q1 = cuts.endpoints(V, ow.faces)
+    P0, P1 = torch.cat([V[E[:, 0]], Q0]), torch.cat([V[E[:, 1]], Q1])
+    implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(Q0.shape[0], dtype=torch.bool)])
+    return P0, P1, torch.cat([F, cuts.faces]), implicit
+
+
+def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
+    """Edge samples of the projected silhouettes, boundaries, creases and intersection curves in every view."""
+    out = []
+    for b in range(world.B):
+        eye = world.centers[b].detach()
+        segs = []  # (object j, end points, faces, implicit, clipped 3D params, image params, image length)
+        for j in range(len(world.objects)):
+            P0, P1, F, implicit = _primary_candidates(world, j, b, eye)
+            if P0.shape[0] == 0:
+                continue
+            with torch.no_grad():
+                keep, beta, alpha, length = _clip_near_and_image(world, b, P0.detach(), P1.detach())
+            segs.append((j, P0[keep], P1[keep], F[keep], implicit[keep], beta, alpha, length))
+        if not segs:
+            continue
+        lengths = torch.cat([s[-1] for s in segs])
+        if float(lengths.sum()) <= 0:
+            continue
+        total_len = lengths.sum()
+        counter = torch.arange(M, dtype=torch.int64)
+        seed = job.seed ^ STREAM_PRIMARY
+        pick, u = stratified_pick(lengths, M, seed, counter)
+        starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
+        for k, (j, P0, P1, F, implicit, beta, alpha, _) in enumerate(segs):
+            sel = (pick >= starts[k]) & (pick < starts[k + 1])
+            if not bool(sel.any()):
+                continue
+            e = pick[sel] - starts[k]
+            A = P0[e] + beta[e, :1] * (P1[e] - P0[e])  # near-clipped 3D end points
+            Bq = P0[e] + beta[e, 1:] * (P1[e] - P0[e])
+            bv = torch.full((e.shape[0],), b, dtype=torch.int64)
+            pA, _ = project(world, bv, A)
+            pB, _ = project(world, bv, Bq)
+            a = alpha[e, :1] + u[sel][:, None] * (alpha[e, 1:] - alpha[e, :1])
+            x = pA + a * (pB - pA)  # differentiable image-plane point of the moving edge
+            n = turned_normal(pB - pA)
+            dL = _primary_jump(world, job, bv, j, P0[e].detach(), P1[e].detach(), F[e], implicit[e], x.detach(), n,
+                               counter[sel], seed)
+            out.append(EdgeSamples(bv, x, n, dL * (total_len / M)))
+    return out
+
+
+def _clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tensor):
+    """Clip 3D segments to z > near in camera space, project, clip to the image rectangle.
+    -> (kept mask [E], 3D params beta [E', 2], image params alpha [E', 2], image length [E'])."""
+    bv = torch.full((X0.shape[0],), b, dtype=torch.int64)
+    z0 = ((world.R_c[b] @ X0.T).T + world.t_c[b])[:, 2]
+    z1 = ((world.R_c[b] @ X1.T).T + world.t_c[b])[:, 2]
+    near = 1e-3 * world.extent
+    keep = (z0 > near) | (z1 > near)
+    dz = torch.where((z1 - z0).abs() < 1e-30, torch.full_like(z0, 1e-30), z1 - z0)
+    bc = ((near - z0) / dz).clamp(0, 1)
+    beta0 = torch.where(z0 > near, torch.zeros_like(z0), bc)
+    beta1 = torch.where(z1 > near, torch.ones_like(z0), bc)
+    A = X0 + beta0[:, None] * (X1 - X0)
+    B = X0 + beta1[:, None] * (X1 - X0)
+    pA, _ = project(world, bv, A)
+    pB, _ = project(world, bv, B)
+    d = pB - pA
+    # Liang-Barsky against [0, W] x [0, H]
+    lo = torch.zeros_like(z0)
+    hi = torch.ones_like(z0)
+    for p, q in ((-d[:, 0], pA[:, 0]), (d[:, 0], world.W - pA[:, 0]), (-d[:, 1], pA[:, 1]),
+                 (d[:, 1], world.H - pA[:, 1])):
+        par = p.abs() < 1e-12
+        r = q / torch.where(par, torch.ones_like(p), p)
+        keep &= ~(par & (q < 0))
+        lo = torch.where(~par & (p < 0), torch.maximum(lo, r), lo)
+        hi = torch.where(~par & (p > 0), torch.minimum(hi, r), hi)
+    length = (hi - lo).clamp_min(0) * d.norm(dim=-1)
+    keep &= length > 0
+    return keep, torch.stack([beta0, beta1], -1)[keep], torch.stack([lo, hi], -1)[keep], length[keep]
+
+
+@torch.no_grad()
+def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, seed) -> torch.Tensor:
+    """L- - L+ [N, 3] across segments P0 P1 [N, 3] of object j (faces F [N, 2]) at image points x [N, 2],
+    evaluated exactly on the segment: each side shows the nearest of the faces that lie there (a mesh edge's
+    faces lie on the side of their third vertex, the two faces of an intersection curve on both sides), or,
+    where none lies, whatever the camera sees behind the edge. Segments hidden behind other surfaces give 0.
+    (Offsetting two rays by a small eps instead double counts slivers thinner than eps near silhouettes.)"""
+    N = x.shape[0]
+    dL = torch.zeros(N, 3)
+    if N == 0:
+        return dL
+    ok = inside_image(world, x)
+    o, d = camera_rays(world, b, x)
+    V = view_vertices(world, j, int(b[0])).detach()
+    # the point of the edge line closest to the ray: X_e = o + s_e d
+    u = P1 - P0
+    w0 = o - P0
+    a_, b_, c_ = (d * d).sum(-1), (d * u).sum(-1), (u * u).sum(-1)
+    d_, e_ = (d * w0).sum(-1), (u * w0).sum(-1)
+    den = (a_ * c_ - b_ * b_).clamp_min(1e-30)
+    s_e = (b_ * e_ - c_ * d_) / den
+    s_hit, obj_hit, prim_hit = trace(world, b, o, d)
+    adjacent = (obj_hit == j) & ((prim_hit == F[:, 0]) | (prim_hit == F[:, 1]))
+    # visible: the ray through x first meets one of the edge's own faces, or nothing before the edge (a sliver of
+    # another face a hair in front still hides it, so the depth tolerance is tight)
+    ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - 1e-5)))
+    faces = world.objects[j].faces
+    # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
+    sides, depth = [], []
+    for c in range(2):
+        f = F[:, c].clamp_min(0)
+        tri = V[faces[f]]
+        third = (tri.sum(1) - P0 - P1)
+        p3, _ = project(world, b, third)
+        side = torch.sign(((p3 - x) * n).sum(-1))
+        side = torch.where(F[:, c] >= 0, side, torch.zeros_like(side))
+        sides.append(side)
+        ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        depth_c = {}
+        for sigma in (-1.0, 1.0):  # depth of the face's plane along a probe ray just off the edge on each side
+            _, dp = camera_rays(world, b, x + 1e-2 * sigma * n)
+            den = (dp * ng).sum(-1)
+            s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+            depth_c[sigma] = torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf")))  # met behind: not seen
+        depth.append(depth_c)
+    L_side = []
+    for sigma in (-1.0, 1.0):
+        L = torch.zeros(N, 3)
+        on = [((sides[c] == sigma) | implicit) & ok for c in range(2)]
+        use1 = on[1] & (~on[0] | (depth[1][sigma] < depth[0][sigma]))
+        use0 = on[0] & ~use1
+        for c, use in ((0, use0), (1, use1)):
+            k = use.nonzero()[:, 0]
+            if k.numel():
+                Lk, _, _ = shade(world, j, b[k], o[k], d[k], F[k, c], counter[k] * 3 + c, seed)
+                L[k] = Lk
+        # no adjacent face on this side: what lies behind the edge
+        k = (ok & ~on[0] & ~on[1]).nonzero()[:, 0]
+        if k.numel():
+            ob, db = camera_rays(world, b[k], x[k] + 1e-3 * sigma * n[k])
+            start = ob + (s_e[k] + 4 * world.ray_eps)[:, None] * db
+            Lb, _, _, _ = job.radiance_from(world, counter[k] * 3 + 2, b[k], start, db, seed)
+            L[k] = Lb
+        L_side.append(L)
+    return L_side[0] - L_side[1]

@@ -1,0 +1,193 @@
+"""Shadow boundary term: the shadows cast by the silhouette edges of each point or directional light, with the
+jump (the light's contribution at the receiver) evaluated exactly (see boundary.py for the estimator)."""
+
+from __future__ import annotations
+
+import torch
+
+from .direct import shade
+from .edges import EdgeSamples, candidate_edges, stratified_pick, turned_normal, view_vertices
+from .interaction import ray_triangle
+from .world import World, camera_rays, occluded, project, trace
+
+STREAM_SHADOW = 0x5EED0002
+
+
+def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
+    """Edge samples of the shadows cast by light l_idx's silhouette edges, in every view."""
+    kind, params, _ = world.lights[l_idx]
+    out = []
+    for b in range(world.B):
+        if kind == "point":
+            eye, direction = params["position"].detach(), None
+        else:
+            eye, direction = None, params["direction"].detach()
+        segs = []
+        for j in range(len(world.objects)):
+            E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
+            if E.shape[0]:
+                with torch.no_grad():
+                    V = view_vertices(world, j, b).detach()
+                    segs.append((j, E, F, (V[E[:, 1]] - V[E[:, 0]]).norm(dim=-1)))
+        if not segs:
+            continue
+        lengths = torch.cat([s[3] for s in segs])
+        total_len = lengths.sum()
+        if float(total_len) <= 0:
+            continue
+        counter = torch.arange(M, dtype=torch.int64) + l_idx * M
+        seed = job.seed ^ STREAM_SHADOW
+        pick, u = stratified_pick(lengths, M, seed, counter)
+        u = u[:, None]
+        starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
+        for k, (j, E, F, lens) in enumerate(segs):
+            sel = (pick >= starts[k]) & (pick < starts[k + 1])
+            if not bool(sel.any()):
+                continue
+            e = pick[sel] - starts[k]
+            a = u[sel]
+            out += _shadow_samples(world, job, b, l_idx, j, E[e], F[e], a, total_len / (lens[e] * M), counter[sel],
+                                   seed)
+    return out
+
+
+def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
+    kind, params, _ = world.lights[l_idx]
+    n = E.shape[0]
+    bv = torch.full((n,), b, dtype=torch.int64)
+    V = view_vertices(world, j, b)
+    q = V[E[:, 0]] + a * (V[E[:, 1]] - V[E[:, 0]])  # differentiable point on the occluder's edge
+    with torch.no_grad():
+        qd = q.detach()
+        if kind == "point":
+            w = qd - params["position"].detach()
+            w = w / w.norm(dim=-1, keepdim=True)
+        else:
+            w = (params["direction"] / params["direction"].norm()).detach().expand_as(qd)
+        eps = world.ray_eps
+        s, obj, prim = trace(world, bv, qd + w * eps, w)
+        # a ray that grazes into one of the edge's own faces (a concave edge) casts no shadow edge
+        hit = (obj >= 0) & ~((obj == j) & ((prim == F[:, 0]) | (prim == F[:, 1])))
+    if not bool(hit.any()):
+        return []
+    idx = hit.nonzero()[:, 0]
+    out = []
+    for r in range(len(world.objects)):
+        ridx = idx[obj[idx] == r]
+        if ridx.numel() == 0:
+            continue
+        tri = world.objects[r].triangles(bv[ridx], prim[ridx])  # receiver triangles, differentiable
+        if kind == "point":
+            p = params["position"].expand(ridx.shape[0], 3)
+            dirn = q[ridx] - p
+            origin = p
+        else:
+            dirn = (params["direction"] / params["direction"].norm()).expand(ridx.shape[0], 3)
+            origin = q[ridx]
+        sr, _, _ = ray_triangle(origin, dirn, tri)
+        y = origin + sr[:, None] * dirn  # receiver point, differentiable in light, occluder and receiver
+        x, z = project(world, bv[ridx], y)
+        with torch.no_grad():
+            nr = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).detach()
+            e3 = (V[E[ridx, 1]] - V[E[ridx, 0]]).detach()
+            dd = dirn.detach()
+            denom = (nr * dd).sum(-1, keepdim=True)
+            denom = torch.where(denom.abs() < 1e-30, torch.full_like(denom, 1e-30), denom)
+            if kind == "point":
+                sig = sr.detach()[:, None]
+                dy = sig * e3 - sig * (nr * e3).sum(-1, keepdim=True) / denom * dd
+            else:
+                dy = e3 - (nr * e3).sum(-1, keepdim=True) / denom * dd
+            dx = _project_jacobian(world, bv[ridx], y.detach(), dy)
+            ok = (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
+                                                                                  qd[ridx])
+        if not bool(ok.any()):
+            continue
+        sub = ok.nonzero()[:, 0]
+        weight = inv_pdf[ridx][sub] * dx[sub].norm(dim=-1)
+        n = turned_normal(dx[sub])
+        bs = bv[ridx][sub]
+        k = ridx[sub]
+        faces = world.objects[j].faces
+        thirds = [(V[faces[F[k, c].clamp_min(0)]].sum(1) - V[E[k, 0]] - V[E[k, 1]]).detach() for c in range(2)]
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], (V[E[k, 1]] - V[E[k, 0]]).detach(), thirds,
+                          F[k, 1] >= 0, tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
+        out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
+    return out
+
+
+@torch.no_grad()
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, tri_r, x, n, counter, seed
+                 ) -> torch.Tensor:
+    """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an edge (direction edge [N, 3]) casts on receiver
+    triangles tri_r (object r),
+    seen at image points x with normals n: +-(light l_idx's contribution at the receiver), lit on the side
+    away from the occluder: the third vertices of the edge's faces, cast from the light onto the receiver
+    plane, land on the shadowed side (the one cast farther from the edge decides: a face seen edge-on from the
+    light casts onto the edge itself). 0 where something else shadows the lit side too."""
+    kind, params, _ = world.lights[l_idx]
+    eps = world.ray_eps
+    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
+    offsets = []
+    for third in thirds:
+        if kind == "point":  # the ray light -> third vertex, met with the receiver plane
+            origin = params["position"].detach().expand_as(third)
+            ray = third - origin
+        else:
+            origin, ray = third, (params["direction"] / params["direction"].norm()).detach().expand_as(third)
+        den = (nr * ray).sum(-1)
+        den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+        x3, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
+        offsets.append(((x3 - x) * n).sum(-1))
+    second = two_faces & (offsets[1].abs() > offsets[0].abs())
+    shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
+    o, d = camera_rays(world, b, x)
+    bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
+    bits[:, l_idx] = True
+    L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
+    # the lit side really is lit: the light path that passes just outside the edge (q_out, moved off q across
+    # the plane of the edge and the light ray, away from the occluder's faces) is free all the way from the
+    # light to the receiver. Moving across that plane, not within a face, keeps the path off faces seen edge-on.
+    third = torch.where(second[:, None], thirds[1], thirds[0])
+    if kind == "point":
+        w = q - params["position"].detach()
+        dist_l = w.norm(dim=-1)
+        w = w / dist_l[:, None]
+    else:
+        w = (params["direction"] / params["direction"].norm()).detach().expand_as(q)
+        dist_l = None
+    across = torch.linalg.cross(edge, w)
+    across = across / across.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    away = -torch.sign(((third - q) * across).sum(-1, keepdim=True))
+    q_out = q + away * across * (4 * eps)
+    free = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
+    dist_r = (S.x - q).norm(dim=-1)
+    s_r, _, _ = trace(world, b, q_out, w)
+    free &= s_r >= dist_r * (1 - 1e-3) - 4 * eps
+    return L_l * (free * shadow_side)[:, None]
+
+
+def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """bool [N]: the camera's first hit along its ray towards y [N, 3] is y itself (the shadow edge on the
+    receiver is what the image shows there, not something in front of it), and that ray does not graze the
+    occluding edge point q (within a quarter pixel): there the shadow edge hides behind the occluder's own
+    silhouette (a light next to the camera), whose jump the primary estimator already counts."""
+    C = world.centers[b].detach()
+    d = y - C
+    dist = d.norm(dim=-1)
+    u = d / dist[:, None]
+    s, _, _ = trace(world, b, C, u)
+    seen = (s - dist).abs() <= 1e-3 * dist + 4 * world.ray_eps
+    along = ((q - C) * u).sum(-1)
+    miss = (q - C - along[:, None] * u).norm(dim=-1)  # distance of q from the camera ray
+    return seen & ~((along > 0) & (along < dist) & (miss < 0.25 / world.fx[b] * along))
+
+
+def _project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
+    """d pi(y) = J_pi(y) dy for world points y [N, 3] and displacements dy [N, 3] -> [N, 2] pixels."""
+    Yc = (world.R_c[b] @ y[..., None])[..., 0] + world.t_c[b]
+    dYc = (world.R_c[b] @ dy[..., None])[..., 0]
+    Z = Yc[:, 2]
+    du = world.fx[b] * (dYc[:, 0] / Z - Yc[:, 0] * dYc[:, 2] / Z**2)
+    dv = world.fy[b] * (dYc[:, 1] / Z - Yc[:, 1] * dYc[:, 2] / Z**2)
+    return torch.stack([du, dv], -1).detach()
