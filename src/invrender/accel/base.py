@@ -37,7 +37,7 @@ def make_accel(vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto
         raise ValueError(f"backend: expected 'auto', 'embree' or 'torch', got {backend!r}")
     if backend == "auto":
         backend = "embree" if vertices.device.type == "cpu" and _embree_available() else "torch"
-    key = (backend, _fingerprint(vertices), _fingerprint(faces))
+    key = (backend, fingerprint(vertices), fingerprint(faces))
     hit = _CACHE.get(key)
     if hit is not None:
         return hit
@@ -53,7 +53,7 @@ def make_accel(vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto
     return accel
 
 
-def _fingerprint(x: torch.Tensor) -> tuple:
+def fingerprint(x: torch.Tensor) -> tuple:
     """Shape plus two weighted sums of the data: a changed (or reallocated) array never reuses a stale BVH."""
     flat = x.detach().reshape(-1).double()
     w = torch.linspace(1.0, 2.0, flat.numel(), dtype=torch.float64, device=flat.device)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from ..accel import RayAccel
+from ..accel.base import fingerprint
 from ..scene.mesh import Mesh
 
 
@@ -46,9 +47,7 @@ _CACHE: dict = {}
 @torch.no_grad()
 def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersections:
     """The self-intersection segments of `mesh` with object-frame vertices V [V, 3] (cached per geometry)."""
-    from ..accel.base import _fingerprint
-
-    key = (id(mesh), _fingerprint(V))
+    key = (id(mesh), fingerprint(V))
     if key in _CACHE:
         return _CACHE[key]
     V = V.detach()
