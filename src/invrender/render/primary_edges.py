@@ -128,6 +128,10 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     # another face a hair in front still hides it, so the depth tolerance is tight)
     ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - 1e-5)))
     faces = world.objects[j].faces
+    # probe rays a hundredth of a pixel off the edge on either side: the faces are compared and shaded there, not
+    # on the edge itself, where a shadow ray would start on the contact of two faces (a concave crease, a part
+    # sunk into another) and see neither side's light
+    probe = {sigma: camera_rays(world, b, x + 1e-2 * sigma * n)[1] for sigma in (-1.0, 1.0)}
     # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
     sides, depth = [], []
     for c in range(2):
@@ -141,7 +145,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         depth_c = {}
         for sigma in (-1.0, 1.0):  # depth of the face's plane along a probe ray just off the edge on each side
-            _, dp = camera_rays(world, b, x + 1e-2 * sigma * n)
+            dp = probe[sigma]
             den = (dp * ng).sum(-1)
             s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
             depth_c[sigma] = torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf")))  # met behind: not seen
@@ -155,7 +159,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         for c, use in ((0, use0), (1, use1)):
             k = use.nonzero()[:, 0]
             if k.numel():
-                Lk, _, _ = shade(world, j, b[k], o[k], d[k], F[k, c], counter[k] * 3 + c, seed)
+                Lk, _, _ = shade(world, j, b[k], o[k], probe[sigma][k], F[k, c], counter[k] * 3 + c, seed)
                 L[k] = Lk
         # no adjacent face on this side: what lies behind the edge
         k = (ok & ~on[0] & ~on[1]).nonzero()[:, 0]
