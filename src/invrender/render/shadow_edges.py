@@ -6,8 +6,9 @@ from __future__ import annotations
 import torch
 
 from .direct import shade
-from .edges import EdgeSamples, candidate_edges, stratified_pick, turned_normal, view_vertices
+from .edges import EdgeSamples, candidate_edges, facing, stratified_pick, turned_normal, view_vertices
 from .interaction import ray_triangle
+from .intersections import self_intersections
 from .world import World, camera_rays, occluded, project, trace
 
 STREAM_SHADOW = 0x5EED0002
@@ -24,14 +25,12 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
             eye, direction = None, params["direction"].detach()
         segs = []
         for j in range(len(world.objects)):
-            E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
-            if E.shape[0]:
-                with torch.no_grad():
-                    V = view_vertices(world, j, b).detach()
-                    segs.append((j, E, F, (V[E[:, 1]] - V[E[:, 0]]).norm(dim=-1)))
+            P0, P1, F = _light_silhouettes(world, j, b, eye, direction)
+            if P0.shape[0]:
+                segs.append((j, P0, P1, F, (P1 - P0).detach().norm(dim=-1)))
         if not segs:
             continue
-        lengths = torch.cat([s[3] for s in segs])
+        lengths = torch.cat([s[4] for s in segs])
         total_len = lengths.sum()
         if float(total_len) <= 0:
             continue
@@ -40,23 +39,37 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
         pick, u = stratified_pick(lengths, M, seed, counter)
         u = u[:, None]
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, E, F, lens) in enumerate(segs):
+        for k, (j, P0, P1, F, lens) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
             if not bool(sel.any()):
                 continue
             e = pick[sel] - starts[k]
-            a = u[sel]
-            out += _shadow_samples(world, job, b, l_idx, j, E[e], F[e], a, total_len / (lens[e] * M), counter[sel],
-                                   seed)
+            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], u[sel], total_len / (lens[e] * M),
+                                   counter[sel], seed)
     return out
 
 
-def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
-    kind, params, _ = world.lights[l_idx]
-    n = E.shape[0]
-    bv = torch.full((n,), b, dtype=torch.int64)
+def _light_silhouettes(world: World, j: int, b: int, eye, direction):
+    """Segments of object j in view b that can cast shadow edges: its silhouette and boundary edges seen from
+    the light, and the self-intersection curves whose two faces face the light differently. -> end points
+    P0, P1 [E, 3] (world, differentiable) and the two faces [E, 2]."""
+    ow = world.objects[j]
+    E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
     V = view_vertices(world, j, b)
-    q = V[E[:, 0]] + a * (V[E[:, 1]] - V[E[:, 0]])  # differentiable point on the occluder's edge
+    cuts = self_intersections(ow.source.mesh, ow.vertices, ow.accel)
+    Q0, Q1 = cuts.endpoints(V, ow.faces)
+    with torch.no_grad():
+        _, lit = facing(V.detach(), ow.faces, eye, direction)
+        turn = lit[cuts.faces[:, 0]] != lit[cuts.faces[:, 1]]
+    return torch.cat([V[E[:, 0]], Q0[turn]]), torch.cat([V[E[:, 1]], Q1[turn]]), torch.cat([F, cuts.faces[turn]])
+
+
+def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
+    """Samples at q = P0 + a (P1 - P0) [N, 3] of occluder segments of object j (faces F [N, 2])."""
+    kind, params, _ = world.lights[l_idx]
+    n = P0.shape[0]
+    bv = torch.full((n,), b, dtype=torch.int64)
+    q = P0 + a * (P1 - P0)  # differentiable point on the occluder's edge
     with torch.no_grad():
         qd = q.detach()
         if kind == "point":
@@ -89,7 +102,7 @@ def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) ->
         x, z = project(world, bv[ridx], y)
         with torch.no_grad():
             nr = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).detach()
-            e3 = (V[E[ridx, 1]] - V[E[ridx, 0]]).detach()
+            e3 = (P1[ridx] - P0[ridx]).detach()
             dd = dirn.detach()
             denom = (nr * dd).sum(-1, keepdim=True)
             denom = torch.where(denom.abs() < 1e-30, torch.full_like(denom, 1e-30), denom)
@@ -108,47 +121,21 @@ def _shadow_samples(world, job, b, l_idx, j, E, F, a, inv_pdf, counter, seed) ->
         n = turned_normal(dx[sub])
         bs = bv[ridx][sub]
         k = ridx[sub]
-        faces = world.objects[j].faces
-        thirds = [(V[faces[F[k, c].clamp_min(0)]].sum(1) - V[E[k, 0]] - V[E[k, 1]]).detach() for c in range(2)]
-        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], (V[E[k, 1]] - V[E[k, 0]]).detach(), thirds,
-                          F[k, 1] >= 0, tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], tri[sub].detach(), x[sub].detach(), n,
+                          counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
     return out
 
 
 @torch.no_grad()
-def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, tri_r, x, n, counter, seed
-                 ) -> torch.Tensor:
-    """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an edge (direction edge [N, 3]) casts on receiver
-    triangles tri_r (object r),
-    seen at image points x with normals n: +-(light l_idx's contribution at the receiver), lit on the side
-    away from the occluder: the third vertices of the edge's faces, cast from the light onto the receiver
-    plane, land on the shadowed side (the one cast farther from the edge decides: a face seen edge-on from the
-    light casts onto the edge itself). 0 where something else shadows the lit side too."""
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, tri_r, x, n, counter, seed) -> torch.Tensor:
+    """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an occluder edge (direction edge [N, 3]) casts on
+    receiver triangles tri_r (object r), seen at image points x with normals n: +-(light l_idx's contribution at
+    the receiver). The two light paths that pass just beside the edge, q +- 4 eps `across` (across the plane of the
+    edge and the light ray), are traced from the light to the receiver: where exactly one is free, that side is lit
+    and the jump is the light's contribution; where both or neither are, the edge casts no visible shadow edge."""
     kind, params, _ = world.lights[l_idx]
     eps = world.ray_eps
-    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
-    offsets = []
-    for third in thirds:
-        if kind == "point":  # the ray light -> third vertex, met with the receiver plane
-            origin = params["position"].detach().expand_as(third)
-            ray = third - origin
-        else:
-            origin, ray = third, (params["direction"] / params["direction"].norm()).detach().expand_as(third)
-        den = (nr * ray).sum(-1)
-        den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-        x3, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
-        offsets.append(((x3 - x) * n).sum(-1))
-    second = two_faces & (offsets[1].abs() > offsets[0].abs())
-    shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
-    o, d = camera_rays(world, b, x)
-    bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
-    bits[:, l_idx] = True
-    L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
-    # the lit side really is lit: the light path that passes just outside the edge (q_out, moved off q across
-    # the plane of the edge and the light ray, away from the occluder's faces) is free all the way from the
-    # light to the receiver. Moving across that plane, not within a face, keeps the path off faces seen edge-on.
-    third = torch.where(second[:, None], thirds[1], thirds[0])
     if kind == "point":
         w = q - params["position"].detach()
         dist_l = w.norm(dim=-1)
@@ -158,13 +145,29 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, 
         dist_l = None
     across = torch.linalg.cross(edge, w)
     across = across / across.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    away = -torch.sign(((third - q) * across).sum(-1, keepdim=True))
-    q_out = q + away * across * (4 * eps)
-    free = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
+    o, d = camera_rays(world, b, x)
+    bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
+    bits[:, l_idx] = True
+    L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
     dist_r = (S.x - q).norm(dim=-1)
-    s_r, _, _ = trace(world, b, q_out, w)
-    free &= s_r >= dist_r * (1 - 1e-3) - 4 * eps
-    return L_l * (free * shadow_side)[:, None]
+
+    def free(q_out):
+        ok = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
+        s_r, _, _ = trace(world, b, q_out, w)
+        return ok & (s_r >= dist_r * (1 - 1e-3) - 4 * eps)
+
+    free_plus, free_minus = free(q + across * (4 * eps)), free(q - across * (4 * eps))
+    # the image-plane side of +across: cast a point moved along it from the light onto the receiver plane
+    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
+    moved = q + across * (1e-3 * world.extent)
+    origin = params["position"].detach().expand_as(q) if kind == "point" else moved
+    ray = moved - origin if kind == "point" else w
+    den = (nr * ray).sum(-1)
+    den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+    x_plus, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
+    side_plus = torch.sign(((x_plus - x) * n).sum(-1))
+    lit_side = torch.where(free_plus, side_plus, -side_plus) * (free_plus ^ free_minus)  # +1: lit along +n
+    return -L_l * lit_side[:, None]
 
 
 def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
