@@ -128,12 +128,11 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     # another face a hair in front still hides it, so the depth tolerance is tight)
     ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - 1e-5)))
     faces = world.objects[j].faces
-    # probe rays a hundredth of a pixel off the edge on either side: the faces are compared and shaded there, not
-    # on the edge itself, where a shadow ray would start on the contact of two faces (a concave crease, a part
-    # sunk into another) and see neither side's light
+    # probe rays a hundredth of a pixel off the edge on either side decide which face each side shows
     probe = {sigma: camera_rays(world, b, x + 1e-2 * sigma * n)[1] for sigma in (-1.0, 1.0)}
+    X_e = o + s_e[:, None] * d
     # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
-    sides, depth = [], []
+    sides, depth, shade_dir = [], [], {}
     for c in range(2):
         f = F[:, c].clamp_min(0)
         tri = V[faces[f]]
@@ -149,6 +148,12 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
             den = (dp * ng).sum(-1)
             s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
             depth_c[sigma] = torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf")))  # met behind: not seen
+            # the face is shaded a few ray epsilons into it from the edge point, in 3D: on the edge itself a
+            # shadow ray would start on the contact of two faces (a concave crease, a part sunk into another)
+            # and see neither side's light, and an image-plane offset would slide far along a face seen edge-on
+            toward = o + torch.where(torch.isfinite(s_f), s_f, torch.zeros_like(s_f))[:, None] * dp - X_e
+            X_n = X_e + toward / toward.norm(dim=-1, keepdim=True).clamp_min(1e-30) * (4 * world.ray_eps)
+            shade_dir[(c, sigma)] = (X_n - o) / (X_n - o).norm(dim=-1, keepdim=True)
         depth.append(depth_c)
     L_side = []
     for sigma in (-1.0, 1.0):
@@ -159,7 +164,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         for c, use in ((0, use0), (1, use1)):
             k = use.nonzero()[:, 0]
             if k.numel():
-                Lk, _, _ = shade(world, j, b[k], o[k], probe[sigma][k], F[k, c], counter[k] * 3 + c, seed)
+                Lk, _, _ = shade(world, j, b[k], o[k], shade_dir[(c, sigma)][k], F[k, c], counter[k] * 3 + c, seed)
                 L[k] = Lk
         # no adjacent face on this side: what lies behind the edge
         k = (ok & ~on[0] & ~on[1]).nonzero()[:, 0]

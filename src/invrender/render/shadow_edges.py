@@ -25,12 +25,12 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
             eye, direction = None, params["direction"].detach()
         segs = []
         for j in range(len(world.objects)):
-            P0, P1, F = _light_silhouettes(world, j, b, eye, direction)
+            P0, P1, F, implicit = _light_silhouettes(world, j, b, eye, direction)
             if P0.shape[0]:
-                segs.append((j, P0, P1, F, (P1 - P0).detach().norm(dim=-1)))
+                segs.append((j, P0, P1, F, implicit, (P1 - P0).detach().norm(dim=-1)))
         if not segs:
             continue
-        lengths = torch.cat([s[4] for s in segs])
+        lengths = torch.cat([s[5] for s in segs])
         total_len = lengths.sum()
         if float(total_len) <= 0:
             continue
@@ -39,20 +39,20 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
         pick, u = stratified_pick(lengths, M, seed, counter)
         u = u[:, None]
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, P0, P1, F, lens) in enumerate(segs):
+        for k, (j, P0, P1, F, implicit, lens) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
             if not bool(sel.any()):
                 continue
             e = pick[sel] - starts[k]
-            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], u[sel], total_len / (lens[e] * M),
-                                   counter[sel], seed)
+            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], u[sel],
+                                   total_len / (lens[e] * M), counter[sel], seed)
     return out
 
 
 def _light_silhouettes(world: World, j: int, b: int, eye, direction):
     """Segments of object j in view b that can cast shadow edges: its silhouette and boundary edges seen from
     the light, and the self-intersection curves whose two faces face the light differently. -> end points
-    P0, P1 [E, 3] (world, differentiable) and the two faces [E, 2]."""
+    P0, P1 [E, 3] (world, differentiable), the two faces [E, 2] and whether each is an intersection curve [E]."""
     ow = world.objects[j]
     E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
     V = view_vertices(world, j, b)
@@ -61,10 +61,12 @@ def _light_silhouettes(world: World, j: int, b: int, eye, direction):
     with torch.no_grad():
         _, lit = facing(V.detach(), ow.faces, eye, direction)
         turn = lit[cuts.faces[:, 0]] != lit[cuts.faces[:, 1]]
-    return torch.cat([V[E[:, 0]], Q0[turn]]), torch.cat([V[E[:, 1]], Q1[turn]]), torch.cat([F, cuts.faces[turn]])
+    implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(int(turn.sum()), dtype=torch.bool)])
+    return (torch.cat([V[E[:, 0]], Q0[turn]]), torch.cat([V[E[:, 1]], Q1[turn]]), torch.cat([F, cuts.faces[turn]]),
+            implicit)
 
 
-def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
+def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
     """Samples at q = P0 + a (P1 - P0) [N, 3] of occluder segments of object j (faces F [N, 2])."""
     kind, params, _ = world.lights[l_idx]
     n = P0.shape[0]
@@ -121,19 +123,29 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, a, inv_pdf, counter, see
         n = turned_normal(dx[sub])
         bs = bv[ridx][sub]
         k = ridx[sub]
-        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], tri[sub].detach(), x[sub].detach(), n,
-                          counter[k], seed)
+        faces = world.objects[j].faces
+        V = view_vertices(world, j, b).detach()
+        # the faces' third vertices: where the edge's faces lie (meaningless for an intersection curve)
+        thirds = [V[faces[F[k, c].clamp_min(0)]].sum(1) - P0[k].detach() - P1[k].detach() for c in range(2)]
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], thirds, F[k, 1] >= 0, implicit[k],
+                          tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
     return out
 
 
 @torch.no_grad()
-def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, tri_r, x, n, counter, seed) -> torch.Tensor:
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, implicit, tri_r, x, n, counter,
+                 seed) -> torch.Tensor:
     """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an occluder edge (direction edge [N, 3]) casts on
     receiver triangles tri_r (object r), seen at image points x with normals n: +-(light l_idx's contribution at
-    the receiver). The two light paths that pass just beside the edge, q +- 4 eps `across` (across the plane of the
-    edge and the light ray), are traced from the light to the receiver: where exactly one is free, that side is lit
-    and the jump is the light's contribution; where both or neither are, the edge casts no visible shadow edge."""
+    the receiver), or 0 where the lit side is shadowed by something else too.
+
+    The lit side is the one away from the occluder. For a mesh edge, the third vertices of its faces, cast from
+    the light onto the receiver plane, land on the shadowed side (the one cast farther from the edge decides: a
+    face seen edge-on from the light casts onto the edge itself). An intersection curve has no third vertex: there
+    both light paths beside it are traced, and the side whose path alone is free is the lit one. Paths pass q at
+    +-4 eps along `across`, perpendicular to the edge and to the light ray, which keeps them off faces seen edge-on.
+    """
     kind, params, _ = world.lights[l_idx]
     eps = world.ray_eps
     if kind == "point":
@@ -145,28 +157,42 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, tri_r, x, n, counte
         dist_l = None
     across = torch.linalg.cross(edge, w)
     across = across / across.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
+
+    def screen_side(p):
+        """sign of n . (image of p cast from the light onto the receiver plane - x)."""
+        origin = params["position"].detach().expand_as(p) if kind == "point" else p
+        ray = p - origin if kind == "point" else w
+        den = (nr * ray).sum(-1)
+        den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+        xp, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
+        return ((xp - x) * n).sum(-1)
+
     o, d = camera_rays(world, b, x)
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
     bits[:, l_idx] = True
     L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
     dist_r = (S.x - q).norm(dim=-1)
 
-    def free(q_out):
+    def free(sign):
+        """The light path through q + sign 4 eps across is free from the light to the receiver."""
+        q_out = q + sign * across * (4 * eps)
         ok = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
         s_r, _, _ = trace(world, b, q_out, w)
         return ok & (s_r >= dist_r * (1 - 1e-3) - 4 * eps)
 
-    free_plus, free_minus = free(q + across * (4 * eps)), free(q - across * (4 * eps))
-    # the image-plane side of +across: cast a point moved along it from the light onto the receiver plane
-    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
-    moved = q + across * (1e-3 * world.extent)
-    origin = params["position"].detach().expand_as(q) if kind == "point" else moved
-    ray = moved - origin if kind == "point" else w
-    den = (nr * ray).sum(-1)
-    den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-    x_plus, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
-    side_plus = torch.sign(((x_plus - x) * n).sum(-1))
-    lit_side = torch.where(free_plus, side_plus, -side_plus) * (free_plus ^ free_minus)  # +1: lit along +n
+    # mesh edges: the shadowed side from the faces' cast third vertices; the lit path passes on the other side
+    offsets = [screen_side(t) for t in thirds]
+    second = two_faces & (offsets[1].abs() > offsets[0].abs())
+    shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
+    third = torch.where(second[:, None], thirds[1], thirds[0])
+    away = -torch.sign(((third - q) * across).sum(-1, keepdim=True))
+    lit_mesh = -shadow_side * free(away)
+    # intersection curves: the side whose path alone is free
+    side_plus = torch.sign(screen_side(q + across * (1e-3 * world.extent)))
+    f_plus, f_minus = free(1.0), free(-1.0)
+    lit_cut = torch.where(f_plus, side_plus, -side_plus) * (f_plus ^ f_minus)
+    lit_side = torch.where(implicit, lit_cut, lit_mesh)  # +1: lit along +n
     return -L_l * lit_side[:, None]
 
 
