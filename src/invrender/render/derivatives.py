@@ -51,16 +51,37 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
                 tangent = fwAD.unpack_dual(L).tangent
                 if tangent is not None:
                     dI.index_add_(0, pix, tangent / job.spp)
-            if job.boundary:
-                for S in boundary_terms.all_samples(world, job):
-                    motion = fwAD.unpack_dual(S.normal_motion()).tangent
-                    if motion is None:
-                        continue
-                    pix, inside = S.pixels(world)
-                    coef = fwAD.unpack_dual(S.coef).primal
-                    dI.index_add_(0, pix[inside], coef[inside] * motion[inside, None])
-        out.append(dI.reshape(image.shape))
+        out.append(dI)
+    if job.boundary and directions:
+        _add_boundary_derivatives(job, P, directions, out)
+    out = [dI.reshape(image.shape) for dI in out]
     d_images = torch.stack(out) if out else torch.zeros(0, *image.shape)
     if scene.batch_size == 1 and not scene.batched:
         return image[0], d_images[:, 0]
     return image, d_images
+
+
+def _add_boundary_derivatives(job, P: dict[str, torch.Tensor], directions: list[dict[str, torch.Tensor]],
+                              out: list[torch.Tensor]) -> None:
+    """Add the boundary terms coef_k (dm_k/dtheta . v) of every direction v to the flat images `out`, sampling the
+    edges and evaluating their jumps once: with m = n . x(theta) of all samples, J v = d/du [(d(u . m)/dtheta) . v]
+    (u a dummy vector, the inner derivative kept as a graph), one cheap backward per direction."""
+    names = sorted({n for d in directions for n in d})
+    with torch.enable_grad():
+        leaves = {n: P[n].clone().requires_grad_(True) for n in names}
+        world = job.world({**P, **leaves})
+        for S in boundary_terms.all_samples(world, job):
+            m = S.normal_motion()
+            if not m.requires_grad:
+                continue
+            pix, inside = S.pixels(world)
+            u = torch.zeros_like(m, requires_grad=True)
+            grads = torch.autograd.grad((u * m).sum(), [leaves[n] for n in names], create_graph=True,
+                                        allow_unused=True)
+            for dI, d in zip(out, directions):
+                gv = sum((g * d[n].to(g.dtype)).sum() for g, n in zip(grads, names) if g is not None and n in d)
+                if not torch.is_tensor(gv) or not gv.requires_grad:
+                    continue
+                motion, = torch.autograd.grad(gv, u, retain_graph=True)
+                coef = S.coef.detach()
+                dI.index_add_(0, pix[inside], coef[inside] * motion[inside, None])
