@@ -45,9 +45,10 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
             Pd = {n: fwAD.make_dual(P[n], d[n].to(P[n].dtype)) if n in d else P[n] for n in P}
             world = job.world(Pd)
             dI = torch.zeros(world.B * world.H * world.W, 3)
+            moved = _moved_objects(d)
             for (i0, i1), cached in zip(job.chunks(world), job.cache):
                 i, b, pix, px = job.samples(world, i0, i1)
-                L, _, _, _ = job.radiance(world, i, b, px, cached)
+                L, _, _, _ = job.radiance(world, i, b, px, cached, objects=moved)
                 tangent = fwAD.unpack_dual(L).tangent
                 if tangent is not None:
                     dI.index_add_(0, pix, tangent / job.spp)
@@ -59,6 +60,14 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
     if scene.batch_size == 1 and not scene.batched:
         return image[0], d_images[:, 0]
     return image, d_images
+
+
+def _moved_objects(direction: dict[str, torch.Tensor]) -> set[int] | None:
+    """The objects whose own radiance can change along `direction` (None: any, when it moves a camera or a
+    light); the others change only through visibility, which the boundary terms carry."""
+    if any(not name.startswith("objects.") for name in direction):
+        return None
+    return {int(name.split(".")[1]) for name in direction}
 
 
 def _add_boundary_derivatives(job, P: dict[str, torch.Tensor], directions: list[dict[str, torch.Tensor]],

@@ -64,15 +64,18 @@ class RenderJob:
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
         return i, b.long(), pix.long(), px
 
-    def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None):
+    def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None,
+                 objects: set[int] | None = None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed (or seed_override)."""
         o, d = camera_rays(world, b, px)
-        return self.radiance_from(world, i, b, o, d, self.seed if seed_override is None else seed_override, cached)
+        return self.radiance_from(world, i, b, o, d, self.seed if seed_override is None else seed_override, cached,
+                                  objects)
 
-    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None):
+    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, objects: set[int] | None = None):
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
-        (object, primitive, visibility bits), the surface interactions by object, and d."""
+        (object, primitive, visibility bits), the surface interactions by object, and d. With `objects`, only
+        the hits of those objects are shaded (the others are left 0: a derivative pass that moves nothing else)."""
         if cached is None:
             _, obj, prim = trace(world, b, o, d)
         else:
@@ -82,7 +85,7 @@ class RenderJob:
         surfaces = {}
         for j in range(len(world.objects)):
             idx = (obj == j).nonzero()[:, 0]
-            if idx.numel() == 0:
+            if idx.numel() == 0 or (objects is not None and j not in objects):
                 continue
             Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], seed,
                               None if cached is None else cached[2][idx])
