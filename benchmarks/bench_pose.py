@@ -132,9 +132,10 @@ def run(args: argparse.Namespace) -> dict:
                     backend = InvrenderBackend(scene_for(mesh, setup, args.size, truth, variant), spp=args.spp)
                     for method in args.methods.split(","):
                         try:
-                            res = estimate_pose(backend, "intensity", target, init, jacobian=method,
+                            res = estimate_pose(backend, args.features, target, init, jacobian=method,
                                                 max_iters=args.max_iters, pyramid=(1, 0), truth=truth,
-                                                progress=False)
+                                                progress=False,
+                                                feature_options={"normalize": True} if args.normalize else None)
                         except ValueError as exc:                 # e.g. a start out of view
                             print(f"{name} trial {trial} {variant} {method}: {exc}")
                             continue
@@ -191,6 +192,9 @@ def main() -> None:
     p.add_argument("--max-iters", type=int, default=10, help="LM steps per pyramid level")
     p.add_argument("--max-rot-deg", type=float, default=4.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--features", default="intensity", help="dense feature kind (intensity, rgb, gradient, ...)")
+    p.add_argument("--normalize", action="store_true",
+                   help="standardise each feature vector (f - mean) / std: invariant to a global gain and offset")
     p.add_argument("--out", default=str(ROOT / "results"))
     args = p.parse_args()
     bad = [s for s in args.scenarios.split(",") if s not in SETUPS]
