@@ -213,6 +213,8 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
             raise ValueError(f"pyramid: expected pyramid levels >= 0, coarse first, got {pyramid!r}")
         options = dict(feature_options or {})
         dense = features.lower() in ("intensity", "rgb", "gradient", "edge_distance")
+        if options.get("normalize") and not dense:
+            raise ValueError(f"feature_options: normalize applies to dense features, not {features!r}")
         extractors = [make_features(features, **({"level": lv, "blur_sigma": blur_sigma} if dense else {}),
                                     **options) for lv in levels]
     elif hasattr(features, "set_reference") and hasattr(features, "linearize"):

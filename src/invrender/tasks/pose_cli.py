@@ -193,6 +193,8 @@ def add_pose_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--robust", default=None, choices=("huber", "cauchy"), help="robust loss (default none)")
     parser.add_argument("--truth", default=None, help="true pose JSON, to record the errors per iteration")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--normalize", action="store_true",
+                        help="standardise dense features (robust to an unknown albedo or exposure)")
     return parser
 
 
@@ -218,7 +220,8 @@ def run_pose(args: argparse.Namespace) -> int:
     backend = make_backend(args.backend, scene, args.spp, args.seed)
     result = estimate_pose(backend, args.features, image, init, jacobian=args.jacobian, method=args.method,
                            max_iters=args.max_iters, pyramid=_pyramid(args.pyramid), robust=args.robust,
-                           truth=truth, progress=not args.quiet, camera=camera, mesh=mesh)
+                           truth=truth, progress=not args.quiet, camera=camera, mesh=mesh,
+                           feature_options={"normalize": True} if getattr(args, "normalize", False) else None)
     write_report(args.out, result, image, render_pose(backend, init), render_pose(backend, result.pose),
                  title=f"{Path(args.mesh).name}: {args.features} features, {args.jacobian} Jacobian")
     if not args.quiet:
