@@ -242,13 +242,14 @@ def test_autodiff_chain_rule_with_a_finite_difference_stand_in(mesh, monkeypatch
     assert bool((cos > 0.95).all()) and bool(((ratio > 0.9) & (ratio < 1.1)).all()), (cos, ratio)
 
 
-@pytest.mark.skipif(not hasattr(ir, "render_derivatives"), reason="ir.render_derivatives has not landed yet "
-                    "(forward-mode render derivatives, src/invrender/render/)")
 def test_autodiff_jacobian_matches_central_differences(mesh):
+    """Exact feature Jacobian (render_derivatives, boundary terms included) against central differences of 1-pixel
+    steps: same directions (cos > 0.95, measured 0.978-0.999) and magnitudes (measured ratios 1.00-1.12; the
+    difference quotient over a pixel's motion blurs the silhouettes a little)."""
     J, J_c = autodiff_vs_central(mesh)
     cos = (J * J_c).sum(0) / (J.norm(dim=0) * J_c.norm(dim=0))
     ratio = J.norm(dim=0) / J_c.norm(dim=0)
-    assert bool((cos > 0.8).all()) and bool(((ratio > 0.6) & (ratio < 1.6)).all()), (cos, ratio)
+    assert bool((cos > 0.95).all()) and bool(((ratio > 0.85) & (ratio < 1.2)).all()), (cos, ratio)
 
 
 def test_autodiff_needs_differentiable_features(mesh, monkeypatch):
