@@ -708,3 +708,16 @@ def test_depth_aov_tilted_camera_distance_along_z():
     d = out["depth"][..., 0]
     assert torch.allclose(d[out["mask"][..., 0] == 1], torch.tensor(3.0), atol=1e-4)
     assert bool((out["mask"] == 1).all())  # the 6x6 quad fills the 60-degree view at distance 3
+
+
+def test_depth_aov_alone_averages_only_the_samples_that_hit():
+    """Asked for without "mask", depth still is the mean over hitting samples: partly covered pixels at the quad's
+    edge read the quad's depth (3 m), not a blend with the background's 0."""
+    quad = ir.Mesh(torch.tensor([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0.0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    cam = ir.Camera.look_at((0, 0, 3), (0, 0, 0), (0, 1, 0), 60.0, 16, 16)
+    scene = ir.Scene([ir.Object(quad)], [ir.PointLight((0, 0, 3), 1.0)], cam)
+    depth = ir.render(scene, spp=8, aovs=("depth",))["depth"][..., 0]
+    coverage = ir.render(scene, spp=8, aovs=("mask",))["mask"][..., 0]
+    partial = (coverage > 0) & (coverage < 1)
+    assert bool(partial.any())
+    assert torch.allclose(depth[partial], torch.full_like(depth[partial], 3.0), atol=1e-4)

@@ -12,7 +12,7 @@ from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from .direct import background, shade
 from .sampling import uniform
-from .world import World, build_world, camera_rays, trace
+from .world import World, build_world, camera_rays, project, trace
 
 AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
 INTEGRATORS = ("direct",)
@@ -98,7 +98,8 @@ class RenderJob:
 def _aov_accumulate(job: RenderJob, world: World, acc: dict, pix, obj, prim, surfaces, i):
     HW = world.B * world.H * world.W
     if not acc:
-        for k in job.aovs:
+        # depth is the mean over the samples that hit: its normaliser (the coverage) is kept even if not asked for
+        for k in set(job.aovs) | ({"mask"} if "depth" in job.aovs else set()):
             width = {"depth": 1, "mask": 1, "normal": 3, "albedo": 3, "triangle_id": 1}[k]
             acc[k] = torch.full((HW, width), -1, dtype=torch.int64) if k == "triangle_id" else torch.zeros(HW, width)
     hit = (obj >= 0).to(torch.float32)[:, None]
@@ -110,9 +111,8 @@ def _aov_accumulate(job: RenderJob, world: World, acc: dict, pix, obj, prim, sur
     for j, (idx, S) in surfaces.items():
         p = pix[idx]
         if "depth" in acc:
-            b = p // (world.H * world.W)
-            z = ((world.R_c[b] @ S.x.detach()[..., None])[..., 0] + world.t_c[b])[:, 2:]
-            acc["depth"].index_add_(0, p, z / job.spp)
+            _, z = project(world, p // (world.H * world.W), S.x.detach())
+            acc["depth"].index_add_(0, p, z[:, None] / job.spp)
         if "normal" in acc:
             acc["normal"].index_add_(0, p, S.ns.detach() / job.spp)
         if "albedo" in acc:
@@ -138,9 +138,10 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
             if job.aovs:
                 _aov_accumulate(job, world, acc, pix, cached[0].to(torch.int64), cached[1], surfaces, i)
     shape = (world.B, world.H, world.W)
-    for k, v in acc.items():
+    for k in job.aovs:
+        v = acc[k]
         if k == "depth":
-            v = torch.where(acc["mask"] > 0, v / acc["mask"].clamp_min(1e-12), v) if "mask" in acc else v
+            v = torch.where(acc["mask"] > 0, v / acc["mask"].clamp_min(1e-12), v)
         job.aov_out[k] = v.reshape(*shape, v.shape[-1])
     return img.reshape(*shape, 3)
 
