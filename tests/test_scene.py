@@ -713,7 +713,8 @@ def test_depth_aov_tilted_camera_distance_along_z():
 def test_depth_aov_alone_averages_only_the_samples_that_hit():
     """Asked for without "mask", depth still is the mean over hitting samples: partly covered pixels at the quad's
     edge read the quad's depth (3 m), not a blend with the background's 0."""
-    quad = ir.Mesh(torch.tensor([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0.0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    quad = ir.Mesh(torch.tensor([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0.0]]),
+                   torch.tensor([[0, 1, 2], [0, 2, 3]]))
     cam = ir.Camera.look_at((0, 0, 3), (0, 0, 0), (0, 1, 0), 60.0, 16, 16)
     scene = ir.Scene([ir.Object(quad)], [ir.PointLight((0, 0, 3), 1.0)], cam)
     depth = ir.render(scene, spp=8, aovs=("depth",))["depth"][..., 0]
