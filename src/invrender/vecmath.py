@@ -20,3 +20,11 @@ def length(a: torch.Tensor) -> torch.Tensor:
 def normalize(a: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
     """a / |a| (rows of zero length stay finite)."""
     return a / length(a).clamp_min(eps)[..., None]
+
+
+def ray_plane(o: torch.Tensor, d: torch.Tensor, p: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """Parameter s [...] where the line o + s d meets the plane through p with normal n (any length):
+    s = n . (p - o) / n . d (a line parallel to the plane gets a huge s instead of a division by zero)."""
+    den = dot(n, d)
+    den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+    return dot(n, p - o) / den

@@ -17,6 +17,7 @@ import torch
 from ..accel import RayAccel
 from ..accel.base import fingerprint
 from ..scene.mesh import Mesh
+from ..vecmath import ray_plane
 
 
 @dataclass
@@ -34,10 +35,7 @@ class Intersections:
             a, b, h = V[self.ends[:, k, 0]], V[self.ends[:, k, 1]], self.ends[:, k, 2]
             tri = V[faces[h]]
             n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            den = (n * (b - a)).sum(-1)
-            den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-            s = ((n * (tri[:, 0] - a)).sum(-1) / den)[:, None]
-            out.append(a + s * (b - a))
+            out.append(a + ray_plane(a, b - a, tri[:, 0], n)[:, None] * (b - a))
         return out[0], out[1]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from ..vecmath import ray_plane
 from .direct import shade
 from .edges import EdgeSamples, candidate_edges, inside_image, stratified_pick, turned_normal, view_vertices
 from .intersections import self_intersections
@@ -145,8 +146,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         depth_c = {}
         for sigma in (-1.0, 1.0):  # depth of the face's plane along a probe ray just off the edge on each side
             dp = probe[sigma]
-            den = (dp * ng).sum(-1)
-            s_f = ((tri[:, 0] - o) * ng).sum(-1) / torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
+            s_f = ray_plane(o, dp, tri[:, 0], ng)
             depth_c[sigma] = torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf")))  # met behind: not seen
             # the face is shaded a few ray epsilons into it from the edge point, in 3D: on the edge itself a
             # shadow ray would start on the contact of two faces (a concave crease, a part sunk into another)

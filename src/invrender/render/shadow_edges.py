@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from ..vecmath import ray_plane
 from .direct import shade
 from .edges import EdgeSamples, candidate_edges, facing, stratified_pick, turned_normal, view_vertices
 from .interaction import ray_triangle
@@ -163,9 +164,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, 
         """sign of n . (image of p cast from the light onto the receiver plane - x)."""
         origin = params["position"].detach().expand_as(p) if kind == "point" else p
         ray = p - origin if kind == "point" else w
-        den = (nr * ray).sum(-1)
-        den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-        xp, _ = project(world, b, origin + ((nr * (tri_r[:, 0] - origin)).sum(-1) / den)[:, None] * ray)
+        xp, _ = project(world, b, origin + ray_plane(origin, ray, tri_r[:, 0], nr)[:, None] * ray)
         return ((xp - x) * n).sum(-1)
 
     o, d = camera_rays(world, b, x)
