@@ -74,8 +74,8 @@ def _clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tenso
     """Clip 3D segments to z > near in camera space, project, clip to the image rectangle.
     -> (kept mask [E], 3D params beta [E', 2], image params alpha [E', 2], image length [E'])."""
     bv = torch.full((X0.shape[0],), b, dtype=torch.int64)
-    z0 = ((world.R_c[b] @ X0.T).T + world.t_c[b])[:, 2]
-    z1 = ((world.R_c[b] @ X1.T).T + world.t_c[b])[:, 2]
+    _, z0 = project(world, bv, X0)
+    _, z1 = project(world, bv, X1)
     near = 1e-3 * world.extent
     keep = (z0 > near) | (z1 > near)
     dz = torch.where((z1 - z0).abs() < 1e-30, torch.full_like(z0, 1e-30), z1 - z0)
