@@ -133,7 +133,8 @@ def run(args: argparse.Namespace) -> dict:
                     for method in args.methods.split(","):
                         try:
                             res = estimate_pose(backend, args.features, target, init, jacobian=method,
-                                                max_iters=args.max_iters, pyramid=(1, 0), truth=truth,
+                                                max_iters=args.max_iters, total_iters=args.total_iters,
+                                                design=args.design, pyramid=(1, 0), truth=truth,
                                                 progress=False,
                                                 feature_options={"normalize": True} if args.normalize else None)
                         except ValueError as exc:                 # e.g. a start out of view
@@ -189,7 +190,9 @@ def main() -> None:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the solver's renders")
     p.add_argument("--target-spp", type=int, default=64, help="samples per pixel of Mitsuba's targets")
-    p.add_argument("--max-iters", type=int, default=10, help="LM steps per pyramid level")
+    p.add_argument("--max-iters", type=int, default=10, help="LM steps per pyramid level at most")
+    p.add_argument("--total-iters", type=int, default=10, help="LM steps over both pyramid levels at most")
+    p.add_argument("--design", default="symmetric", help="perturbation design of lstsq / learned")
     p.add_argument("--max-rot-deg", type=float, default=4.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--features", default="intensity", help="dense feature kind (intensity, rgb, gradient, ...)")

@@ -75,8 +75,11 @@ def _shadow_scene(light):
 
 def test_shadow_edge_moves_with_occluder_and_point_light():
     scene = _shadow_scene(ir.PointLight(torch.tensor([0.0, 5.0, 4.0]), 40.0))
-    _check(scene, "objects.0.pose.translation")
-    _check(scene, "lights.0.position")
+    # The shadow's left edge lies 0.14 px right of a pixel border: a step of 0.05 m moves it 0.6 px, across the
+    # border, and central differences then average the slopes of two pixels (a kink of L, 20 % of the x
+    # derivative, which is the small difference of the two side edges). 0.01 m keeps it within its pixel.
+    _check(scene, "objects.0.pose.translation", step=0.01, seeds=8)
+    _check(scene, "lights.0.position", step=0.01, seeds=8)
 
 
 def test_shadow_edge_moves_with_sun_direction():

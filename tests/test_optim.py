@@ -237,6 +237,42 @@ def test_coarse_to_fine_chains_levels():
     assert res.renders == coarse.renders + fine.renders
 
 
+def test_total_iteration_budget_spans_the_levels():
+    coarse, fine = blob_problem(size=16, sigma=4.0), blob_problem()
+    res = solve_coarse_to_fine([coarse, fine], start_pose(), SOURCES["axes"](), max_iters=15, total_iters=6,
+                               eps=1e-12)
+    per_level = [sum(1 for r in res.history if r["level"] == lv) - 1 for lv in (0, 1)]   # less each start record
+    assert res.iterations == 6 and per_level == [4, 2]          # the coarse level leaves 2 for the fine one
+    with pytest.raises(ValueError, match="total_iters"):
+        solve_coarse_to_fine([coarse, fine], start_pose(), SOURCES["axes"](), total_iters=1)
+
+
+def noisy_blob_problem(amplitude: float = 2e-3) -> LeastSquaresProblem:
+    """Blob features plus a fixed pseudo-random function of the pose (the common-random-number noise of a Monte
+    Carlo renderer: it changes whenever the pose does, by `amplitude`)."""
+    def f(p: ir.Pose) -> torch.Tensor:
+        clean = blob_images(p)
+        key = (p.t.double() * 1e7).round().sum(-1, keepdim=True) + (p.R.double().sum((-1, -2)) * 1e7).round()[:, None]
+        phase = torch.arange(clean.shape[-1], dtype=torch.float64) * 12.9898 + key * 78.233
+        return clean + amplitude * (torch.sin(phase) * 43758.5453).frac().to(clean.dtype)
+    return LeastSquaresProblem(f, pose_manifold(), blob_images(TRUTH)[0], error_fn=pose_errors)
+
+
+def test_lm_stops_at_the_noise_floor():
+    """At the noise floor the steps promise a tiny fraction of the cost and are accepted or rejected by the noise:
+    with stall_steps the solver stops there (converged); without it, it goes on until λ makes the step < eps."""
+    kw = dict(max_iters=40, eps=1e-12, max_rejections=40)
+    plain = levenberg_marquardt(noisy_blob_problem(), start_pose(), SOURCES["symmetric"](), **kw)
+    stalled = levenberg_marquardt(noisy_blob_problem(), start_pose(), SOURCES["symmetric"](), stall_steps=2,
+                                  stall_fraction=0.2, **kw)
+    assert "noise floor" not in plain.message and plain.iterations >= stalled.iterations + 10
+    assert stalled.converged and "noise floor" in stalled.message and stalled.iterations < 20
+    before = [r["cost"] for r in stalled.history[-3:-1]]                   # F at each of the last two steps
+    assert all(r["predicted_decrease"] < 0.2 * F for r, F in zip(stalled.history[-2:], before))
+    e = pose_errors(stalled.x)                                               # from 3° and 0.1 m
+    assert e["trans_m"] < 0.01 and e["rot_deg"] < 0.15
+
+
 def test_vector_curve_fit_with_progress_bar(capsys):
     t = torch.linspace(0, 4, 40, dtype=torch.float64)
     truth = torch.tensor([2.0, 0.7], dtype=torch.float64)

@@ -644,6 +644,27 @@ def test_render_determinism():
     assert float((a - c).abs().max()) > 1e-3
 
 
+def test_pixel_samples_are_stratified_and_uniform():
+    from invrender.render.sampling import pixel_samples
+
+    spp, n_pix = 16, 4096
+    pixel = torch.arange(n_pix, dtype=torch.int32).repeat_interleave(spp)
+    s = torch.arange(spp, dtype=torch.int32).repeat(n_pix)
+    u, v = pixel_samples(3, pixel, s, spp)
+    assert float(u.min()) >= 0 and float(u.max()) < 1 and float(v.min()) >= 0 and float(v.max()) < 1
+    for c in (u, v):   # uniform marginals over the pixels: each sixteenth of [0, 1) holds 1/16 of the samples
+        counts = torch.bincount((c * spp).long(), minlength=spp).double() / c.numel()
+        assert float((counts - 1 / spp).abs().max()) < 0.01
+    # within each pixel, one sample in each of the spp column strips and in each of the spp row strips
+    for c in (u, v):
+        strips = (c.reshape(n_pix, spp) * spp).long().sort(-1).values
+        assert torch.equal(strips, torch.arange(spp).expand(n_pix, spp))
+    # an edge through a pixel: 16 stratified samples estimate its coverage within 1/8 in every pixel
+    x = torch.linspace(0.03, 0.97, n_pix).repeat_interleave(spp)            # a vertical edge at u = x
+    coverage = (u < x).reshape(n_pix, spp).double().mean(1)
+    assert float((coverage - x.reshape(n_pix, spp)[:, 0]).abs().max()) <= 2 / spp + 1e-9
+
+
 def test_batched_pose_matches_separate_renders():
     tb = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, -0.3, 0.5]])
     batched = ir.render(tiny_scene(translation=tb), spp=2, seed=3)

@@ -12,10 +12,13 @@ from .problem import LeastSquaresProblem
 
 
 def solve_coarse_to_fine(problems: Sequence[LeastSquaresProblem], x0: Any,
-                         jacobian: JacobianSource | Sequence[JacobianSource], **options: Any) -> SolveResult:
+                         jacobian: JacobianSource | Sequence[JacobianSource], total_iters: int | None = None,
+                         **options: Any) -> SolveResult:
     """Run `levenberg_marquardt` on each of `problems` (coarse first) from the previous level's x.
 
     jacobian: one source for all levels, or one per level; options: passed to every level (max_iters, eps, ...).
+    total_iters: a budget of trial steps over all levels (None: max_iters per level): a level may use what the
+    levels before it left, less 2 for each finer level still to come (and never more than max_iters).
     Returns the last level's x and convergence, the summed iterations and renders, and the histories
     concatenated, each record with its `level` and its iteration, renders and seconds counted from the start.
     A level that does not converge (or diverges) hands its best x on; its message is kept in the history.
@@ -25,10 +28,18 @@ def solve_coarse_to_fine(problems: Sequence[LeastSquaresProblem], x0: Any,
     sources = [jacobian] * len(problems) if isinstance(jacobian, JacobianSource) else list(jacobian)
     if len(sources) != len(problems):
         raise ValueError(f"jacobian: expected one source or {len(problems)} (one per level), got {len(sources)}")
+    if total_iters is not None and not (isinstance(total_iters, int) and total_iters >= len(problems)):
+        raise ValueError(f"total_iters: expected None or an integer >= {len(problems)} (one per level), "
+                         f"got {total_iters!r}")
     x, history, iterations, renders, seconds = x0, [], 0, 0, 0.0
     result = None
     for level, (problem, source) in enumerate(zip(problems, sources)):
-        result = levenberg_marquardt(problem, x, source, **options)
+        level_options = dict(options)
+        if total_iters is not None:
+            finer = len(problems) - 1 - level
+            budget = max(1, total_iters - iterations - 2 * finer)
+            level_options["max_iters"] = min(options.get("max_iters", budget), budget)
+        result = levenberg_marquardt(problem, x, source, **level_options)
         for entry in result.history:
             history.append({**entry, "level": level, "iteration": entry["iteration"] + iterations,
                              "renders": entry["renders"] + renders, "seconds": entry["seconds"] + seconds,

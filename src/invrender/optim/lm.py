@@ -11,8 +11,11 @@ the decrease of the quadratic model L(Δθ) = ½ Σ w_i (r_i − J_i Δθ)² thr
     ϱ = (F(x) − F(x ⊕ Δθ)) / (L(0) − L(Δθ)),   L(0) − L(Δθ) = Δθᵀ JᵀWr − ½ Δθᵀ JᵀWJ Δθ.
 
 ϱ > 0: accept, λ ← λ max(1/3, 1 − (2ϱ − 1)³), ν ← 2; otherwise reject, λ ← λν, ν ← 2ν (Gauss-Newton: α ← α/2,
-backtracking). Stop when ‖Δθ‖ < ε (converged), after `max_iters` trial steps, or on divergence (a non-finite
-cost or Jacobian, `max_rejections` rejections in a row, an exception from the features), returning the best x.
+backtracking). Stop when ‖Δθ‖ < ε (converged); at the noise floor of a Monte Carlo renderer (converged):
+after `stall_steps` trial steps in a row, accepted or not, whose predicted decrease L(0) − L(Δθ) is below
+`stall_fraction` of F, i.e. the model says x is the minimum of a non-zero residual (the noise of the renders);
+after `max_iters` trial steps; or on divergence (a non-finite cost or Jacobian, `max_rejections` rejections in
+a row, an exception from the features), returning the best x.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ class SolveResult:
     """x: the best estimate (the last accepted point); converged: ‖Δθ‖ < ε was reached; iterations: trial steps
     made; renders: views rendered (problem.renders); message: why it stopped; history: one dict per iteration
     (iteration 0 = the start) with iteration, cost (F at the current x), trial_cost, lambda, step_scale,
-    step_norm, accepted, gain_ratio, renders (cumulative), seconds (cumulative wall time) and the error_fn fields."""
+    step_norm, accepted, gain_ratio, predicted_decrease (L(0) − L(Δθ)), renders (cumulative), seconds
+    (cumulative wall time) and the error_fn fields."""
 
     x: Any
     converged: bool
@@ -122,6 +126,7 @@ def _solve_normal(A: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
 def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: JacobianSource, max_iters: int = 20,
                         eps: float = 1e-6, lambda0: float = 1e-3, method: str = "lm", robust: str | None = None,
                         robust_scale: float | None = None, max_rejections: int = 10,
+                        stall_steps: int | None = None, stall_fraction: float = 0.01,
                         callback: Callable[[dict, Any], None] | None = None, progress: bool = False) -> SolveResult:
     """Minimise Σ w_i ρ(r_i), r = f_ref − f(x), from x0 by Levenberg-Marquardt (or Gauss-Newton) steps on the
     manifold of `problem`, with J [M, P] from `jacobian` (see the module docstring for the equations).
@@ -130,7 +135,9 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
     lambda0: initial damping λ (dimensionless, relative to diag(JᵀWJ)); method: "lm" or "gauss_newton";
     robust: None, "huber" or "cauchy" (IRLS), robust_scale: the residual σ in feature units (default: the MAD
     of the residuals, re-estimated at every relinearisation); max_rejections: consecutive rejected steps before
-    giving up; callback(record, x) after every iteration; progress: show a tqdm bar with the cost.
+    giving up; stall_steps, stall_fraction: stop (converged) after that many steps in a row that predicted a
+    decrease below stall_fraction · F (None: never); callback(record, x) after every iteration; progress: show
+    a tqdm bar with the cost.
     Never raises once started: divergence returns converged=False with the best x so far.
     """
     if not isinstance(problem, LeastSquaresProblem):
@@ -151,13 +158,17 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
         raise ValueError(f"lambda0: expected > 0, got {lambda0}")
     if not (isinstance(max_rejections, int) and max_rejections >= 1):
         raise ValueError(f"max_rejections: expected an integer >= 1, got {max_rejections!r}")
+    if stall_steps is not None and not (isinstance(stall_steps, int) and stall_steps >= 1):
+        raise ValueError(f"stall_steps: expected None or an integer >= 1, got {stall_steps!r}")
+    if not 0 < stall_fraction < 1:
+        raise ValueError(f"stall_fraction: expected a fraction in (0, 1), got {stall_fraction}")
 
     solver = _Solver(problem, robust, robust_scale)
     start, renders0 = time.perf_counter(), problem.renders
     history: list[dict] = []
     x, converged, iterations, message = x0, False, 0, f"reached max_iters = {max_iters}"
     lam = lambda0 if method == "lm" else 0.0
-    nu, alpha, rejections = 2.0, 1.0, 0
+    nu, alpha, rejections, stalls = 2.0, 1.0, 0, 0
     bar = tqdm(total=max_iters, desc=method, disable=not progress, leave=False)
 
     def record(entry: dict) -> None:
@@ -171,7 +182,7 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
     try:
         lin = solver.linearise(x, None)
         record(dict(iteration=0, cost=lin.F, trial_cost=lin.F, step_norm=0.0, **{"lambda": lam},
-                    step_scale=alpha, accepted=True, gain_ratio=math.nan))
+                    step_scale=alpha, accepted=True, gain_ratio=math.nan, predicted_decrease=0.0))
         est: JacobianEstimate | None = None
         while iterations < max_iters:
             if est is None:
@@ -197,6 +208,7 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
             predicted = float(h @ g - 0.5 * h @ (A @ h))                 # L(0) − L(Δθ)
             gain = (lin.F - F_trial) / predicted if predicted > 0 and math.isfinite(F_trial) else -math.inf
             accepted = gain > 0
+            stalls = stalls + 1 if predicted < stall_fraction * lin.F else 0         # before lin moves on
             jacobian.step_result(accepted)
             lam_used, alpha_used = lam, alpha
             if accepted:
@@ -214,8 +226,14 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
                 if est.predicted:
                     est = None                                           # a predicted J failed: ask again at x
             record(dict(iteration=iterations, cost=lin.F, trial_cost=F_trial, step_norm=step_norm,
-                        **{"lambda": lam_used}, step_scale=alpha_used, accepted=accepted, gain_ratio=gain))
+                        **{"lambda": lam_used}, step_scale=alpha_used, accepted=accepted, gain_ratio=gain,
+                        predicted_decrease=predicted))
             bar.update(1)
+            if stall_steps is not None and stalls >= stall_steps:
+                converged = True
+                message = (f"converged at the noise floor: {stalls} steps in a row each predicted a decrease "
+                           f"below {stall_fraction:g} of the cost")
+                break
             if rejections >= max_rejections:
                 raise _Diverged(f"{rejections} rejected steps in a row")
     except _Diverged as exc:

@@ -11,7 +11,7 @@ import torch
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from .direct import background, shade
-from .sampling import uniform
+from .sampling import pixel_samples
 from .world import World, build_world, camera_rays, project, trace
 
 AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
@@ -60,7 +60,7 @@ class RenderJob:
         b = pix // HW
         p = pix % HW
         i = g % (HW * self.spp)  # the counter within the view: every view of a batch replays the same numbers
-        u, v = uniform(self.seed, i, 0), uniform(self.seed, i, 1)
+        u, v = pixel_samples(self.seed, i // self.spp, i % self.spp, self.spp)
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
         return i, b.long(), pix.long(), px
 

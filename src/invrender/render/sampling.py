@@ -7,6 +7,7 @@ bit; different seeds give independent images; the backward pass replays exactly 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -40,6 +41,24 @@ def uniform(seed: int, counter: torch.Tensor, dim: int) -> torch.Tensor:
         h = _mix32(h ^ hi)
     h = _mix32(_mix32(h ^ _to_int32(dim * 0x85EBCA77 + 0x165667B1)))
     return ((h >> 8) & 0xFFFFFF).to(torch.float32) * (1.0 / (1 << 24))
+
+
+@functools.lru_cache(maxsize=64)
+def radical_inverse2(n: int) -> torch.Tensor:
+    """Van der Corput's base-2 radical inverse of 0 .. n-1 (the bits of s mirrored about the binary point)
+    -> float32 [n] in [0, 1)."""
+    return torch.tensor([int(f"{s:024b}"[::-1], 2) / (1 << 24) for s in range(n)], dtype=torch.float32)
+
+
+def pixel_samples(seed: int, pixel: torch.Tensor, s: torch.Tensor, spp: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stratified positions (u, v) in [0, 1)^2 of the samples s [N] (0 <= s < spp) of pixels `pixel` [N]: the
+    Hammersley set (s / spp, radical_inverse2(s)) shifted modulo 1 by one uniform offset per pixel (a
+    Cranley-Patterson rotation). Each sample is uniform over the pixel (unbiased), and together the spp samples
+    of a pixel cover it evenly: at an edge, coverage errors fall like 1/spp instead of 1/sqrt(spp)."""
+    du, dv = uniform(seed, pixel, 0), uniform(seed, pixel, 1)
+    u = s.to(torch.float32) * (1.0 / spp) + du
+    v = radical_inverse2(spp)[s.long()] + dv
+    return u - torch.floor(u), v - torch.floor(v)
 
 
 def square_to_cosine_hemisphere(u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:

@@ -6,9 +6,12 @@ extrinsics; X = R X_o + t). The solver steps δ = (δω [rad], δt [scene units]
 and minimises ½ Σ w_i r_i², r = f_ref − F(R(x)), with the LM step (JᵀWJ + λ diag(JᵀWJ)) Δθ = JᵀW r, J = ∂f/∂δ
 from one of four sources:
 
-- "lstsq":   J = ΔF ΔΘᵀ (ΔΘ ΔΘᵀ)⁻¹ over the 6 axis perturbations, rendered as one batch (6 renders);
+- "lstsq":   J = ΔF ΔΘᵀ (ΔΘ ΔΘᵀ)⁻¹ over the perturbations of a design, rendered as one batch: "symmetric"
+             (±h e_k, 12 renders, second-order accurate: the default) or "axes" (+h e_k, 6 renders) or "random";
 - "central": (f(x ⊕ h e_k) − f(x ⊕ −h e_k)) / 2h, one batch of 12 renders;
 - "learned": a regressor G_w trained online on the "lstsq" Jacobians, which answers with no render once trusted;
+One-sided designs carry an O(h) bias that, on a spacecraft of thin parts, stalls the solve at a few tenths of a
+degree (ISS at 190 m: 0.09 deg / 0.19 m with "axes", 0.02 deg / 0.006 m with "symmetric", same start).
 - "autodiff": ∂F/∂I ∂I/∂δ from ir.render_derivatives (the invrender backend and differentiable features only).
 
 Perturbation sizes are chosen in pixels: a step of `step_px` moves the image of the object by about that many
@@ -140,13 +143,14 @@ def pixel_steps(init: Pose, camera: Camera, points: torch.Tensor, step_px: float
     return torch.tensor([p * d / (f * rho)] * 3 + [p * d / f] * 2 + [p * d * d / (f * rho)], dtype=torch.float64)
 
 
-def _source(kind: str, steps: torch.Tensor, backend: RendererBackend, features: Features) -> JacobianSource:
+def _source(kind: str, steps: torch.Tensor, backend: RendererBackend, features: Features,
+            design: str) -> JacobianSource:
     if kind == "lstsq":
-        return LeastSquaresJacobian(PerturbationDesign(steps, "axes"))
+        return LeastSquaresJacobian(PerturbationDesign(steps, design))
     if kind == "central":
         return CentralDifferenceJacobian(steps)
     if kind == "learned":
-        return LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(steps, "axes")))
+        return LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(steps, design)))
     from ..backends.invrender_backend import InvrenderBackend
     from ..jacobian.autodiff import AutodiffJacobian
 
@@ -163,7 +167,8 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
                   pyramid: Sequence[int] | None = (0,), robust: str | None = None, truth: Pose | None = None,
                   progress: bool = True, step_px: float = 1.0, eps_px: float = 0.02, blur_sigma: float = 2.0,
                   camera: Camera | None = None, mesh: Mesh | None = None,
-                  feature_options: dict | None = None) -> PoseResult:
+                  feature_options: dict | None = None, design: str = "symmetric", total_iters: int | None = None,
+                  stall_steps: int | None = 2, stall_fraction: float = 0.05) -> PoseResult:
     """Estimate the pose of the backend's object in `reference_image` from `init_pose`.
 
     backend: a RendererBackend (InvrenderBackend, MitsubaPoseBackend, ExternalCommandBackend) rendering
@@ -174,8 +179,13 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
     reference_image: the observed image [H, W, 3], linear radiance, of the backend's image size.
     init_pose: the starting pose (single, unbatched); it must put the model in view.
     jacobian: "lstsq" | "central" | "learned" | "autodiff" (module docstring); method: "lm" | "gauss_newton".
-    max_iters: LM trial steps per pyramid level. pyramid: the feature pyramid levels, coarse first (level ℓ
-        halves the image ℓ times), e.g. (1, 0). robust: None | "huber" | "cauchy".
+    max_iters: LM trial steps per pyramid level; total_iters: a budget over all levels (see
+        `solve_coarse_to_fine`); stall_steps, stall_fraction: stop a level at the noise floor after that many
+        steps in a row that promised less than that fraction of the cost (None: never; at 8 spp the cost of
+        nearby poses fluctuates by 1-6 % of itself on the ISS, so smaller promises cannot be checked).
+        design: the perturbation design of "lstsq" and "learned" ("symmetric", "axes", "random").
+    pyramid: the feature pyramid levels, coarse first (level ℓ halves the image ℓ times), e.g. (1, 0).
+    robust: None | "huber" | "cauchy".
     truth: the true pose, for rot_deg / trans_m in the history. progress: a tqdm bar with the cost per level.
     step_px: the finite-difference step, in pixels of image motion at the finest level (2^ℓ times larger at
         level ℓ); eps_px: the solver stops when its step moves the image by less than about this many pixels.
@@ -195,6 +205,8 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
         raise ValueError(f"init: expected a single ir.Pose, got {init_pose!r:.80}")
     if truth is not None and not isinstance(truth, Pose):
         raise ValueError(f"truth: expected an ir.Pose or None, got {type(truth).__name__}")
+    if design not in ("symmetric", "axes", "random"):
+        raise ValueError(f"design: expected 'symmetric', 'axes' or 'random', got {design!r}")
     if not (step_px > 0 and eps_px > 0):
         raise ValueError(f"step_px, eps_px: expected > 0, got {step_px}, {eps_px}")
     image = check_reference(reference_image, backend)
@@ -228,11 +240,12 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
     problems, sources = [], []
     for lv, extractor in zip(levels, extractors):
         problems.append(RenderedProblem(backend.render, extractor, pose_manifold(), error_fn=error_fn))
-        sources.append(_source(jacobian, steps * (step_px * 2 ** lv), backend, extractor))
+        sources.append(_source(jacobian, steps * (step_px * 2 ** lv), backend, extractor, design))
     eps = float(eps_px * steps.min())
     start = time.perf_counter()
-    res = solve_coarse_to_fine(problems, init_pose, sources, max_iters=max_iters, eps=eps, method=method,
-                               robust=robust, progress=progress)
+    res = solve_coarse_to_fine(problems, init_pose, sources, total_iters=total_iters, max_iters=max_iters, eps=eps,
+                               method=method, robust=robust, progress=progress, stall_steps=stall_steps,
+                               stall_fraction=stall_fraction)
     seconds = time.perf_counter() - start
     return PoseResult(pose=res.x.detach(), iterations=res.iterations, converged=res.converged, renders=res.renders,
                       seconds=seconds, message=res.message, history=res.history)
