@@ -65,6 +65,7 @@ class World:
     lights: list[tuple[str, dict[str, torch.Tensor], object]]
     extent: float  # scene size (m), for ray offsets
     material_params: list[dict[str, torch.Tensor]]  # per object, from P
+    merged: tuple[RayAccel, torch.Tensor] | None = None  # one world-space BVH over all objects, face offsets [n+1]
 
     @property
     def centers(self) -> torch.Tensor:
@@ -123,7 +124,23 @@ def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto")
     material_params = [{k: P[f"objects.{i}.material.{k}"] for k in o.material.parameters()}
                        for i, o in enumerate(scene.objects)]
     return World(B, cams[0].height, cams[0].width, stack("fx"), stack("fy"), stack("cx"), stack("cy"),
-                 E[:, :3, :3], E[:, :3, 3], objects, lights, extent, material_params)
+                 E[:, :3, :3], E[:, :3, 3], objects, lights, extent, material_params, _merged(objects, backend))
+
+
+def _merged(objects: list[ObjectWorld], backend: str) -> tuple[RayAccel, torch.Tensor] | None:
+    """For several objects with one pose each: a single world-space BVH over all their triangles (one ray query
+    instead of one per object: a query costs about as much per ray for 2 triangles as for 20,000), cached on the
+    world-space vertices, and the face offsets [n + 1] that map its triangle index back to (object, prim)."""
+    if len(objects) < 2 or any(ow.world_vertices.shape[0] != 1 for ow in objects):
+        return None
+    offsets = [0]
+    vertices, faces = [], []
+    for ow in objects:
+        faces.append(ow.faces + sum(v.shape[0] for v in vertices))
+        vertices.append(ow.world_vertices[0].detach())
+        offsets.append(offsets[-1] + ow.faces.shape[0])
+    accel = make_accel(torch.cat(vertices), torch.cat(faces), backend)
+    return accel, torch.tensor(offsets, dtype=torch.int64, device=faces[0].device)
 
 
 def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -154,6 +171,12 @@ def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tenso
 def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Nearest hit of rays (world frame) of views b over all objects -> (s [N], object [N] (-1: miss), prim [N])."""
+    if world.merged is not None:
+        accel, offsets = world.merged
+        s, p = accel.intersect(o.detach(), d.detach(), s_max)
+        obj = torch.searchsorted(offsets[1:], p, right=True)
+        miss = p < 0
+        return s, torch.where(miss, -1, obj), torch.where(miss, -1, p - offsets[obj.clamp_max(len(offsets) - 2)])
     N = o.shape[0]
     s_best = torch.full((N,), float("inf"), device=o.device)
     obj = torch.full((N,), -1, dtype=torch.int64, device=o.device)
@@ -172,6 +195,8 @@ def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max
 def occluded(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
              ) -> torch.Tensor:
     """bool [N]: the segment o + s d, 0 < s < s_max, hits any object."""
+    if world.merged is not None:
+        return world.merged[0].occluded(o.detach(), d.detach(), s_max)
     hit = torch.zeros(o.shape[0], dtype=torch.bool, device=o.device)
     for ow in world.objects:
         oo, dd = _to_object(ow, b, o.detach(), d.detach())

@@ -187,6 +187,10 @@ def add_pose_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--backend", default="invrender", choices=BACKENDS, help="renderer")
     parser.add_argument("--method", default="lm", choices=("lm", "gauss_newton"))
     parser.add_argument("--max-iters", type=int, default=20, help="LM trial steps per pyramid level")
+    parser.add_argument("--total-iters", type=int, default=None,
+                        help="LM trial steps over all pyramid levels (default: no budget beyond --max-iters)")
+    parser.add_argument("--design", default="symmetric", choices=("symmetric", "axes", "random"),
+                        help="perturbation design of the lstsq / learned Jacobians")
     parser.add_argument("--spp", type=int, default=16, help="samples per pixel of the renders")
     parser.add_argument("--seed", type=int, default=0, help="render seed (common random numbers)")
     parser.add_argument("--pyramid", default="0", help="feature pyramid levels, coarse first, e.g. 1,0")
@@ -219,7 +223,9 @@ def run_pose(args: argparse.Namespace) -> int:
     scene = Scene([Object(mesh, Diffuse(albedo), init)], lights, camera)
     backend = make_backend(args.backend, scene, args.spp, args.seed)
     result = estimate_pose(backend, args.features, image, init, jacobian=args.jacobian, method=args.method,
-                           max_iters=args.max_iters, pyramid=_pyramid(args.pyramid), robust=args.robust,
+                           max_iters=args.max_iters, total_iters=args.total_iters,
+                           design=args.design, pyramid=_pyramid(args.pyramid),
+                           robust=args.robust,
                            truth=truth, progress=not args.quiet, camera=camera, mesh=mesh,
                            feature_options={"normalize": True} if getattr(args, "normalize", False) else None)
     write_report(args.out, result, image, render_pose(backend, init), render_pose(backend, result.pose),

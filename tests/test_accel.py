@@ -1,0 +1,88 @@
+"""Ray queries: Embree against the brute-force torch reference, the merged world-space BVH of a multi-object
+scene against one query per object, and the BVH cache."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+import invrender as ir
+from invrender.accel import make_accel
+from invrender.models import backdrop, box, icosphere
+from invrender.render.world import build_world, occluded, trace
+
+pytest.importorskip("embreex", reason="embreex (the Embree backend) is not installed")
+
+
+def _rays(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rays from a shell of radius 3 towards random points near the origin: hits, grazing hits and misses."""
+    g = torch.Generator().manual_seed(seed)
+    o = torch.randn(n, 3, generator=g)
+    o = 3 * o / o.norm(dim=1, keepdim=True)
+    d = 3.0 * (torch.rand(n, 3, generator=g) - 0.5) - o
+    return o, d / d.norm(dim=1, keepdim=True)
+
+
+def test_embree_matches_brute_force():
+    mesh = icosphere(2)
+    o, d = _rays(4000)
+    s_e, p_e = make_accel(mesh.vertices, mesh.faces, "embree").intersect(o, d)
+    s_t, p_t = make_accel(mesh.vertices, mesh.faces, "torch").intersect(o, d)
+    hit = p_t >= 0
+    assert 0.2 < float(hit.float().mean()) < 0.9                      # both hits and misses are tested
+    same = p_e == p_t
+    assert float(same.float().mean()) > 0.995                         # differing only on shared edges
+    assert torch.allclose(s_e[hit & same], s_t[hit & same], rtol=1e-4, atol=1e-5)
+    assert torch.isinf(s_e[~hit & same]).all()
+    s_max = torch.where(hit, s_t * 0.5, torch.full_like(s_t, 10.0))   # half way to the hit: nothing in between
+    assert not make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d, s_max)[hit].any()
+    occ_t = make_accel(mesh.vertices, mesh.faces, "torch").occluded(o, d)
+    assert torch.equal(make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d)[same], occ_t[same])
+
+
+def test_bvh_is_cached_until_the_vertices_change():
+    mesh = box(1.0)
+    a = make_accel(mesh.vertices, mesh.faces)
+    assert make_accel(mesh.vertices.clone(), mesh.faces) is a
+    assert make_accel(mesh.vertices + 1e-3, mesh.faces) is not a
+
+
+def _two_objects() -> ir.Scene:
+    pose = ir.Pose(ir.Rotation.from_axis_angle([0.3, -0.2, 0.5]), [0.2, -0.1, 1.0])
+    cam = ir.Camera.look_at((0.5, 0.3, 5), (0, 0, 0), (0, 1, 0), 40.0, 24, 24)
+    return ir.Scene([ir.Object(box(1.2), ir.Diffuse(0.7), pose), ir.Object(backdrop(6.0), ir.Diffuse(0.5))],
+                    [ir.PointLight((2.0, 2.0, 4.0), 20.0)], cam)
+
+
+def test_merged_world_bvh_answers_like_one_query_per_object():
+    scene = _two_objects()
+    world = build_world(scene, scene.parameters())
+    assert world.merged is not None
+    per_object = dataclasses.replace(world, merged=None)
+    o, d = _rays(5000, seed=1)
+    o = o * 2
+    b = torch.zeros(o.shape[0], dtype=torch.int64)
+    s_m, obj_m, prim_m = trace(world, b, o, d)
+    s_o, obj_o, prim_o = trace(per_object, b, o, d)
+    assert set(obj_o.unique().tolist()) == {-1, 0, 1}
+    same = (obj_m == obj_o) & (prim_m == prim_o)
+    assert float(same.float().mean()) > 0.995
+    hit = same & (obj_o >= 0)
+    assert torch.allclose(s_m[hit], s_o[hit], rtol=1e-4, atol=1e-5)
+    assert torch.equal(occluded(world, b, o, d)[same], occluded(per_object, b, o, d)[same])
+
+
+def test_batched_poses_keep_one_query_per_object():
+    scene = _two_objects()
+    scene.objects[0].pose = ir.Pose(translation=torch.tensor([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0]]))
+    assert build_world(scene, scene.parameters()).merged is None
+
+
+def test_render_is_the_same_with_either_backend():
+    scene = _two_objects()
+    a = ir.render(scene, spp=2, seed=0, backend="embree")
+    b = ir.render(scene, spp=2, seed=0, backend="torch")
+    differs = ((a - b).abs() > 1e-4 * float(a.max())).any(-1)
+    assert float(differs.float().mean()) < 0.01                       # a sample on a shared edge, at most
