@@ -102,7 +102,8 @@ def test_random_design_is_reproducible_and_scaled_per_dof():
 def test_learned_jacobian_trust_policy():
     problem = linear_problem()
     f0 = f0_of(problem, X0)
-    learned = LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(MAGNITUDES)), check_every=2)
+    learned = LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(MAGNITUDES)), check_every=2,
+                              optimistic=False)
     est = learned(problem, X0, f0)                       # nothing learnt yet: the base renders
     assert est.renders == P and not est.predicted
     learned.step_result(True)
@@ -123,6 +124,19 @@ def test_learned_jacobian_trust_policy():
     learned.step_result(False)                           # a failed step with a prediction: back to the base
     assert learned(problem, x1, f0_of(problem, x1)).renders == P
     assert (learned.base_calls, learned.predictions) == (4, 3)
+
+
+def test_optimistic_learned_jacobian_trusts_its_first_anchor():
+    problem = linear_problem()
+    learned = LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(MAGNITUDES)), check_every=2)
+    assert learned(problem, X0, f0_of(problem, X0)).renders == P             # nothing learnt yet
+    learned.step_result(True)
+    x1 = X0 + 0.1
+    est = learned(problem, x1, f0_of(problem, x1))                        # no validation yet, but trusted
+    assert est.predicted and est.renders == 0
+    torch.testing.assert_close(est.J, A, rtol=0, atol=1e-5)
+    learned.step_result(False)                                            # the guess failed: back to the base
+    assert learned(problem, x1, f0_of(problem, x1)).renders == P and learned.validation_errors[-1] < 1e-6
 
 
 def test_learned_jacobian_learns_the_change_of_a_varying_jacobian():

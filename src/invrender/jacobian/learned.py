@@ -19,7 +19,9 @@ problem most of the saving comes from reusing the anchor (the Jacobian changes s
 
 Trust policy: each call predicts J_pred and returns it (0 renders) when
   - the relative validation errors ‖(J_pred − J_fd)/S‖_F / ‖J_fd/S‖_F measured at the last `window` calls of
-    the base source (before refitting) are all below `threshold`,
+    the base source (before refitting) are all below `threshold` (with `optimistic`, a buffer with fewer
+    validations than that is trusted on the ones it has, none at first: a wrong guess costs one rejected
+    trial render, a right one saves a whole finite-difference batch),
   - the last step the solver made with this source's estimate decreased the cost, and
   - fewer than `check_every` predictions were made since the base was last called (None: no forced checks);
 otherwise it calls the base source (counting its renders), validates the prediction against it, adds the pair
@@ -55,13 +57,14 @@ class LearnedJacobian(JacobianSource):
         consecutive predictions (None: never; without checks a stale prediction that still decreases the cost
         is kept and convergence slows down: on a 6-frame blob tracking sequence, check_every = 6 took 123
         renders against 245 for plain forward differences, every frame converged in ≤ 6 iterations).
+    optimistic: trust a buffer before it has `window` validations (see the trust policy above).
     buffer_size: finite-difference pairs kept; ridge: the relative ridge weight μ of the W₂ fit.
     Counters: `base_calls`, `predictions`; `validation_errors` lists every validation.
     """
 
     def __init__(self, base: JacobianSource, hidden: int = 16, code_dim: int = 32, threshold: float = 0.2,
                  window: int = 1, check_every: int | None = 6, buffer_size: int = 16, ridge: float = 1e-6,
-                 seed: int = 0):
+                 seed: int = 0, optimistic: bool = True):
         if not isinstance(base, JacobianSource):
             raise ValueError(f"base: expected a JacobianSource, got {type(base).__name__}")
         for name, v in (("hidden", hidden), ("code_dim", code_dim), ("window", window),
@@ -77,6 +80,7 @@ class LearnedJacobian(JacobianSource):
         self.base = base
         self.hidden, self.code_dim, self.threshold, self.window = hidden, code_dim, threshold, window
         self.check_every, self.buffer_size, self.ridge, self.seed = check_every, buffer_size, ridge, seed
+        self.optimistic = bool(optimistic)
         self.base_calls = 0
         self.predictions = 0
         self.validation_errors: list[float] = []
@@ -114,7 +118,8 @@ class LearnedJacobian(JacobianSource):
 
     def _trusted(self) -> bool:
         recent = self.validation_errors[-self.window:]
-        return (len(recent) == self.window and max(recent) < self.threshold and self._last_accepted is True
+        enough = len(recent) == self.window or self.optimistic
+        return (enough and all(e < self.threshold for e in recent) and self._last_accepted is True
                 and (self.check_every is None or self._since_check < self.check_every))
 
     def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:

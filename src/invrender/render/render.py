@@ -57,10 +57,11 @@ class RenderJob:
         # int32 arithmetic where the counters fit (it is about twice as fast as int64 on a CPU)
         g = torch.arange(i0, i1, dtype=torch.int32 if i1 < 2**31 else torch.int64)
         pix = g // self.spp
+        s = g - pix * self.spp  # the sample's index within its pixel
         b = pix // HW
-        p = pix % HW
-        i = g % (HW * self.spp)  # the counter within the view: every view of a batch replays the same numbers
-        u, v = pixel_samples(self.seed, i // self.spp, i % self.spp, self.spp)
+        p = pix - b * HW
+        i = p * self.spp + s  # the counter within the view: every view of a batch replays the same numbers
+        u, v = pixel_samples(self.seed, p, s, self.spp)
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
         return i, b.long(), pix.long(), px
 
