@@ -86,3 +86,23 @@ def test_render_is_the_same_with_either_backend():
     b = ir.render(scene, spp=2, seed=0, backend="torch")
     differs = ((a - b).abs() > 1e-4 * float(a.max())).any(-1)
     assert float(differs.float().mean()) < 0.01                       # a sample on a shared edge, at most
+
+
+def test_ray_plane_second_derivatives_stay_finite_for_a_line_in_the_plane():
+    """The boundary Jacobians differentiate edge points twice. A mesh edge lying in the plane of a face it
+    touches (coplanar parts, as on the ISS) has n . d = 0: the floored denominator must still give finite first
+    and second derivatives, not 1 / den^2 overflowing float32."""
+    from invrender.vecmath import ray_plane
+
+    o = torch.tensor([[0.0, 0.0, 1e-7]], requires_grad=True)
+    d = torch.tensor([[1.0, 0.0, 0.0]], requires_grad=True)
+    p = torch.zeros(1, 3)
+    n = torch.tensor([[0.0, 0.0, 2.0]], requires_grad=True)
+    s = ray_plane(o, d, p, n)
+    u = torch.zeros_like(s, requires_grad=True)
+    grads = torch.autograd.grad((u * s).sum(), [o, d, n], create_graph=True)
+    second, = torch.autograd.grad(sum(g.sum() for g in grads), u)
+    assert torch.isfinite(s).all() and all(torch.isfinite(g).all() for g in grads)
+    assert torch.isfinite(second).all()
+    with torch.no_grad():
+        assert float(ray_plane(o, d + torch.tensor([0.0, 0.0, 1.0]), p, n)) == pytest.approx(-1e-7)

@@ -24,7 +24,9 @@ def normalize(a: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
 
 def ray_plane(o: torch.Tensor, d: torch.Tensor, p: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     """Parameter s [...] where the line o + s d meets the plane through p with normal n (any length):
-    s = n . (p - o) / n . d (a line parallel to the plane gets a huge s instead of a division by zero)."""
-    den = dot(n, d)
+    s = n . (p - o) / n . d (a line parallel to the plane gets a huge s instead of a division by zero).
+    The quotient is taken in float64, so that its first and second derivatives (num / den^2 ...) stay finite
+    even for a floored denominator (a degenerate triangle's n = 0), where float32 squares underflow to 0/0."""
+    den = dot(n, d).double()
     den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-    return dot(n, p - o) / den
+    return (dot(n, p - o).double() / den).to(o.dtype)

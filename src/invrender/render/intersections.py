@@ -58,7 +58,16 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     hit = h >= 0
     hc = h.clamp_min(0)
     shares = (faces[hc] == E[:, :1]).any(-1) | (faces[hc] == E[:, 1:]).any(-1)
-    hit &= ~shares
+    # a crossing is well defined only through a proper triangle and not at a grazing angle: skip degenerate
+    # faces (zero area or a sliver: the sine of the angle at their first vertex < 1e-6) and edges within
+    # 1e-4 rad of the plane
+    tri = V[faces[hc]]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    n = torch.linalg.cross(e1, e2)
+    n_len = n.norm(dim=-1)
+    proper = n_len > 1e-6 * e1.norm(dim=-1) * e2.norm(dim=-1)
+    steep = (n * d).sum(-1).abs() > 1e-4 * n_len * d.norm(dim=-1)
+    hit &= ~shares & proper & steep
     e_idx = hit.nonzero()[:, 0]
     none = Intersections(torch.zeros(0, 2, dtype=torch.int64), torch.zeros(0, 2, 3, dtype=torch.int64))
     if e_idx.numel() == 0:
