@@ -48,6 +48,22 @@ def test_flat_box_translation_and_rotation_point_light():
     _check(scene, "objects.0.pose.rotation", step=0.02)
 
 
+def test_cad_like_box_split_vertices_double_sided_shell_inconsistent_winding():
+    """A box as CAD files give it: every face with its own corner vertices, repeated with the opposite winding
+    (a double-sided shell), and the first copy's winding flipped on every other face. Its silhouettes must be
+    found once each (welding, coincident faces left out of the adjacency, winding-free fold test)."""
+    b = box(1.5)
+    V = b.vertices[b.faces].reshape(-1, 3)
+    F = torch.arange(V.shape[0]).reshape(-1, 3)
+    F[::2] = F[::2].flip(1)
+    mesh = ir.Mesh(V, torch.cat([F, F.flip(1)]), shading="flat")
+    t = torch.tensor([0.3, 0.2, 1.5])
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.5, 0.6, 0.1]))
+    scene = ir.Scene([ir.Object(mesh, ir.Diffuse(0.8), ir.Pose(rot, t))], [ir.PointLight((2.0, 2.0, 6.0), 30.0)],
+                     _camera())
+    _check(scene, "objects.0.pose.translation")
+
+
 def test_smooth_sphere_against_backdrop_casting_shadow():
     t = torch.tensor([0.3, 0.2, 1.5])
     scene = ir.Scene([ir.Object(icosphere(3), ir.Diffuse((0.7, 0.5, 0.3)), ir.Pose(translation=t)),

@@ -17,7 +17,6 @@ from invrender.jacobian import CentralDifferenceJacobian
 from invrender.jacobian import autodiff as autodiff_module
 from invrender.models import satellite
 from invrender.optim import RenderedProblem, pose_manifold
-from invrender.scene.pose import so3_exp
 from invrender.tasks.demo import add_demo_arguments, perturbed, run_demo
 from invrender.tasks.pose import estimate_pose, pixel_steps, pose_errors
 from invrender.tasks.pose_cli import add_pose_arguments, run_pose
@@ -189,35 +188,7 @@ def test_cli_rejects_bad_inputs_naming_the_argument(cli_files):
 
 # ---- the autodiff Jacobian ----------------------------------------------------------------------------------
 
-def fd_render_derivatives(scene, directions, spp=16, seed=0, boundary=True):
-    """A stand-in for ir.render_derivatives: central differences along each tangent direction k, with the step
-    h_k of about one pixel of image motion (the pose tests' `pixel_steps`, order rx ry rz tx ty tz)."""
-    del boundary
-    hs = pixel_steps(TRUTH, scene.camera, scene.objects[0].mesh.vertices.double(), 1.0).tolist()
-    params = scene.parameters()
-    image = ir.render(scene, spp=spp, seed=seed)
-    d_images = []
-    for direction, h in zip(directions, hs):
-        views = []
-        for sign in (1.0, -1.0):
-            saved = {k: params[k].clone() for k in direction}
-            with torch.no_grad():
-                for k, v in direction.items():
-                    if k.endswith("rotation"):       # along [ω]× R₀ on SO(3): the renderer needs orthonormal R
-                        R0 = params[k]
-                        W = v @ R0.T
-                        params[k].copy_(so3_exp(sign * h * torch.stack([W[2, 1], W[0, 2], W[1, 0]])) @ R0)
-                    else:
-                        params[k].add_(sign * h * v)
-            views.append(ir.render(scene, spp=spp, seed=seed))
-            with torch.no_grad():
-                for k in direction:
-                    params[k].copy_(saved[k])
-        d_images.append((views[0] - views[1]) / (2 * h))
-    return image, torch.stack(d_images)
-
-
-def autodiff_vs_central(mesh, monkeypatch=None):
+def autodiff_vs_central(mesh):
     scene = make_scene(mesh, 32)
     features = make_features("intensity", blur_sigma=2.0)
     features.set_reference(ir.render(scene, spp=16, seed=7))
@@ -231,17 +202,6 @@ def autodiff_vs_central(mesh, monkeypatch=None):
     return J, J_c
 
 
-def test_autodiff_chain_rule_with_a_finite_difference_stand_in(mesh, monkeypatch):
-    """The tangents [e_k]× R₀ / e_k and the JVP through the features, checked with render derivatives by
-    central differences of the same render (so the test runs before ir.render_derivatives exists)."""
-    monkeypatch.setattr(ir, "render_derivatives", fd_render_derivatives, raising=False)
-    J, J_c = autodiff_vs_central(mesh)
-    cos = (J * J_c).sum(0) / (J.norm(dim=0) * J_c.norm(dim=0))
-    ratio = J.norm(dim=0) / J_c.norm(dim=0)
-    assert J.shape == J_c.shape == (32 * 32, 6)
-    assert bool((cos > 0.95).all()) and bool(((ratio > 0.9) & (ratio < 1.1)).all()), (cos, ratio)
-
-
 def test_autodiff_jacobian_matches_central_differences(mesh):
     """Exact feature Jacobian (render_derivatives, boundary terms included) against central differences of 1-pixel
     steps: same directions (cos > 0.95, measured 0.978-0.999) and magnitudes (measured ratios 1.00-1.12; the
@@ -252,8 +212,7 @@ def test_autodiff_jacobian_matches_central_differences(mesh):
     assert bool((cos > 0.95).all()) and bool(((ratio > 0.85) & (ratio < 1.2)).all()), (cos, ratio)
 
 
-def test_autodiff_needs_differentiable_features(mesh, monkeypatch):
-    monkeypatch.setattr(ir, "render_derivatives", fd_render_derivatives, raising=False)
+def test_autodiff_needs_differentiable_features(mesh):
     with pytest.raises(ValueError, match="features"):
         autodiff_module.AutodiffJacobian(make_scene(mesh, 32), make_features("orb"))
 

@@ -407,6 +407,23 @@ def test_mesh_edges_on_a_box():
     assert m.edges() is m.edges()  # cached
 
 
+def test_mesh_edges_weld_split_vertices_and_skip_repeated_faces():
+    """A quad as files split it (each triangle its own corners, normals differing across the diagonal), plus
+    the first triangle repeated with the opposite winding: one diagonal edge with both triangles, a seam."""
+    V = torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 0, 0], [1, 1, 0], [0, 1, 0]])
+    n = torch.tensor([[0.0, 0, 1]] * 3 + [[0.0, 0.6, 0.8]] * 3)
+    m = ir.Mesh(V, torch.tensor([[0, 1, 2], [3, 4, 5], [2, 1, 0]]), normals=n)
+    edges, adj = m.edges()
+    table = {tuple(e): tuple(a) for e, a in zip(edges.tolist(), adj.tolist())}
+    assert set(table) == {(0, 1), (1, 2), (0, 2), (2, 5), (0, 5)}            # welded to the first index
+    assert sorted(table[(0, 2)]) == [0, 1]                                   # face 2 repeats face 0
+    assert torch.equal(m.welded_faces()[1], torch.tensor([0, 2, 5]))
+    seams = {tuple(e): bool(s) for e, s in zip(edges.tolist(), m.seams().tolist())}
+    assert seams[(0, 2)] and not any(v for k, v in seams.items() if k != (0, 2))
+    same = ir.Mesh(V, torch.tensor([[0, 1, 2], [3, 4, 5]]), normals=torch.tensor([[0.0, 0, 1]] * 6))
+    assert not same.seams().any()                                            # split, but nothing jumps
+
+
 def test_mesh_edges_on_an_open_quad():
     m = ir.Mesh(torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]))
     edges, adj = m.edges()

@@ -31,13 +31,6 @@ if TYPE_CHECKING:
     from ..optim.problem import LeastSquaresProblem
 
 
-def render_derivatives_available() -> bool:
-    """True when this build of invrender has `ir.render_derivatives` (forward-mode render derivatives)."""
-    import invrender
-
-    return hasattr(invrender, "render_derivatives")
-
-
 def pose_directions(scene: Scene, object_index: int) -> list[dict[str, torch.Tensor]]:
     """The K = 6 tangent directions of the pose step δ = (δω, δt) at the object's pose, for render_derivatives:
     dω = e_k -> {rotation: [e_k]× R₀ [3, 3]}, dt = e_k -> {translation: e_k [3]}, with the rotation held as a
@@ -66,7 +59,7 @@ class AutodiffJacobian(JacobianSource):
     """
 
     def __init__(self, scene: Scene, features: Features, object_index: int = 0, spp: int = 8, seed: int = 0,
-                 boundary: bool = True):
+                 boundary: bool = True, boundary_samples: int | None = None):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
         if not isinstance(object_index, int) or not 0 <= object_index < len(scene.objects):
@@ -74,11 +67,8 @@ class AutodiffJacobian(JacobianSource):
         if not getattr(features, "differentiable", False):
             raise ValueError(f"features: {type(features).__name__} is not torch-differentiable; the autodiff "
                              "Jacobian needs dense features (intensity, rgb, gradient, edge_distance, mobilenet_v2)")
-        if not render_derivatives_available():
-            raise ValueError("jacobian: 'autodiff' needs ir.render_derivatives, which this build of invrender "
-                             "does not have; use 'lstsq', 'central' or 'learned'")
         self.scene, self.features, self.object_index = scene, features, object_index
-        self.spp, self.seed, self.boundary = spp, seed, boundary
+        self.spp, self.seed, self.boundary, self.boundary_samples = spp, seed, boundary, boundary_samples
 
     def scene_at(self, x: Pose) -> Scene:
         """The scene with the moving object at the single pose x, its rotation held as a matrix."""
@@ -99,7 +89,8 @@ class AutodiffJacobian(JacobianSource):
             raise ValueError(f"problem: expected a pose problem with 6 DoF, got {problem.num_params}")
         scene = self.scene_at(x)
         image, d_images = invrender.render_derivatives(scene, pose_directions(scene, self.object_index),
-                                                       spp=self.spp, seed=self.seed, boundary=self.boundary)
+                                                       spp=self.spp, seed=self.seed, boundary=self.boundary,
+                                                       boundary_samples=self.boundary_samples)
         K = d_images.shape[0]
         primal = image.detach().expand(K, *image.shape).contiguous()    # [K, H, W, 3]
         _, df = torch.func.jvp(self.features, (primal,), (d_images.detach().to(primal.dtype),))   # [K, M]

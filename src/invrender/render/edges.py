@@ -41,22 +41,37 @@ def facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direc
     return n, (n * view).sum(-1) > 0
 
 
+def folds(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor, eye: torch.Tensor | None,
+          direction: torch.Tensor | None) -> torch.Tensor:
+    """bool [E]: seen from `eye` (or along `direction`), both faces of each two-faced edge lie on the same side
+    of the plane through the edge and the viewer, i.e. the surface folds back there (a silhouette). Unlike a
+    comparison of which sides the two faces show, it does not depend on their winding, which CAD models do not
+    keep consistent. A face seen edge-on (on the plane) counts as folding."""
+    P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
+    m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
+    side = [(m * (V[faces[adj[:, c].clamp_min(0)]].sum(1) - P0 - P1 - P0)).sum(-1) for c in range(2)]
+    return side[0] * side[1] >= 0
+
+
 def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, creases: bool = False):
     """Edges [E', 2] of object j in view b that can bound a discontinuity seen from `eye` (or along
-    `direction`): silhouettes and boundaries, plus creases (adjacent face normals differ) when asked;
-    with their adjacent faces [E', 2] (-1: none)."""
+    `direction`): silhouettes (folds) and boundaries, plus creases when asked (flat shading: adjacent face
+    normals differ; smooth shading: seams, where split vertices carry different normals or UVs); with their
+    adjacent faces [E', 2] (-1: none)."""
     ow = world.objects[j]
-    edges, adj = ow.source.mesh.edges()
+    mesh = ow.source.mesh
+    edges, adj = mesh.edges()
     with torch.no_grad():
         V = view_vertices(world, j, b).detach()
-        n, front = facing(V, ow.faces, eye, direction)
         f0, f1 = adj[:, 0], adj[:, 1]
-        open_edge = f1 < 0
-        f1c = f1.clamp_min(0)
-        keep = open_edge | (front[f0] != front[f1c])
-        if creases:
+        keep = (f1 < 0) | folds(V, ow.faces, edges, adj, eye, direction)
+        if creases and mesh.shading == "flat":
+            tri = V[ow.faces]
+            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             nn = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-            keep |= (nn[f0] * nn[f1c]).sum(-1) < 1 - 1e-5
+            keep |= (nn[f0] * nn[f1.clamp_min(0)]).sum(-1) < 1 - 1e-5
+        elif creases:
+            keep |= mesh.seams()
     return edges[keep], adj[keep]
 
 

@@ -57,7 +57,8 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     _, h = accel.intersect(a + start * d, d, torch.full((E.shape[0],), 1 - 2 * start))
     hit = h >= 0
     hc = h.clamp_min(0)
-    shares = (faces[hc] == E[:, :1]).any(-1) | (faces[hc] == E[:, 1:]).any(-1)
+    welded = mesh.welded_faces()  # edges() names vertices by their welded index
+    shares = (welded[hc] == E[:, :1]).any(-1) | (welded[hc] == E[:, 1:]).any(-1)
     # a crossing is well defined only through a proper triangle and not at a grazing angle: skip degenerate
     # faces (zero area or a sliver: the sine of the angle at their first vertex < 1e-6) and edges within
     # 1e-4 rad of the plane

@@ -19,7 +19,7 @@ def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
     boundaries, creases of flat shading) and the object's self-intersection curves. -> end points P0, P1
     [E, 3] (world, differentiable), the two faces [E, 2], and whether each is an intersection curve [E]."""
     ow = world.objects[j]
-    E, F = candidate_edges(world, j, b, eye=eye, creases=ow.source.mesh.shading == "flat")
+    E, F = candidate_edges(world, j, b, eye=eye, creases=True)
     V = view_vertices(world, j, b)
     cuts = self_intersections(ow.source.mesh, ow.vertices, ow.accel)
     Q0, Q1 = cuts.endpoints(V, ow.faces)

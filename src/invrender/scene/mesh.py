@@ -62,23 +62,59 @@ class Mesh:
 
     def edges(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Unique undirected edges [E, 2] and their two adjacent faces [E, 2] (-1 where a boundary edge
-        has a single face; non-manifold edges keep two of their faces). Cached: topology does not change."""
+        has a single face; non-manifold edges keep two of their faces). Vertices at the same position are
+        welded first (files split them to carry per-corner normals or UVs; unwelded, every edge of such a mesh
+        would be a boundary, and a silhouette would be found twice): an edge's end points are the first
+        vertex index at each position. A face coincident with an earlier one (CAD shells often repeat each
+        face with the opposite winding to make it double-sided) is the same surface and is left out of the
+        adjacency. Cached: topology does not change."""
+        return self._edge_topology()[0]
+
+    def seams(self) -> torch.Tensor:
+        """bool [E] per edge of `edges()`: its two faces meet there with different vertex normals or UVs (split
+        vertices), so that smooth shading or a texture jumps across it."""
+        return self._edge_topology()[1]
+
+    def welded_faces(self) -> torch.Tensor:
+        """faces [F, 3] with each vertex index replaced by the first index at the same position."""
+        return self._edge_topology()[2]
+
+    def _edge_topology(self):
         if self._topology is None:
-            F = self.faces.shape[0]
-            e = torch.cat([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]])
-            face_of = torch.arange(F).repeat(3)
-            key = e.sort(dim=1).values
-            V = int(self.vertices.shape[0])
+            F, V = self.faces.shape[0], int(self.vertices.shape[0])
+            _, inverse = torch.unique(self.vertices.detach(), dim=0, return_inverse=True)
+            first = torch.full((int(inverse.max()) + 1,), V, dtype=torch.int64)
+            first = first.scatter_reduce(0, inverse, torch.arange(V), reduce="amin")
+            canonical = first[inverse]                                            # [V] welded vertex index
+            faces_w = canonical[self.faces]
+            _, group = torch.unique(faces_w.sort(1).values, dim=0, return_inverse=True)
+            first_face = torch.full((int(group.max()) + 1,), F, dtype=torch.int64)
+            first_face = first_face.scatter_reduce(0, group, torch.arange(F), reduce="amin")
+            kept = first_face[group] == torch.arange(F)                          # not a repeat of an earlier face
+            corners = [[0, 1], [1, 2], [2, 0]]
+            e = torch.cat([faces_w[kept][:, c] for c in corners])
+            e_orig = torch.cat([self.faces[kept][:, c] for c in corners])        # the same corners, unwelded
+            face_of = torch.arange(F)[kept].repeat(3)
+            flip = e[:, 0] > e[:, 1]
+            key = torch.where(flip[:, None], e.flip(1), e)
+            e_orig = torch.where(flip[:, None], e_orig.flip(1), e_orig)          # aligned with key's order
             code = key[:, 0] * V + key[:, 1]
             order = torch.argsort(code, stable=True)
             code_s = code[order]
-            uniq, inv, counts = torch.unique_consecutive(code_s, return_inverse=True, return_counts=True)
-            first = torch.cumsum(counts, 0) - counts
-            f0 = face_of[order][first]
-            second = torch.where(counts > 1, first + 1, first)
-            f1 = torch.where(counts > 1, face_of[order][second], torch.full_like(f0, -1))
+            uniq, counts = torch.unique_consecutive(code_s, return_counts=True)
+            first_k = torch.cumsum(counts, 0) - counts
+            second_k = torch.where(counts > 1, first_k + 1, first_k)
+            f0 = face_of[order][first_k]
+            f1 = torch.where(counts > 1, face_of[order][second_k], torch.full_like(f0, -1))
             edges = torch.stack([uniq // V, uniq % V], 1)
-            self._topology = (edges, torch.stack([f0, f1], 1))
+            o0, o1 = e_orig[order][first_k], e_orig[order][second_k]             # [E, 2] each face's own indices
+            split = (counts > 1) & (o0 != o1).any(-1)
+            jumps = torch.zeros_like(split)
+            for attr in (self.normals, self.uv):
+                if attr is not None:
+                    jumps |= ((attr[o0] - attr[o1]).abs().amax(-1) > 1e-6).any(-1)  # at either end point
+            seams = split & jumps
+            self._topology = ((edges, torch.stack([f0, f1], 1)), seams, faces_w)
         return self._topology
 
     def __repr__(self) -> str:

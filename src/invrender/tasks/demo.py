@@ -25,7 +25,6 @@ import torch
 
 from ..backends.invrender_backend import InvrenderBackend
 from ..imageio_utils import save_figure
-from ..jacobian.autodiff import render_derivatives_available
 from ..models import asteroid, satellite
 from ..render.render import render
 from ..scene.camera import Camera
@@ -167,9 +166,6 @@ def run_demo(args: argparse.Namespace) -> int:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise ValueError(f"methods: expected names from {METHODS}, got {args.methods!r}")
-    if "autodiff" in methods and not render_derivatives_available():
-        print("demo: skipping the autodiff Jacobian (this build has no ir.render_derivatives)")
-        methods = [m for m in methods if m != "autodiff"]
     cases = [scenario(s) for s in scenarios]
     size, spp, max_iters = (48, 4, 3) if args.quick else (args.size, args.spp, args.max_iters)
     if size < 16 or spp < 1 or max_iters < 0:
