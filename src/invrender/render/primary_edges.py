@@ -1,7 +1,9 @@
-"""Primary boundary term: projected silhouettes, open boundaries, creases of flat shading and self-intersection
-curves, with the jump L- - L+ evaluated exactly on the edge (see boundary.py for the estimator)."""
+"""Primary boundary term: projected silhouettes, open boundaries, creases of flat shading, seams of smooth shading and
+self-intersection curves, with the jump L- - L+ evaluated exactly on the edge (see boundary.py for the estimator)."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -12,6 +14,7 @@ from .intersections import self_intersections
 from .world import World, camera_rays, project, trace
 
 STREAM_PRIMARY = 0x5EED0001
+EDGE_DENSITY = 2.0  # default primary edge samples per pixel of projected candidate length (complex CAD meshes)
 
 
 def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
@@ -47,6 +50,8 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
         if float(lengths.sum()) <= 0:
             continue
         total_len = lengths.sum()
+        if job.boundary_samples is None:  # at least EDGE_DENSITY samples per pixel of candidate curve
+            M = max(M, math.ceil(EDGE_DENSITY * float(total_len)))
         counter = torch.arange(M, dtype=torch.int64)
         seed = job.seed ^ STREAM_PRIMARY
         pick, u = stratified_pick(lengths, M, seed, counter)

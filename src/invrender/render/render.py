@@ -223,7 +223,9 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     the re-evaluated hits, the boundary term (silhouettes, creases, shadow edges) by edge sampling when
     `boundary` (dR/dtheta = int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
     per pixel from counter-based random numbers keyed by `seed`. `boundary_samples`: edge samples per view and
-    estimator (default: 4 spp (H + W)). With `aovs` (any of depth, mask, normal, albedo, triangle_id) returns
+    estimator (default: 4 spp (H + W), and for the camera's edges at least 2 per pixel of their projected
+    length: a spacecraft of many parts has tens of thousands of pixels of candidate edges). With `aovs`
+    (any of depth, mask, normal, albedo, triangle_id) returns
     a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV.
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples)
