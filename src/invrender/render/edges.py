@@ -43,10 +43,10 @@ def facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direc
 
 def folds(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor, eye: torch.Tensor | None,
           direction: torch.Tensor | None) -> torch.Tensor:
-    """bool [E]: seen from `eye` (or along `direction`), both faces of each two-faced edge lie on the same side
-    of the plane through the edge and the viewer, i.e. the surface folds back there (a silhouette). Unlike a
-    comparison of which sides the two faces show, it does not depend on their winding, which CAD models do not
-    keep consistent. A face seen edge-on (on the plane) counts as folding."""
+    """bool [E]: seen from `eye` (or along `direction`), the first two faces adj[:, :2] of each edge lie on the
+    same side of the plane through the edge and the viewer, i.e. the surface folds back there (a silhouette).
+    Unlike a comparison of which sides the two faces show, it does not depend on their winding, which CAD models
+    do not keep consistent. A face seen edge-on (on the plane) counts as folding."""
     P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
     m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
     side = [(m * (V[faces[adj[:, c].clamp_min(0)]].sum(1) - P0 - P1 - P0)).sum(-1) for c in range(2)]
@@ -57,7 +57,7 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
     """Edges [E', 2] of object j in view b that can bound a discontinuity seen from `eye` (or along
     `direction`): silhouettes (folds) and boundaries, plus creases when asked (flat shading: adjacent face
     normals differ; smooth shading: seams, where split vertices carry different normals or UVs); with their
-    adjacent faces [E', 2] (-1: none)."""
+    adjacent faces [E', K] (-1: none). Edges of more than two faces (parts meeting along them) are always kept."""
     ow = world.objects[j]
     mesh = ow.source.mesh
     edges, adj = mesh.edges()
@@ -65,6 +65,8 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
         V = view_vertices(world, j, b).detach()
         f0, f1 = adj[:, 0], adj[:, 1]
         keep = (f1 < 0) | folds(V, ow.faces, edges, adj, eye, direction)
+        if adj.shape[1] > 2:
+            keep |= adj[:, 2] >= 0
         if creases and mesh.shading == "flat":
             tri = V[ow.faces]
             n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])

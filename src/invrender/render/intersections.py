@@ -75,9 +75,9 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
         _CACHE[key] = none
         return none
     # each crossing (edge e, face h) is an end point of the segments (f, h), f a face of e
-    f = adj[e_idx]  # [C, 2]
+    f = adj[e_idx]  # [C, K]
     rec = []
-    for c in range(2):
+    for c in range(f.shape[1]):
         ok = f[:, c] >= 0
         fe, he = f[ok, c], h[e_idx[ok]]
         rec.append((torch.minimum(fe, he), torch.maximum(fe, he), E[e_idx[ok], 0], E[e_idx[ok], 1], he))

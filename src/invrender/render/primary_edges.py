@@ -20,7 +20,8 @@ EDGE_DENSITY = 2.0  # default primary edge samples per pixel of projected candid
 def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
     """Segments of object j in view b that can bound a discontinuity in the image: mesh edges (silhouettes,
     boundaries, creases of flat shading) and the object's self-intersection curves. -> end points P0, P1
-    [E, 3] (world, differentiable), the two faces [E, 2], and whether each is an intersection curve [E]."""
+    [E, 3] (world, differentiable), the adjacent faces [E, K] (-1 pads), and whether each is an intersection
+    curve [E] (whose two faces lie on both sides)."""
     ow = world.objects[j]
     E, F = candidate_edges(world, j, b, eye=eye, creases=True)
     V = view_vertices(world, j, b)
@@ -28,7 +29,8 @@ def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
     Q0, Q1 = cuts.endpoints(V, ow.faces)
     P0, P1 = torch.cat([V[E[:, 0]], Q0]), torch.cat([V[E[:, 1]], Q1])
     implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(Q0.shape[0], dtype=torch.bool)])
-    return P0, P1, torch.cat([F, cuts.faces]), implicit
+    pad = torch.full((cuts.faces.shape[0], F.shape[1] - 2), -1, dtype=torch.int64)
+    return P0, P1, torch.cat([F, torch.cat([cuts.faces, pad], 1)]), implicit
 
 
 def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
@@ -109,7 +111,7 @@ def _clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tenso
 
 @torch.no_grad()
 def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, seed) -> torch.Tensor:
-    """L- - L+ [N, 3] across segments P0 P1 [N, 3] of object j (faces F [N, 2]) at image points x [N, 2],
+    """L- - L+ [N, 3] across segments P0 P1 [N, 3] of object j (faces F [N, K]) at image points x [N, 2],
     evaluated exactly on the segment: each side shows the nearest of the faces that lie there (a mesh edge's
     faces lie on the side of their third vertex, the two faces of an intersection curve on both sides), or,
     where none lies, whatever the camera sees behind the edge. Segments hidden behind other surfaces give 0.
@@ -129,7 +131,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     den = (a_ * c_ - b_ * b_).clamp_min(1e-30)
     s_e = (b_ * e_ - c_ * d_) / den
     s_hit, obj_hit, prim_hit = trace(world, b, o, d)
-    adjacent = (obj_hit == j) & ((prim_hit == F[:, 0]) | (prim_hit == F[:, 1]))
+    adjacent = (obj_hit == j) & (prim_hit[:, None] == F).any(-1)
     # visible: the ray through x first meets one of the edge's own faces, or nothing before the edge (a sliver of
     # another face a hair in front still hides it, so the depth tolerance is tight)
     ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - 1e-5)))
@@ -139,7 +141,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     X_e = o + s_e[:, None] * d
     # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
     sides, depth, shade_dir = [], [], {}
-    for c in range(2):
+    K = F.shape[1]
+    for c in range(K):
         f = F[:, c].clamp_min(0)
         tri = V[faces[f]]
         third = (tri.sum(1) - P0 - P1)
@@ -163,20 +166,22 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     L_side = []
     for sigma in (-1.0, 1.0):
         L = torch.zeros(N, 3)
-        on = [((sides[c] == sigma) | implicit) & ok for c in range(2)]
-        use1 = on[1] & (~on[0] | (depth[1][sigma] < depth[0][sigma]))
-        use0 = on[0] & ~use1
-        for c, use in ((0, use0), (1, use1)):
-            k = use.nonzero()[:, 0]
+        # this side shows the nearest of the faces that lie on it
+        on = torch.stack([((sides[c] == sigma) | implicit) & ok & (F[:, c] >= 0) for c in range(K)], -1)  # [N, K]
+        d_on = torch.where(on, torch.stack([depth[c][sigma] for c in range(K)], -1), float("inf"))
+        nearest = d_on.argmin(-1)
+        for c in range(K):
+            k = (on.any(-1) & (nearest == c)).nonzero()[:, 0]
             if k.numel():
-                Lk, _, _ = shade(world, j, b[k], o[k], shade_dir[(c, sigma)][k], F[k, c], counter[k] * 3 + c, seed)
+                Lk, _, _ = shade(world, j, b[k], o[k], shade_dir[(c, sigma)][k], F[k, c], counter[k] * (K + 1) + c,
+                                 seed)
                 L[k] = Lk
         # no adjacent face on this side: what lies behind the edge
-        k = (ok & ~on[0] & ~on[1]).nonzero()[:, 0]
+        k = (ok & ~on.any(-1)).nonzero()[:, 0]
         if k.numel():
             ob, db = camera_rays(world, b[k], x[k] + 1e-3 * sigma * n[k])
             start = ob + (s_e[k] + 4 * world.ray_eps)[:, None] * db
-            Lb, _, _, _ = job.radiance_from(world, counter[k] * 3 + 2, b[k], start, db, seed)
+            Lb, _, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], start, db, seed)
             L[k] = Lb
         L_side.append(L)
     return L_side[0] - L_side[1]

@@ -53,7 +53,9 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
 def _light_silhouettes(world: World, j: int, b: int, eye, direction):
     """Segments of object j in view b that can cast shadow edges: its silhouette and boundary edges seen from
     the light, and the self-intersection curves whose two faces face the light differently. -> end points
-    P0, P1 [E, 3] (world, differentiable), the two faces [E, 2] and whether each is an intersection curve [E]."""
+    P0, P1 [E, 3] (world, differentiable), two of their faces [E, 2] and whether the lit side must be found by
+    tracing both light paths [E]: intersection curves, and edges where more than two faces meet (their third
+    vertices do not tell which side the shadow falls on)."""
     ow = world.objects[j]
     E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
     V = view_vertices(world, j, b)
@@ -62,9 +64,10 @@ def _light_silhouettes(world: World, j: int, b: int, eye, direction):
     with torch.no_grad():
         _, lit = facing(V.detach(), ow.faces, eye, direction)
         turn = lit[cuts.faces[:, 0]] != lit[cuts.faces[:, 1]]
-    implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(int(turn.sum()), dtype=torch.bool)])
-    return (torch.cat([V[E[:, 0]], Q0[turn]]), torch.cat([V[E[:, 1]], Q1[turn]]), torch.cat([F, cuts.faces[turn]]),
-            implicit)
+    many = F[:, 2] >= 0 if F.shape[1] > 2 else torch.zeros(E.shape[0], dtype=torch.bool)
+    implicit = torch.cat([many, torch.ones(int(turn.sum()), dtype=torch.bool)])
+    return (torch.cat([V[E[:, 0]], Q0[turn]]), torch.cat([V[E[:, 1]], Q1[turn]]),
+            torch.cat([F[:, :2], cuts.faces[turn]]), implicit)
 
 
 def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, counter, seed) -> list[EdgeSamples]:

@@ -10,6 +10,7 @@ import torch
 from .checks import as_tensor
 
 _NORMAL_MODES = ("file", "smooth", "flat")
+MAX_EDGE_FACES = 4  # faces kept per edge (a non-manifold edge of more drops the rest)
 
 
 class Mesh:
@@ -61,13 +62,13 @@ class Mesh:
         return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
 
     def edges(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Unique undirected edges [E, 2] and their two adjacent faces [E, 2] (-1 where a boundary edge
-        has a single face; non-manifold edges keep two of their faces). Vertices at the same position are
-        welded first (files split them to carry per-corner normals or UVs; unwelded, every edge of such a mesh
-        would be a boundary, and a silhouette would be found twice): an edge's end points are the first
-        vertex index at each position. A face coincident with an earlier one (CAD shells often repeat each
-        face with the opposite winding to make it double-sided) is the same surface and is left out of the
-        adjacency. Cached: topology does not change."""
+        """Unique undirected edges [E, 2] and their adjacent faces [E, K] (K = 2 on a manifold mesh, up to
+        MAX_EDGE_FACES where parts of a CAD assembly meet along an edge; -1 pads, so a boundary edge has
+        [f, -1, ...]). Vertices at the same position are welded first (files split them to carry per-corner
+        normals or UVs; unwelded, every edge of such a mesh would be a boundary, and a silhouette would be
+        found twice): an edge's end points are the first vertex index at each position. A face coincident with
+        an earlier one (CAD shells often repeat each face with the opposite winding to make it double-sided) is
+        the same surface and is left out of the adjacency. Cached: topology does not change."""
         return self._edge_topology()[0]
 
     def seams(self) -> torch.Tensor:
@@ -104,8 +105,10 @@ class Mesh:
             uniq, counts = torch.unique_consecutive(code_s, return_counts=True)
             first_k = torch.cumsum(counts, 0) - counts
             second_k = torch.where(counts > 1, first_k + 1, first_k)
-            f0 = face_of[order][first_k]
-            f1 = torch.where(counts > 1, face_of[order][second_k], torch.full_like(f0, -1))
+            K = max(2, min(MAX_EDGE_FACES, int(counts.max())))
+            slot = torch.arange(K)
+            pos = (first_k[:, None] + slot).clamp_max(code_s.shape[0] - 1)
+            adj = torch.where(slot < counts[:, None], face_of[order][pos], torch.full_like(pos, -1))   # [E, K]
             edges = torch.stack([uniq // V, uniq % V], 1)
             o0, o1 = e_orig[order][first_k], e_orig[order][second_k]             # [E, 2] each face's own indices
             split = (counts > 1) & (o0 != o1).any(-1)
@@ -114,7 +117,7 @@ class Mesh:
                 if attr is not None:
                     jumps |= ((attr[o0] - attr[o1]).abs().amax(-1) > 1e-6).any(-1)  # at either end point
             seams = split & jumps
-            self._topology = ((edges, torch.stack([f0, f1], 1)), seams, faces_w)
+            self._topology = ((edges, adj), seams, faces_w)
         return self._topology
 
     def __repr__(self) -> str:
