@@ -64,6 +64,20 @@ def test_cad_like_box_split_vertices_double_sided_shell_inconsistent_winding():
     _check(scene, "objects.0.pose.translation")
 
 
+def test_plate_with_a_fin_edge_of_three_faces():
+    """A plate with a fin standing on its middle line: that edge has three faces (the jump there shows the
+    nearest face on each side; the shadow estimator traces both light paths)."""
+    V = torch.tensor([[-0.6, -0.5, 0], [0, -0.5, 0], [0.6, -0.5, 0], [-0.6, 0.5, 0], [0, 0.5, 0], [0.6, 0.5, 0],
+                      [0, -0.5, 0.6], [0, 0.5, 0.6]])
+    F = torch.tensor([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [1, 4, 7], [1, 7, 6]])
+    mesh = ir.Mesh(V, F, shading="flat")
+    assert mesh.edges()[1].shape[1] == 3
+    rot = ir.Rotation.from_axis_angle(torch.tensor([-0.6, 0.5, 0.2]))
+    scene = ir.Scene([ir.Object(mesh, ir.Diffuse(0.8), ir.Pose(rot, torch.tensor([0.2, 0.1, 1.5]))),
+                      ir.Object(backdrop(8.0), ir.Diffuse(0.5))], [ir.PointLight((2.0, 2.0, 6.0), 30.0)], _camera())
+    _check(scene, "objects.0.pose.translation", seeds=8, step=0.02)
+
+
 def test_smooth_sphere_against_backdrop_casting_shadow():
     t = torch.tensor([0.3, 0.2, 1.5])
     scene = ir.Scene([ir.Object(icosphere(3), ir.Diffuse((0.7, 0.5, 0.3)), ir.Pose(translation=t)),
