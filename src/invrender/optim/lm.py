@@ -12,8 +12,8 @@ the decrease of the quadratic model L(Δθ) = ½ Σ w_i (r_i − J_i Δθ)² thr
 
 ϱ > 0: accept, λ ← λ max(1/3, 1 − (2ϱ − 1)³), ν ← 2; otherwise reject, λ ← λν, ν ← 2ν (Gauss-Newton: α ← α/2,
 backtracking). Stop when ‖Δθ‖ < ε (converged); at the noise floor of a Monte Carlo renderer (converged):
-after `stall_steps` trial steps in a row, accepted or not, whose predicted decrease L(0) − L(Δθ) is below
-`stall_fraction` of F, i.e. the model says x is the minimum of a non-zero residual (the noise of the renders);
+after `stall_steps` trial steps in a row, accepted or not, made with a measured (not a learned) Jacobian, whose
+predicted decrease L(0) − L(Δθ) is below `stall_fraction` of F, i.e. the model says x is the minimum of a non-zero residual (the noise of the renders);
 after `max_iters` trial steps; or on divergence (a non-finite cost or Jacobian, `max_rejections` rejections in
 a row, an exception from the features), returning the best x.
 """
@@ -208,7 +208,9 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
             predicted = float(h @ g - 0.5 * h @ (A @ h))                 # L(0) − L(Δθ)
             gain = (lin.F - F_trial) / predicted if predicted > 0 and math.isfinite(F_trial) else -math.inf
             accepted = gain > 0
-            stalls = stalls + 1 if predicted < stall_fraction * lin.F else 0         # before lin moves on
+            # the noise floor is declared on measured Jacobians only: a learned one's promise may just be stale
+            small = predicted < stall_fraction * lin.F and not est.predicted
+            stalls = stalls + 1 if small else 0                                      # before lin moves on
             jacobian.step_result(accepted)
             lam_used, alpha_used = lam, alpha
             if accepted:
