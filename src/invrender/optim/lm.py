@@ -12,10 +12,10 @@ the decrease of the quadratic model L(Δθ) = ½ Σ w_i (r_i − J_i Δθ)² thr
 
 ϱ > 0: accept, λ ← λ max(1/3, 1 − (2ϱ − 1)³), ν ← 2; otherwise reject, λ ← λν, ν ← 2ν (Gauss-Newton: α ← α/2,
 backtracking). Stop when ‖Δθ‖ < ε (converged); at the noise floor of a Monte Carlo renderer (converged):
-after `stall_steps` trial steps in a row, accepted or not, made with a measured (not a learned) Jacobian, whose
-predicted decrease L(0) − L(Δθ) is below `stall_fraction` of F, i.e. the model says x is the minimum of a non-zero residual (the noise of the renders);
-after `max_iters` trial steps; or on divergence (a non-finite cost or Jacobian, `max_rejections` rejections in
-a row, an exception from the features), returning the best x.
+after `stall_steps` trial steps in a row, accepted or not, made with a measured (not a learned) Jacobian,
+whose predicted decrease L(0) − L(Δθ) is below `stall_fraction` of F, i.e. the model says x is the minimum of
+a non-zero residual (the noise of the renders); after `max_iters` trial steps; or on divergence (a non-finite
+cost or Jacobian, `max_rejections` rejections in a row, an exception from the features), returning the best x.
 """
 
 from __future__ import annotations

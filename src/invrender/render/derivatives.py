@@ -38,6 +38,9 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
             if not isinstance(v, torch.Tensor) or v.shape != P[name].shape:
                 raise ValueError(f"directions[{k}][{name!r}]: expected a tensor of shape {list(P[name].shape)}, "
                                  f"got {getattr(v, 'shape', type(v).__name__)}")
+    camera = scene.cameras[0]
+    if directions and scene.batch_size * camera.height * camera.width * spp <= 4 * chunk_size:
+        job.sample_memo = {}  # the 1 + K passes replay the same samples: draw them once (at most 4 chunks kept)
     image = forward_pass(job, P)
     out = []
     for d in directions:

@@ -41,6 +41,7 @@ class RenderJob:
     boundary_samples: int | None
     cache: list = field(default_factory=list)
     aov_out: dict = field(default_factory=dict)
+    sample_memo: dict | None = None  # (i0, i1) -> samples(), kept while a caller replays the chunks many times
 
     def world(self, P: dict[str, torch.Tensor]) -> World:
         return build_world(self.scene, P, self.backend)
@@ -53,6 +54,8 @@ class RenderJob:
     def samples(self, world: World, i0: int, i1: int):
         """Counters i (within the view), view b, flat pixel index (over all views) and image-plane points px [N, 2]
         of a chunk. Views of a batch share their random numbers: common random numbers across perturbed views."""
+        if self.sample_memo is not None and (i0, i1) in self.sample_memo:
+            return self.sample_memo[(i0, i1)]
         HW = world.H * world.W
         # int32 arithmetic where the counters fit (it is about twice as fast as int64 on a CPU)
         g = torch.arange(i0, i1, dtype=torch.int32 if i1 < 2**31 else torch.int64)
@@ -63,7 +66,10 @@ class RenderJob:
         i = p * self.spp + s  # the counter within the view: every view of a batch replays the same numbers
         u, v = pixel_samples(self.seed, p, s, self.spp)
         px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
-        return i, b.long(), pix.long(), px
+        out = i, b.long(), pix.long(), px
+        if self.sample_memo is not None:
+            self.sample_memo[(i0, i1)] = out
+        return out
 
     def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None,
                  objects: set[int] | None = None):
