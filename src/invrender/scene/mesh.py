@@ -81,17 +81,13 @@ class Mesh:
         return self._edge_topology()[2]
 
     def _edge_topology(self):
+        """((edges, adjacency), seams, welded faces), built once (see `edges`)."""
         if self._topology is None:
             F, V = self.faces.shape[0], int(self.vertices.shape[0])
-            _, inverse = torch.unique(self.vertices.detach(), dim=0, return_inverse=True)
-            first = torch.full((int(inverse.max()) + 1,), V, dtype=torch.int64)
-            first = first.scatter_reduce(0, inverse, torch.arange(V), reduce="amin")
-            canonical = first[inverse]                                            # [V] welded vertex index
-            faces_w = canonical[self.faces]
-            _, group = torch.unique(faces_w.sort(1).values, dim=0, return_inverse=True)
-            first_face = torch.full((int(group.max()) + 1,), F, dtype=torch.int64)
-            first_face = first_face.scatter_reduce(0, group, torch.arange(F), reduce="amin")
-            kept = first_face[group] == torch.arange(F)                          # not a repeat of an earlier face
+            _, same_position = torch.unique(self.vertices.detach(), dim=0, return_inverse=True)
+            faces_w = _first_of_group(same_position)[self.faces]                  # welded vertex indices
+            _, same_face = torch.unique(faces_w.sort(1).values, dim=0, return_inverse=True)
+            kept = _first_of_group(same_face) == torch.arange(F)                # not a repeat of an earlier face
             corners = [[0, 1], [1, 2], [2, 0]]
             e = torch.cat([faces_w[kept][:, c] for c in corners])
             e_orig = torch.cat([self.faces[kept][:, c] for c in corners])        # the same corners, unwelded
@@ -122,6 +118,13 @@ class Mesh:
 
     def __repr__(self) -> str:
         return f"Mesh(V={self.vertices.shape[0]}, F={self.faces.shape[0]}, shading={self.shading!r})"
+
+
+def _first_of_group(group: torch.Tensor) -> torch.Tensor:
+    """For group labels [N] (the inverse of torch.unique), the smallest index in each element's group -> [N]."""
+    n = group.shape[0]
+    first = torch.full((int(group.max()) + 1,), n, dtype=torch.int64)
+    return first.scatter_reduce(0, group, torch.arange(n), reduce="amin")[group]
 
 
 def load_mesh(path: str | Path, normals: str = "file", scale: float = 1.0) -> Mesh:
