@@ -114,6 +114,10 @@ def test_bad_arguments_of_estimate_pose(mesh):
         estimate_pose(backend, "intensity", target, aside, progress=False)
     with pytest.raises(ValueError, match="jacobian"):
         estimate_pose(backend, "intensity", target, TRUTH, jacobian="newton", progress=False)
+    with pytest.raises(ValueError, match="design"):
+        estimate_pose(backend, "intensity", target, TRUTH, design="diagonal", progress=False)
+    with pytest.raises(ValueError, match="total_iters"):
+        estimate_pose(backend, "intensity", target, TRUTH, pyramid=(1, 0), total_iters=1, progress=False)
 
 
 # ---- the command line -----------------------------------------------------------------------------------------
@@ -159,6 +163,15 @@ def test_cli_writes_every_file_with_the_result_schema(cli_files):
     assert {"cost", "lambda", "step_norm", "rot_deg", "trans_m"} <= set(result["history"][0])
     assert result["history"][-1]["cost"] < result["history"][0]["cost"]
     assert read_image(out / "final.png").shape == (48, 48, 3)
+
+
+def test_cli_iteration_budget_over_the_pyramid(cli_files):
+    d = cli_files
+    args = pose_args(d, pyramid="1,0", total_iters=3, design="axes", max_iters=10)
+    assert run_pose(args) == 0
+    result = json.loads((d / "out" / "result.json").read_text())
+    assert 1 <= result["iterations"] <= 3
+    assert {h["level"] for h in result["history"]} == {0, 1}          # the budget leaves steps to the fine level
 
 
 def test_cli_rejects_bad_inputs_naming_the_argument(cli_files):
