@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from ..render.derivatives import render_derivatives
 from ..scene.pose import Pose, Rotation, hat
 from ..scene.scene import Object, Scene
 from .base import JacobianEstimate, JacobianSource, check_f0
@@ -82,15 +83,13 @@ class AutodiffJacobian(JacobianSource):
         return Scene(objects, self.scene.lights, self.scene.camera)
 
     def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
-        import invrender
-
         check_f0(f0)
         if problem.num_params != 6:
             raise ValueError(f"problem: expected a pose problem with 6 DoF, got {problem.num_params}")
         scene = self.scene_at(x)
-        image, d_images = invrender.render_derivatives(scene, pose_directions(scene, self.object_index),
-                                                       spp=self.spp, seed=self.seed, boundary=self.boundary,
-                                                       boundary_samples=self.boundary_samples)
+        image, d_images = render_derivatives(scene, pose_directions(scene, self.object_index), spp=self.spp,
+                                             seed=self.seed, boundary=self.boundary,
+                                             boundary_samples=self.boundary_samples)
         K = d_images.shape[0]
         primal = image.detach().expand(K, *image.shape).contiguous()    # [K, H, W, 3]
         _, df = torch.func.jvp(self.features, (primal,), (d_images.detach().to(primal.dtype),))   # [K, M]

@@ -51,7 +51,7 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
             moved = _moved_objects(d)
             for (i0, i1), cached in zip(job.chunks(world), job.cache):
                 i, b, pix, px = job.samples(world, i0, i1)
-                L, _, _, _ = job.radiance(world, i, b, px, cached, objects=moved)
+                L, _, _ = job.radiance(world, i, b, px, cached, objects=moved)
                 tangent = fwAD.unpack_dual(L).tangent
                 if tangent is not None:
                     dI.index_add_(0, pix, tangent / job.spp)
@@ -87,6 +87,7 @@ def _add_boundary_derivatives(job, P: dict[str, torch.Tensor], directions: list[
             if not m.requires_grad:
                 continue
             pix, inside = S.pixels(world)
+            coef = S.coef.detach()[inside]
             u = torch.zeros_like(m, requires_grad=True)
             grads = torch.autograd.grad((u * m).sum(), [leaves[n] for n in names], create_graph=True,
                                         allow_unused=True)
@@ -95,5 +96,4 @@ def _add_boundary_derivatives(job, P: dict[str, torch.Tensor], directions: list[
                 if not torch.is_tensor(gv) or not gv.requires_grad:
                     continue
                 motion, = torch.autograd.grad(gv, u, retain_graph=True)
-                coef = S.coef.detach()
-                dI.index_add_(0, pix[inside], coef[inside] * motion[inside, None])
+                dI.index_add_(0, pix[inside], coef * motion[inside, None])

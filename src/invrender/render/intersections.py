@@ -86,7 +86,7 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     code = lo * F + hi
     order = torch.argsort(code, stable=True)
     code, ea, eb, ph, lo, hi = code[order], ea[order], eb[order], ph[order], lo[order], hi[order]
-    _, inverse, counts = torch.unique_consecutive(code, return_inverse=True, return_counts=True)
+    _, counts = torch.unique_consecutive(code, return_counts=True)
     first = torch.cumsum(counts, 0) - counts
     pair = (counts == 2).nonzero()[:, 0]
     i0, i1 = first[pair], first[pair] + 1

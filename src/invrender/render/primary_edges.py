@@ -117,9 +117,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     where none lies, whatever the camera sees behind the edge. Segments hidden behind other surfaces give 0.
     (Offsetting two rays by a small eps instead double counts slivers thinner than eps near silhouettes.)"""
     N = x.shape[0]
-    dL = torch.zeros(N, 3)
     if N == 0:
-        return dL
+        return torch.zeros(0, 3)
     ok = inside_image(world, x)
     o, d = camera_rays(world, b, x)
     V = view_vertices(world, j, int(b[0])).detach()
@@ -181,7 +180,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         if k.numel():
             ob, db = camera_rays(world, b[k], x[k] + 1e-3 * sigma * n[k])
             start = ob + (s_e[k] + 4 * world.ray_eps)[:, None] * db
-            Lb, _, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], start, db, seed)
+            Lb, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], start, db, seed)
             L[k] = Lb
         L_side.append(L)
     return L_side[0] - L_side[1]

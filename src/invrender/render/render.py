@@ -71,17 +71,15 @@ class RenderJob:
             self.sample_memo[(i0, i1)] = out
         return out
 
-    def radiance(self, world: World, i, b, px, cached=None, seed_override: int | None = None,
-                 objects: set[int] | None = None):
+    def radiance(self, world: World, i, b, px, cached=None, objects: set[int] | None = None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
-        `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed (or seed_override)."""
+        `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed."""
         o, d = camera_rays(world, b, px)
-        return self.radiance_from(world, i, b, o, d, self.seed if seed_override is None else seed_override, cached,
-                                  objects)
+        return self.radiance_from(world, i, b, o, d, self.seed, cached, objects)
 
     def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, objects: set[int] | None = None):
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
-        (object, primitive, visibility bits), the surface interactions by object, and d. With `objects`, only
+        (object, primitive, visibility bits) and the surface interactions by object. With `objects`, only
         the hits of those objects are shaded (the others are left 0: a derivative pass that moves nothing else)."""
         if cached is None:
             _, obj, prim = trace(world, b, o, d)
@@ -99,7 +97,7 @@ class RenderJob:
             L = L.index_copy(0, idx, Lj.to(L.dtype))
             vis[idx] = vj
             surfaces[j] = (idx, S)
-        return L, (obj.to(torch.int8), prim.to(torch.int32), vis), surfaces, d
+        return L, (obj.to(torch.int8), prim.to(torch.int32), vis), surfaces
 
 
 def _aov_accumulate(job: RenderJob, world: World, acc: dict, pix, obj, prim, surfaces, i):
@@ -139,7 +137,7 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
     with torch.no_grad():
         for i0, i1 in job.chunks(world):
             i, b, pix, px = job.samples(world, i0, i1)
-            L, cached, surfaces, _ = job.radiance(world, i, b, px)
+            L, cached, surfaces = job.radiance(world, i, b, px)
             img.index_add_(0, pix, L / job.spp)
             job.cache.append(cached)
             if job.aovs:
@@ -184,7 +182,7 @@ class _Render(torch.autograd.Function):
 
             for (i0, i1), cached in zip(job.chunks(world), job.cache):
                 i, b, pix, px = job.samples(world, i0, i1)
-                L, _, _, _ = job.radiance(world, i, b, px, cached)
+                L, _, _ = job.radiance(world, i, b, px, cached)
                 accumulate((L * g[pix]).sum() / job.spp)
             if job.boundary:
                 accumulate(boundary_terms.boundary_loss(world, job, grad_img))

@@ -133,11 +133,11 @@ def _merged(objects: list[ObjectWorld], backend: str) -> tuple[RayAccel, torch.T
     world-space vertices, and the face offsets [n + 1] that map its triangle index back to (object, prim)."""
     if len(objects) < 2 or any(ow.world_vertices.shape[0] != 1 for ow in objects):
         return None
-    offsets = [0]
-    vertices, faces = [], []
+    offsets, vertices, faces, first_vertex = [0], [], [], 0
     for ow in objects:
-        faces.append(ow.faces + sum(v.shape[0] for v in vertices))
+        faces.append(ow.faces + first_vertex)
         vertices.append(ow.world_vertices[0].detach())
+        first_vertex += ow.world_vertices.shape[1]
         offsets.append(offsets[-1] + ow.faces.shape[0])
     accel = make_accel(torch.cat(vertices), torch.cat(faces), backend)
     return accel, torch.tensor(offsets, dtype=torch.int64, device=faces[0].device)

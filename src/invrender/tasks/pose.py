@@ -10,9 +10,10 @@ from one of four sources:
              (±h e_k, 12 renders, second-order accurate: the default) or "axes" (+h e_k, 6 renders) or "random";
 - "central": (f(x ⊕ h e_k) − f(x ⊕ −h e_k)) / 2h, one batch of 12 renders;
 - "learned": a regressor G_w trained online on the "lstsq" Jacobians, which answers with no render once trusted;
+- "autodiff": ∂F/∂I ∂I/∂δ from ir.render_derivatives (the invrender backend and differentiable features only).
+
 One-sided designs carry an O(h) bias that, on a spacecraft of thin parts, stalls the solve at a few tenths of a
 degree (ISS at 190 m: 0.09 deg / 0.19 m with "axes", 0.02 deg / 0.006 m with "symmetric", same start).
-- "autodiff": ∂F/∂I ∂I/∂δ from ir.render_derivatives (the invrender backend and differentiable features only).
 
 Perturbation sizes are chosen in pixels: a step of `step_px` moves the image of the object by about that many
 pixels of the finest pyramid level. With the object's centre at depth d, its radius ρ and the focal length f
