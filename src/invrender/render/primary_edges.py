@@ -49,14 +49,15 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
         if not segs:
             continue
         lengths = torch.cat([s[-1] for s in segs])
-        if float(lengths.sum()) <= 0:
-            continue
         total_len = lengths.sum()
-        if job.boundary_samples is None:  # at least EDGE_DENSITY samples per pixel of candidate curve
-            M = max(M, math.ceil(EDGE_DENSITY * float(total_len)))
-        counter = torch.arange(M, dtype=torch.int64)
+        if float(total_len) <= 0:
+            continue
+        M_b = M  # this view's samples: at least EDGE_DENSITY per pixel of candidate curve by default
+        if job.boundary_samples is None:
+            M_b = max(M, math.ceil(EDGE_DENSITY * float(total_len)))
+        counter = torch.arange(M_b, dtype=torch.int64)
         seed = job.seed ^ STREAM_PRIMARY
-        pick, u = stratified_pick(lengths, M, seed, counter)
+        pick, u = stratified_pick(lengths, M_b, seed, counter)
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
         for k, (j, P0, P1, F, implicit, beta, alpha, _) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
@@ -73,7 +74,7 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
             n = turned_normal(pB - pA)
             dL = _primary_jump(world, job, bv, j, P0[e].detach(), P1[e].detach(), F[e], implicit[e], x.detach(), n,
                                counter[sel], seed)
-            out.append(EdgeSamples(bv, x, n, dL * (total_len / M)))
+            out.append(EdgeSamples(bv, x, n, dL * (total_len / M_b)))
     return out
 
 
