@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..vecmath import dot, normalize
 from .sampling import uniform
 from .world import World
 
@@ -38,7 +39,7 @@ def facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direc
     tri = V[faces]
     n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     view = (tri.mean(1) - eye) if eye is not None else direction.expand_as(n)
-    return n, (n * view).sum(-1) > 0
+    return n, dot(n, view) > 0
 
 
 def folds(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor, eye: torch.Tensor | None,
@@ -49,8 +50,14 @@ def folds(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.
     do not keep consistent. A face seen edge-on (on the plane) counts as folding."""
     P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
     m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
-    side = [(m * (V[faces[adj[:, c].clamp_min(0)]].sum(1) - P0 - P1 - P0)).sum(-1) for c in range(2)]
+    side = [dot(m, third_vertex(V[faces[adj[:, c].clamp_min(0)]], P0, P1) - P0) for c in range(2)]
     return side[0] * side[1] >= 0
+
+
+def third_vertex(tri: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor) -> torch.Tensor:
+    """The corner [N, 3] of triangles tri [N, 3, 3] opposite their edge P0 P1 [N, 3]: the corners' sum less the
+    edge's end points (split copies of a vertex share its position, so this holds for welded edges too)."""
+    return tri.sum(1) - P0 - P1
 
 
 def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, creases: bool = False):
@@ -70,8 +77,8 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
         if creases and mesh.shading == "flat":
             tri = V[ow.faces]
             n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            nn = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-            keep |= (nn[f0] * nn[f1.clamp_min(0)]).sum(-1) < 1 - 1e-5
+            nn = normalize(n)
+            keep |= dot(nn[f0], nn[f1.clamp_min(0)]) < 1 - 1e-5
         elif creases:
             keep |= mesh.seams()
     return edges[keep], adj[keep]

@@ -17,7 +17,7 @@ import torch
 from ..accel import RayAccel
 from ..accel.base import fingerprint
 from ..scene.mesh import Mesh
-from ..vecmath import ray_plane
+from ..vecmath import dot, length, ray_plane
 
 
 @dataclass
@@ -65,9 +65,9 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     tri = V[faces[hc]]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     n = torch.linalg.cross(e1, e2)
-    n_len = n.norm(dim=-1)
-    proper = n_len > 1e-6 * e1.norm(dim=-1) * e2.norm(dim=-1)
-    steep = (n * d).sum(-1).abs() > 1e-4 * n_len * d.norm(dim=-1)
+    n_len = length(n)
+    proper = n_len > 1e-6 * length(e1) * length(e2)
+    steep = dot(n, d).abs() > 1e-4 * n_len * length(d)
     hit &= ~shares & proper & steep
     e_idx = hit.nonzero()[:, 0]
     none = Intersections(torch.zeros(0, 2, dtype=torch.int64), torch.zeros(0, 2, 3, dtype=torch.int64))

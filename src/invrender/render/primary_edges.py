@@ -7,9 +7,17 @@ import math
 
 import torch
 
-from ..vecmath import ray_plane
+from ..vecmath import dot, normalize, ray_plane
 from .direct import shade
-from .edges import EdgeSamples, candidate_edges, inside_image, stratified_pick, turned_normal, view_vertices
+from .edges import (
+    EdgeSamples,
+    candidate_edges,
+    inside_image,
+    stratified_pick,
+    third_vertex,
+    turned_normal,
+    view_vertices,
+)
 from .intersections import self_intersections
 from .world import World, camera_rays, project, trace
 
@@ -126,8 +134,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     # the point of the edge line closest to the ray: X_e = o + s_e d
     u = P1 - P0
     w0 = o - P0
-    a_, b_, c_ = (d * d).sum(-1), (d * u).sum(-1), (u * u).sum(-1)
-    d_, e_ = (d * w0).sum(-1), (u * w0).sum(-1)
+    a_, b_, c_ = dot(d, d), dot(d, u), dot(u, u)
+    d_, e_ = dot(d, w0), dot(u, w0)
     den = (a_ * c_ - b_ * b_).clamp_min(1e-30)
     s_e = (b_ * e_ - c_ * d_) / den
     s_hit, obj_hit, prim_hit = trace(world, b, o, d)
@@ -145,7 +153,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     for c in range(K):
         f = F[:, c].clamp_min(0)
         tri = V[faces[f]]
-        third = (tri.sum(1) - P0 - P1)
+        third = third_vertex(tri, P0, P1)
         p3, _ = project(world, b, third)
         side = torch.sign(((p3 - x) * n).sum(-1))
         side = torch.where(F[:, c] >= 0, side, torch.zeros_like(side))
@@ -160,8 +168,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
             # shadow ray would start on the contact of two faces (a concave crease, a part sunk into another)
             # and see neither side's light, and an image-plane offset would slide far along a face seen edge-on
             toward = o + torch.where(torch.isfinite(s_f), s_f, torch.zeros_like(s_f))[:, None] * dp - X_e
-            X_n = X_e + toward / toward.norm(dim=-1, keepdim=True).clamp_min(1e-30) * (4 * world.ray_eps)
-            shade_dir[(c, sigma)] = (X_n - o) / (X_n - o).norm(dim=-1, keepdim=True)
+            X_n = X_e + normalize(toward) * (4 * world.ray_eps)
+            shade_dir[(c, sigma)] = normalize(X_n - o)
         depth.append(depth_c)
     L_side = []
     for sigma in (-1.0, 1.0):

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import torch
 
-from ..vecmath import ray_plane
+from ..vecmath import dot, normalize, ray_plane
 from .direct import shade
-from .edges import EdgeSamples, candidate_edges, facing, stratified_pick, turned_normal, view_vertices
+from .edges import EdgeSamples, candidate_edges, facing, stratified_pick, third_vertex, turned_normal, view_vertices
 from .interaction import ray_triangle
 from .intersections import self_intersections
 from .world import World, camera_rays, occluded, project, trace
@@ -79,8 +79,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
     with torch.no_grad():
         qd = q.detach()
         if kind == "point":
-            w = qd - params["position"].detach()
-            w = w / w.norm(dim=-1, keepdim=True)
+            w = normalize(qd - params["position"].detach())
         else:
             w = (params["direction"] / params["direction"].norm()).detach().expand_as(qd)
         eps = world.ray_eps
@@ -110,13 +109,13 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
             nr = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).detach()
             e3 = (P1[ridx] - P0[ridx]).detach()
             dd = dirn.detach()
-            denom = (nr * dd).sum(-1, keepdim=True)
+            denom = dot(nr, dd)[:, None]
             denom = torch.where(denom.abs() < 1e-30, torch.full_like(denom, 1e-30), denom)
             if kind == "point":
                 sig = sr.detach()[:, None]
-                dy = sig * e3 - sig * (nr * e3).sum(-1, keepdim=True) / denom * dd
+                dy = sig * e3 - sig * dot(nr, e3)[:, None] / denom * dd
             else:
-                dy = e3 - (nr * e3).sum(-1, keepdim=True) / denom * dd
+                dy = e3 - dot(nr, e3)[:, None] / denom * dd
             dx = _project_jacobian(world, bv[ridx], y.detach(), dy)
             ok = (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
                                                                                   qd[ridx])
@@ -130,7 +129,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         faces = world.objects[j].faces
         V = view_vertices(world, j, b).detach()
         # the faces' third vertices: where the edge's faces lie (meaningless for an intersection curve)
-        thirds = [V[faces[F[k, c].clamp_min(0)]].sum(1) - P0[k].detach() - P1[k].detach() for c in range(2)]
+        thirds = [third_vertex(V[faces[F[k, c].clamp_min(0)]], P0[k].detach(), P1[k].detach()) for c in range(2)]
         dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], thirds, F[k, 1] >= 0, implicit[k],
                           tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
@@ -160,7 +159,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, 
         w = (params["direction"] / params["direction"].norm()).detach().expand_as(q)
         dist_l = None
     across = torch.linalg.cross(edge, w)
-    across = across / across.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    across = normalize(across)
     nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
 
     def screen_side(p):
@@ -188,7 +187,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, 
     second = two_faces & (offsets[1].abs() > offsets[0].abs())
     shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
     third = torch.where(second[:, None], thirds[1], thirds[0])
-    away = -torch.sign(((third - q) * across).sum(-1, keepdim=True))
+    away = -torch.sign(dot(third - q, across)[:, None])
     lit_mesh = -shadow_side * free(away)
     # intersection curves: the side whose path alone is free
     side_plus = torch.sign(screen_side(q + across * (1e-3 * world.extent)))
@@ -209,7 +208,7 @@ def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Ten
     u = d / dist[:, None]
     s, _, _ = trace(world, b, C, u)
     seen = (s - dist).abs() <= 1e-3 * dist + 4 * world.ray_eps
-    along = ((q - C) * u).sum(-1)
+    along = dot(q - C, u)
     miss = (q - C - along[:, None] * u).norm(dim=-1)  # distance of q from the camera ray
     return seen & ~((along > 0) & (along < dist) & (miss < 0.25 / world.fx[b] * along))
 
