@@ -682,6 +682,15 @@ def test_pixel_samples_are_stratified_and_uniform():
     assert float((coverage - x.reshape(n_pix, spp)[:, 0]).abs().max()) <= 2 / spp + 1e-9
 
 
+def test_scene_with_pose_replaces_one_object_and_leaves_the_scene():
+    scene = tiny_scene()
+    moved = scene.with_pose(0, ir.Pose(translation=torch.tensor([0.3, 0.0, 0.0])))
+    assert moved is not scene and moved.objects[0].mesh is scene.objects[0].mesh
+    assert moved.lights == scene.lights and moved.camera is scene.camera
+    assert torch.equal(moved.objects[0].pose.translation, torch.tensor([0.3, 0.0, 0.0]))
+    assert not torch.equal(scene.objects[0].pose.translation, moved.objects[0].pose.translation)
+
+
 def test_batched_pose_matches_separate_renders():
     tb = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, -0.3, 0.5]])
     batched = ir.render(tiny_scene(translation=tb), spp=2, seed=3)

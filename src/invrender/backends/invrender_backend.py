@@ -63,10 +63,7 @@ class InvrenderBackend:
 
     def scene_at(self, poses: Pose | Sequence[Pose]) -> Scene:
         """A copy of the scene with the moving object at the B poses (a batched pose): renders [B, H, W, 3]."""
-        obj = self.object
-        objects = list(self.scene.objects)
-        objects[self.object_index] = Object(obj.mesh, obj.material, stack_poses(poses, obj.mesh.vertices.dtype))
-        return Scene(objects, self.scene.lights, self.scene.camera)
+        return self.scene.with_pose(self.object_index, stack_poses(poses, self.object.mesh.vertices.dtype))
 
     def render(self, poses: Pose | Sequence[Pose]) -> torch.Tensor:
         """Linear radiance images [B, H, W, 3] float32, one per pose, from one batched ir.render call."""

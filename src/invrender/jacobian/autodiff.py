@@ -24,7 +24,7 @@ import torch
 
 from ..render.derivatives import render_derivatives
 from ..scene.pose import Pose, Rotation, hat
-from ..scene.scene import Object, Scene
+from ..scene.scene import Scene
 from .base import JacobianEstimate, JacobianSource, check_f0
 
 if TYPE_CHECKING:
@@ -75,12 +75,9 @@ class AutodiffJacobian(JacobianSource):
         """The scene with the moving object at the single pose x, its rotation held as a matrix."""
         if not isinstance(x, Pose) or x.batch_size is not None:
             raise ValueError(f"x: expected a single (unbatched) ir.Pose, got {x!r:.80}")
-        obj = self.scene.objects[self.object_index]
-        dtype = obj.mesh.vertices.dtype
+        dtype = self.scene.objects[self.object_index].mesh.vertices.dtype
         pose = Pose(Rotation("matrix", x.R.detach().to(dtype)), x.translation.detach().to(dtype))
-        objects = list(self.scene.objects)
-        objects[self.object_index] = Object(obj.mesh, obj.material, pose)
-        return Scene(objects, self.scene.lights, self.scene.camera)
+        return self.scene.with_pose(self.object_index, pose)
 
     def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
         check_f0(f0)

@@ -74,6 +74,14 @@ class Scene:
             raise ValueError(f"scene: the batch sizes of the cameras and object poses differ: {sorted(sizes)}")
         return sizes.pop() if sizes else 1
 
+    def with_pose(self, index: int, pose: Pose) -> Scene:
+        """A new scene in which objects[index] (same mesh and material) stands at `pose` (single or batched);
+        the other objects, the lights and the camera are shared, and this scene is left as it is."""
+        objects = list(self.objects)
+        obj = objects[index]
+        objects[index] = Object(obj.mesh, obj.material, pose)
+        return Scene(objects, self.lights, self.camera)
+
     def parameters(self) -> dict[str, torch.Tensor]:
         """Every differentiable tensor of the scene by name, e.g. "objects.0.pose.translation"."""
         out: dict[str, torch.Tensor] = {}
