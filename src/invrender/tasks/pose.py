@@ -44,6 +44,7 @@ from ..scene.mesh import Mesh
 from ..scene.pose import Pose, so3_log
 
 JACOBIANS = ("lstsq", "central", "learned", "autodiff")
+DESIGNS = ("symmetric", "axes", "random")  # the PerturbationDesign kinds that need only step sizes
 
 
 @dataclass
@@ -206,8 +207,8 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
         raise ValueError(f"init: expected a single ir.Pose, got {init_pose!r:.80}")
     if truth is not None and not isinstance(truth, Pose):
         raise ValueError(f"truth: expected an ir.Pose or None, got {type(truth).__name__}")
-    if design not in ("symmetric", "axes", "random"):
-        raise ValueError(f"design: expected 'symmetric', 'axes' or 'random', got {design!r}")
+    if design not in DESIGNS:
+        raise ValueError(f"design: expected one of {DESIGNS}, got {design!r}")
     if not (step_px > 0 and eps_px > 0):
         raise ValueError(f"step_px, eps_px: expected > 0, got {step_px}, {eps_px}")
     image = check_reference(reference_image, backend)

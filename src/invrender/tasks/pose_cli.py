@@ -28,7 +28,7 @@ from ..scene.material import Diffuse
 from ..scene.mesh import Mesh, load_mesh
 from ..scene.pose import Pose
 from ..scene.scene import Object, Scene
-from .pose import JACOBIANS, PoseResult, estimate_pose, render_pose
+from .pose import DESIGNS, JACOBIANS, PoseResult, estimate_pose, render_pose
 
 BACKENDS = ("invrender", "mitsuba")
 
@@ -189,7 +189,7 @@ def add_pose_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--max-iters", type=int, default=20, help="LM trial steps per pyramid level")
     parser.add_argument("--total-iters", type=int, default=None,
                         help="LM trial steps over all pyramid levels (default: no budget beyond --max-iters)")
-    parser.add_argument("--design", default="symmetric", choices=("symmetric", "axes", "random"),
+    parser.add_argument("--design", default="symmetric", choices=DESIGNS,
                         help="perturbation design of the lstsq / learned Jacobians")
     parser.add_argument("--spp", type=int, default=16, help="samples per pixel of the renders")
     parser.add_argument("--seed", type=int, default=0, help="render seed (common random numbers)")
