@@ -193,3 +193,28 @@ def test_batched_views_share_random_numbers_and_gradients():
         assert torch.allclose(single, batch[k].detach(), atol=1e-5)
         single.sum().backward()
         assert torch.allclose(tk.grad, ts.grad[k], rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["objects.0.pose.translation", "camera.fx"])
+def test_forward_mode_derivative_images_agree_with_the_reverse_pass(name):
+    """render_derivatives (forward mode, with the interior pass restricted to the samples a pose direction can
+    change) against the reverse pass on the same samples: sum_p w_p dI_p/dtheta = d(w . I)/dtheta, at float
+    precision; a forward record of the scene replays to the same derivatives."""
+    scene = sphere_on_backdrop(24, 24)
+    P = scene.parameters()
+    theta = P[name]
+    v = torch.zeros_like(theta)
+    v.view(-1)[0] = 1.0
+    w = torch.rand(24, 24, 3, generator=torch.Generator().manual_seed(0))
+    theta.requires_grad_(True)
+    (ir.render(scene, spp=4, seed=5) * w).sum().backward()
+    theta.requires_grad_(False)
+    reverse = float(theta.grad.view(-1)[0])
+    image, dI = ir.render_derivatives(scene, [{name: v}], spp=4, seed=5)
+    assert torch.allclose(image, ir.render(scene, spp=4, seed=5))
+    assert float((dI[0] * w).sum()) == pytest.approx(reverse, rel=1e-4, abs=1e-3)
+    image2, dI2 = ir.render_derivatives(scene, [{name: v}], spp=4, seed=5,
+                                        forward=ir.forward_record(scene, spp=4, seed=5))
+    assert torch.equal(image2, image) and torch.allclose(dI2, dI)
+    with pytest.raises(ValueError, match="forward: recorded with spp=4"):
+        ir.render_derivatives(scene, [{name: v}], spp=8, seed=5, forward=ir.forward_record(scene, spp=4, seed=5))

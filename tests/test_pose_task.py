@@ -61,6 +61,17 @@ def test_backend_renders_a_batch_in_one_call_with_common_random_numbers(mesh):
         InvrenderBackend(make_scene(mesh, 32), object_index=2)
 
 
+def test_backend_keeps_the_forward_pass_of_its_last_single_pose_render(mesh):
+    backend = InvrenderBackend(make_scene(mesh, 32), spp=2, seed=3)
+    x = start()
+    image = backend.render(x)
+    record = backend.record_at(x)
+    assert record is not None and torch.equal(record.image, image)
+    assert backend.record_at(TRUTH) is None                                   # another pose
+    backend.render([x, TRUTH])
+    assert backend.record_at(x) is None                                       # a batch is not kept
+
+
 def test_lm_with_lstsq_recovers_a_small_perturbation(mesh):
     """2° / 2 % of the range off -> below 0.2° and 1 % in at most 10 iterations; the target is an independent
     (other seed, more samples) render of the hidden pose."""

@@ -15,6 +15,6 @@ __all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", 
 
 from .diagnostics.gradcheck import gradcheck  # noqa: E402
 from .render.derivatives import render_derivatives  # noqa: E402
-from .render.render import render  # noqa: E402
+from .render.render import forward_record, render  # noqa: E402
 
-__all__ += ["gradcheck", "render", "render_derivatives"]
+__all__ += ["forward_record", "gradcheck", "render", "render_derivatives"]

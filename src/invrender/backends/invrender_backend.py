@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..render.render import render
+from ..render.render import ForwardRecord, forward_record
 from ..scene.camera import Camera
 from ..scene.pose import Pose, Rotation
 from ..scene.scene import Object, Scene
@@ -28,8 +28,11 @@ class InvrenderBackend:
     camera has identity extrinsics) and renders all B views in one batched ir.render call, with `spp` samples
     per pixel and the same `seed` for every call: common random numbers, so that the difference of two
     renders is the effect of the pose change and not Monte Carlo noise. The other objects, the lights and
-    the camera stay as in `scene`, which is not modified.
+    the camera stay as in `scene`, which is not modified. The forward pass of the last single-pose render is
+    kept (`record_at`), so that an exact Jacobian at the pose a solver just accepted replays it.
     """
+
+    MAX_KEPT_SAMPLES = 1 << 22  # a record costs 6 bytes per camera sample
 
     def __init__(self, scene: Scene, object_index: int = 0, spp: int = 8, seed: int = 0):
         if not isinstance(scene, Scene):
@@ -43,6 +46,7 @@ class InvrenderBackend:
         if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
             raise ValueError(f"seed: expected a non-negative integer, got {seed!r}")
         self.scene, self.object_index, self.spp, self.seed = scene, object_index, spp, seed
+        self._last: tuple[Pose, ForwardRecord] | None = None
 
     @property
     def width(self) -> int:
@@ -67,5 +71,18 @@ class InvrenderBackend:
 
     def render(self, poses: Pose | Sequence[Pose]) -> torch.Tensor:
         """Linear radiance images [B, H, W, 3] float32, one per pose, from one batched ir.render call."""
-        with torch.no_grad():
-            return render(self.scene_at(poses), spp=self.spp, seed=self.seed).detach()
+        pose = stack_poses(poses, self.object.mesh.vertices.dtype)
+        record = forward_record(self.scene_at(pose), spp=self.spp, seed=self.seed)
+        kept = pose.batch_size == 1 and record.samples <= self.MAX_KEPT_SAMPLES
+        self._last = (pose, record) if kept else None
+        return record.image
+
+    def record_at(self, pose: Pose) -> ForwardRecord | None:
+        """The forward pass of the last render if it was of the single pose `pose` (same values), else None."""
+        if self._last is None or not isinstance(pose, Pose) or pose.batch_size is not None:
+            return None
+        last, record = self._last
+        dtype = last.translation.dtype
+        same = (torch.equal(last.R[0], pose.R.detach().to(dtype))
+                and torch.equal(last.translation[0], pose.translation.detach().to(dtype)))
+        return record if same else None

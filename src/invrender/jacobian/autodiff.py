@@ -18,11 +18,13 @@ tangent batch is the K derivative images (each image of a batch is featurised on
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from ..render.derivatives import render_derivatives
+from ..render.render import ForwardRecord
 from ..scene.pose import Pose, Rotation, hat
 from ..scene.scene import Scene
 from .base import JacobianEstimate, JacobianSource, check_f0
@@ -56,11 +58,15 @@ class AutodiffJacobian(JacobianSource):
         is replaced by x at each call. features: the problem's extractor (the same object, so that it is
         linearised at x as the problem is); it must be torch-differentiable (`features.differentiable`).
     spp, seed: the render's samples per pixel and seed (the problem's own, for the same image noise).
+    forward_records: where to look for a forward pass already rendered at x with this spp and seed, e.g.
+        `InvrenderBackend.record_at` (the solver's trial render at the pose it just accepted), replayed instead of
+        rendering the image once more.
     `renders` counts one differentiable render pass per call (the K derivative images come with it).
     """
 
     def __init__(self, scene: Scene, features: Features, object_index: int = 0, spp: int = 8, seed: int = 0,
-                 boundary: bool = True, boundary_samples: int | None = None):
+                 boundary: bool = True, boundary_samples: int | None = None,
+                 forward_records: Callable[[Pose], ForwardRecord | None] | None = None):
         if not isinstance(scene, Scene):
             raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
         if not isinstance(object_index, int) or not 0 <= object_index < len(scene.objects):
@@ -70,6 +76,7 @@ class AutodiffJacobian(JacobianSource):
                              "Jacobian needs dense features (intensity, rgb, gradient, edge_distance, mobilenet_v2)")
         self.scene, self.features, self.object_index = scene, features, object_index
         self.spp, self.seed, self.boundary, self.boundary_samples = spp, seed, boundary, boundary_samples
+        self.forward_records = forward_records
 
     def scene_at(self, x: Pose) -> Scene:
         """The scene with the moving object at the single pose x, its rotation held as a matrix."""
@@ -84,9 +91,10 @@ class AutodiffJacobian(JacobianSource):
         if problem.num_params != 6:
             raise ValueError(f"problem: expected a pose problem with 6 DoF, got {problem.num_params}")
         scene = self.scene_at(x)
+        forward = None if self.forward_records is None else self.forward_records(x)
         image, d_images = render_derivatives(scene, pose_directions(scene, self.object_index), spp=self.spp,
                                              seed=self.seed, boundary=self.boundary,
-                                             boundary_samples=self.boundary_samples)
+                                             boundary_samples=self.boundary_samples, forward=forward)
         K = d_images.shape[0]
         primal = image.detach().expand(K, *image.shape).contiguous()    # [K, H, W, 3]
         _, df = torch.func.jvp(self.features, (primal,), (d_images.detach().to(primal.dtype),))   # [K, M]

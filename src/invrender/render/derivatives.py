@@ -14,18 +14,22 @@ import torch.autograd.forward_ad as fwAD
 
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
-from .render import forward_pass, make_job
+from .render import ForwardRecord, RenderJob, forward_pass, make_job
+from .world import World
 
 
 def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], spp: int = 16, seed: int = 0,
                        boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
-                       boundary_samples: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                       boundary_samples: int | None = None, forward: ForwardRecord | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """The image I(theta) and its directional derivatives dI/dtheta . v_k.
 
     directions: K dicts {parameter name (see Scene.parameters()) -> tangent tensor of that parameter's shape};
     parameters a direction leaves out do not move. Returns (image [..., H, W, 3], d_images [K, ..., H, W, 3]),
     the leading view dim present as in ir.render. Interior and (with `boundary`) boundary terms are included;
-    same samples as ir.render(scene, spp=spp, seed=seed).
+    same samples as ir.render(scene, spp=spp, seed=seed). forward: a `forward_record` of this same scene at the
+    same parameter values, spp, seed and chunk_size (e.g. the solver's last trial render), replayed instead of
+    rendering the image again.
     """
     if not isinstance(directions, (list, tuple)) or not all(isinstance(d, dict) for d in directions):
         raise ValueError("directions: expected a list of {parameter name: tangent tensor} dicts")
@@ -41,17 +45,26 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
     camera = scene.cameras[0]
     if directions and scene.batch_size * camera.height * camera.width * spp <= 4 * chunk_size:
         job.sample_memo = {}  # the 1 + K passes replay the same samples: draw them once (at most 4 chunks kept)
-    image = forward_pass(job, P)
+    if forward is None:
+        image = forward_pass(job, P)
+    else:
+        if (forward.spp, forward.seed, forward.chunk) != (spp, seed, job.chunk):
+            raise ValueError(f"forward: recorded with spp={forward.spp}, seed={forward.seed}, chunk_size="
+                             f"{forward.chunk}; this call asks for spp={spp}, seed={seed}, chunk_size={job.chunk}")
+        B = scene.batch_size
+        if tuple(forward.image.shape) != (B, camera.height, camera.width, 3):
+            raise ValueError(f"forward: a record of images {list(forward.image.shape)}, this scene renders "
+                             f"{[B, camera.height, camera.width, 3]}")
+        image, job.cache = forward.image, forward.cache
     out = []
     for d in directions:
+        moved = _moved_objects(d)
         with fwAD.dual_level():
             Pd = {n: fwAD.make_dual(P[n], d[n].to(P[n].dtype)) if n in d else P[n] for n in P}
             world = job.world(Pd)
             dI = torch.zeros(world.B * world.H * world.W, 3)
-            moved = _moved_objects(d)
-            for (i0, i1), cached in zip(job.chunks(world), job.cache):
-                i, b, pix, px = job.samples(world, i0, i1)
-                L, _, _ = job.radiance(world, i, b, px, cached, objects=moved)
+            for i, b, pix, px, cached in _replay_inputs(job, world, moved):
+                L, _, _ = job.radiance(world, i, b, px, cached)
                 tangent = fwAD.unpack_dual(L).tangent
                 if tangent is not None:
                     dI.index_add_(0, pix, tangent / job.spp)
@@ -65,12 +78,32 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
     return image, d_images
 
 
-def _moved_objects(direction: dict[str, torch.Tensor]) -> set[int] | None:
+def _moved_objects(direction: dict[str, torch.Tensor]) -> tuple[int, ...] | None:
     """The objects whose own radiance can change along `direction` (None: any, when it moves a camera or a
     light); the others change only through visibility, which the boundary terms carry."""
     if any(not name.startswith("objects.") for name in direction):
         return None
-    return {int(name.split(".")[1]) for name in direction}
+    return tuple(sorted({int(name.split(".")[1]) for name in direction}))
+
+
+def _replay_inputs(job: RenderJob, world: World, moved: tuple[int, ...] | None):
+    """Per chunk of the forward pass: the counters, views, pixels, image points and replay record (i, b, pix, px,
+    cached) of the samples whose camera ray hit one of the `moved` objects (all samples for None). Along a
+    direction that moves only those objects, every other sample's integrand is constant (a change of its
+    visibility is a boundary term), so the interior pass skips it. Kept in job.sample_memo when there is one."""
+    memo = job.sample_memo
+    for (i0, i1), cached in zip(job.chunks(world), job.cache):
+        if memo is not None and (i0, i1, moved) in memo:
+            yield memo[(i0, i1, moved)]
+            continue
+        i, b, pix, px = job.samples(world, i0, i1)
+        if moved is not None:
+            keep = torch.isin(cached[0], torch.tensor(moved, dtype=cached[0].dtype)).nonzero()[:, 0]
+            i, b, pix, px = i[keep], b[keep], pix[keep], px[keep]
+            cached = tuple(c[keep] for c in cached)
+        if memo is not None:
+            memo[(i0, i1, moved)] = i, b, pix, px, cached
+        yield i, b, pix, px, cached
 
 
 def _add_boundary_derivatives(job, P: dict[str, torch.Tensor], directions: list[dict[str, torch.Tensor]],

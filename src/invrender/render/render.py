@@ -41,7 +41,7 @@ class RenderJob:
     boundary_samples: int | None
     cache: list = field(default_factory=list)
     aov_out: dict = field(default_factory=dict)
-    sample_memo: dict | None = None  # (i0, i1) -> samples(), kept while a caller replays the chunks many times
+    sample_memo: dict | None = None  # (i0, i1[, subset]) -> samples, kept while a caller replays the chunks many times
 
     def world(self, P: dict[str, torch.Tensor]) -> World:
         return build_world(self.scene, P, self.backend)
@@ -71,16 +71,15 @@ class RenderJob:
             self.sample_memo[(i0, i1)] = out
         return out
 
-    def radiance(self, world: World, i, b, px, cached=None, objects: set[int] | None = None):
+    def radiance(self, world: World, i, b, px, cached=None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed."""
         o, d = camera_rays(world, b, px)
-        return self.radiance_from(world, i, b, o, d, self.seed, cached, objects)
+        return self.radiance_from(world, i, b, o, d, self.seed, cached)
 
-    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, objects: set[int] | None = None):
+    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None):
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
-        (object, primitive, visibility bits) and the surface interactions by object. With `objects`, only
-        the hits of those objects are shaded (the others are left 0: a derivative pass that moves nothing else)."""
+        (object, primitive, visibility bits) and the surface interactions by object."""
         if cached is None:
             _, obj, prim = trace(world, b, o, d)
         else:
@@ -90,7 +89,7 @@ class RenderJob:
         surfaces = {}
         for j in range(len(world.objects)):
             idx = (obj == j).nonzero()[:, 0]
-            if idx.numel() == 0 or (objects is not None and j not in objects):
+            if idx.numel() == 0:
                 continue
             Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], seed,
                               None if cached is None else cached[2][idx])
@@ -149,6 +148,34 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
             v = torch.where(acc["mask"] > 0, v / acc["mask"].clamp_min(1e-12), v)
         job.aov_out[k] = v.reshape(*shape, v.shape[-1])
     return img.reshape(*shape, 3)
+
+
+@dataclass(frozen=True)
+class ForwardRecord:
+    """A finished forward pass that a derivative pass of the same scene can replay instead of rendering again:
+    the image [B, H, W, 3], the replay record per chunk (object, primitive, visibility bits of every sample)
+    and the sampling it was made with."""
+
+    image: torch.Tensor
+    cache: list
+    spp: int
+    seed: int
+    chunk: int
+
+    @property
+    def samples(self) -> int:
+        """Camera samples of the pass, B H W spp."""
+        B, H, W, _ = self.image.shape
+        return B * H * W * self.spp
+
+
+def forward_record(scene: Scene, spp: int = 16, seed: int = 0, backend: str = "auto",
+                   chunk_size: int = 1 << 20) -> ForwardRecord:
+    """Render `scene` without an autograd graph (the same image as ir.render(scene, spp=spp, seed=seed), with a
+    leading view dim [B, H, W, 3] always) and keep what `render_derivatives(..., forward=...)` replays."""
+    job = make_job(scene, "direct", spp, seed, (), False, backend, chunk_size, None)
+    image = forward_pass(job, {k: v.detach() for k, v in scene.parameters().items()})
+    return ForwardRecord(image, job.cache, spp, seed, job.chunk)
 
 
 class _Render(torch.autograd.Function):

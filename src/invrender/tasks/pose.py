@@ -159,7 +159,8 @@ def _source(kind: str, steps: torch.Tensor, backend: RendererBackend, features: 
     if not isinstance(backend, InvrenderBackend):
         raise ValueError(f"jacobian: 'autodiff' needs the invrender backend (exact render derivatives), got "
                          f"{type(backend).__name__}")
-    return AutodiffJacobian(backend.scene, features, backend.object_index, backend.spp, backend.seed)
+    return AutodiffJacobian(backend.scene, features, backend.object_index, backend.spp, backend.seed,
+                            forward_records=backend.record_at)
 
 
 # ---- the task ---------------------------------------------------------------------------------------------
