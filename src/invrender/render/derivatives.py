@@ -14,8 +14,7 @@ import torch.autograd.forward_ad as fwAD
 
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
-from .render import ForwardRecord, RenderJob, forward_pass, make_job
-from .world import World
+from .render import ForwardRecord, forward_pass, make_job, moved_objects
 
 
 def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], spp: int = 16, seed: int = 0,
@@ -58,12 +57,12 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
         image, job.cache = forward.image, forward.cache
     out = []
     for d in directions:
-        moved = _moved_objects(d)
+        moved = moved_objects(d)
         with fwAD.dual_level():
             Pd = {n: fwAD.make_dual(P[n], d[n].to(P[n].dtype)) if n in d else P[n] for n in P}
             world = job.world(Pd)
             dI = torch.zeros(world.B * world.H * world.W, 3)
-            for i, b, pix, px, cached in _replay_inputs(job, world, moved):
+            for i, b, pix, px, cached in job.replay_inputs(world, moved):
                 L, _, _ = job.radiance(world, i, b, px, cached)
                 tangent = fwAD.unpack_dual(L).tangent
                 if tangent is not None:
@@ -76,34 +75,6 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
     if scene.batch_size == 1 and not scene.batched:
         return image[0], d_images[:, 0]
     return image, d_images
-
-
-def _moved_objects(direction: dict[str, torch.Tensor]) -> tuple[int, ...] | None:
-    """The objects whose own radiance can change along `direction` (None: any, when it moves a camera or a
-    light); the others change only through visibility, which the boundary terms carry."""
-    if any(not name.startswith("objects.") for name in direction):
-        return None
-    return tuple(sorted({int(name.split(".")[1]) for name in direction}))
-
-
-def _replay_inputs(job: RenderJob, world: World, moved: tuple[int, ...] | None):
-    """Per chunk of the forward pass: the counters, views, pixels, image points and replay record (i, b, pix, px,
-    cached) of the samples whose camera ray hit one of the `moved` objects (all samples for None). Along a
-    direction that moves only those objects, every other sample's integrand is constant (a change of its
-    visibility is a boundary term), so the interior pass skips it. Kept in job.sample_memo when there is one."""
-    memo = job.sample_memo
-    for (i0, i1), cached in zip(job.chunks(world), job.cache):
-        if memo is not None and (i0, i1, moved) in memo:
-            yield memo[(i0, i1, moved)]
-            continue
-        i, b, pix, px = job.samples(world, i0, i1)
-        if moved is not None:
-            keep = torch.isin(cached[0], torch.tensor(moved, dtype=cached[0].dtype)).nonzero()[:, 0]
-            i, b, pix, px = i[keep], b[keep], pix[keep], px[keep]
-            cached = tuple(c[keep] for c in cached)
-        if memo is not None:
-            memo[(i0, i1, moved)] = i, b, pix, px, cached
-        yield i, b, pix, px, cached
 
 
 def _add_boundary_derivatives(job, P: dict[str, torch.Tensor], directions: list[dict[str, torch.Tensor]],

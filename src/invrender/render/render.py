@@ -71,6 +71,25 @@ class RenderJob:
             self.sample_memo[(i0, i1)] = out
         return out
 
+    def replay_inputs(self, world: World, moved: tuple[int, ...] | None):
+        """Per chunk of the forward pass: the counters, views, pixels, image points and replay record (i, b, pix,
+        px, cached) of the samples whose camera ray hit one of the `moved` objects (all samples for None). When
+        only those objects' parameters move, every other sample's integrand is constant (a change of its
+        visibility is a boundary term), so an interior replay skips it. Kept in sample_memo when there is one."""
+        memo = self.sample_memo
+        for (i0, i1), cached in zip(self.chunks(world), self.cache):
+            if memo is not None and (i0, i1, moved) in memo:
+                yield memo[(i0, i1, moved)]
+                continue
+            i, b, pix, px = self.samples(world, i0, i1)
+            if moved is not None:
+                keep = torch.isin(cached[0], torch.tensor(moved, dtype=cached[0].dtype)).nonzero()[:, 0]
+                i, b, pix, px = i[keep], b[keep], pix[keep], px[keep]
+                cached = tuple(c[keep] for c in cached)
+            if memo is not None:
+                memo[(i0, i1, moved)] = i, b, pix, px, cached
+            yield i, b, pix, px, cached
+
     def radiance(self, world: World, i, b, px, cached=None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed."""
@@ -97,6 +116,14 @@ class RenderJob:
             vis[idx] = vj
             surfaces[j] = (idx, S)
         return L, (obj.to(torch.int8), prim.to(torch.int32), vis), surfaces
+
+
+def moved_objects(names) -> tuple[int, ...] | None:
+    """The objects whose own integrand depends on the parameters `names` (None: any, when a camera or a light is
+    among them); the other objects' samples change only through visibility, which the boundary terms carry."""
+    if any(not name.startswith("objects.") for name in names):
+        return None
+    return tuple(sorted({int(name.split(".")[1]) for name in names}))
 
 
 def _aov_accumulate(job: RenderJob, world: World, acc: dict, pix, obj, prim, surfaces, i):
@@ -207,8 +234,8 @@ class _Render(torch.autograd.Function):
                         if gk is not None:
                             grads[k] += gk
 
-            for (i0, i1), cached in zip(job.chunks(world), job.cache):
-                i, b, pix, px = job.samples(world, i0, i1)
+            moved = moved_objects([n for n, need in zip(job.names, needs) if need])
+            for i, b, pix, px, cached in job.replay_inputs(world, moved):
                 L, _, _ = job.radiance(world, i, b, px, cached)
                 accumulate((L * g[pix]).sum() / job.spp)
             if job.boundary:
