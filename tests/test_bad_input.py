@@ -406,4 +406,4 @@ def test_render_does_not_modify_inputs():
     for leaf in (mesh.vertices, t, w, albedo, pos):
         assert leaf.grad is not None and torch.isfinite(leaf.grad).all()
     # a second render of the unchanged scene gives the same image: nothing hidden was mutated either
-    assert torch.equal(ir.render(s, spp=2, seed=0).detach(), out.image.detach())
+    assert torch.equal(ir.render(s, spp=2, seed=0, aovs=("depth", "mask")).image.detach(), out.image.detach())

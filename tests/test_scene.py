@@ -665,9 +665,9 @@ def test_pixel_samples_are_stratified_and_uniform():
     from invrender.render.sampling import pixel_samples
 
     spp, n_pix = 16, 4096
-    pixel = torch.arange(n_pix, dtype=torch.int32).repeat_interleave(spp)
-    s = torch.arange(spp, dtype=torch.int32).repeat(n_pix)
-    u, v = pixel_samples(3, pixel, s, spp)
+    u, v = pixel_samples(3, torch.arange(n_pix), spp)
+    assert u.shape == v.shape == (n_pix, spp)
+    u, v = u.reshape(-1), v.reshape(-1)
     assert float(u.min()) >= 0 and float(u.max()) < 1 and float(v.min()) >= 0 and float(v.max()) < 1
     for c in (u, v):   # uniform marginals over the pixels: each sixteenth of [0, 1) holds 1/16 of the samples
         counts = torch.bincount((c * spp).long(), minlength=spp).double() / c.numel()

@@ -14,9 +14,10 @@ import torch
 
 
 class RayAccel(Protocol):
-    def intersect(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-        """o, d [N, 3] (object frame) -> (s [N] (inf on a miss), triangle index [N] int64 (-1 on a miss))."""
+    def intersect(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None,
+                  barycentrics: bool = False) -> tuple[torch.Tensor, ...]:
+        """o, d [N, 3] (object frame) -> (s [N] (inf on a miss), triangle index [N] int64 (-1 on a miss)), and
+        with `barycentrics` the hit's (b1, b2) [N, 2] too, x = (1 - b1 - b2) v0 + b1 v1 + b2 v2."""
         ...
 
     def occluded(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None) -> torch.Tensor:

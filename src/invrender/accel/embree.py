@@ -58,12 +58,16 @@ class EmbreeAccel:
             return [job(parts[0])]
         return list(_pool().map(job, parts))
 
-    def intersect(self, o, d, s_max=None):
+    def intersect(self, o, d, s_max=None, barycentrics=False):
         res = self._run(o, d, s_max, "INTERSECT")
         prim = torch.from_numpy(np.concatenate([r["primID"] for r in res]).astype(np.int64))
         s = torch.from_numpy(np.concatenate([r["tfar"] for r in res]))
         s = torch.where(prim >= 0, s, torch.full_like(s, float("inf")))
-        return s.to(o.device), prim.to(o.device)
+        if not barycentrics:
+            return s.to(o.device), prim.to(o.device)
+        b12 = torch.from_numpy(np.stack([np.concatenate([r["u"] for r in res]),
+                                         np.concatenate([r["v"] for r in res])], -1))
+        return s.to(o.device), prim.to(o.device), b12.to(o.device)
 
     def occluded(self, o, d, s_max=None):
         res = self._run(o, d, s_max, "OCCLUDED")

@@ -23,6 +23,7 @@ class BruteForceAccel:
         N, F = o.shape[0], self.v0.shape[0]
         s_best = torch.full((N,), float("inf"), dtype=o.dtype, device=o.device)
         i_best = torch.full((N,), -1, dtype=torch.int64, device=o.device)
+        b_best = torch.zeros(N, 2, dtype=o.dtype, device=o.device)
         limit = torch.full((N,), float("inf"), device=o.device) if s_max is None else torch.as_tensor(s_max)
         rows = max(1, self.block // max(F, 1))
         for a in range(0, N, rows):
@@ -40,10 +41,12 @@ class BruteForceAccel:
             smin, imin = s.min(1)
             s_best[a:a + rows] = smin
             i_best[a:a + rows] = torch.where(torch.isfinite(smin), imin, torch.full_like(imin, -1))
-        return s_best, i_best
+            b_best[a:a + rows] = torch.stack([b1, b2], -1).gather(1, imin[:, None, None].expand(-1, 1, 2))[:, 0]
+        return s_best, i_best, b_best
 
-    def intersect(self, o, d, s_max=None):
-        return self._nearest(o, d, s_max)
+    def intersect(self, o, d, s_max=None, barycentrics=False):
+        s, prim, b12 = self._nearest(o, d, s_max)
+        return (s, prim, b12) if barycentrics else (s, prim)
 
     def occluded(self, o, d, s_max=None):
         return self._nearest(o, d, s_max)[1] >= 0

@@ -36,15 +36,20 @@ class Surface:
     bary: torch.Tensor  # [N, 3]
 
 
-def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor) -> Surface:
-    """Re-evaluate the hits of rays (o, d) of views b with primitives prim of object j (differentiable)."""
+def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
+            hit: tuple[torch.Tensor, torch.Tensor] | None = None) -> Surface:
+    """Re-evaluate the hits of rays (o, d) of views b with primitives prim of object j (differentiable), or,
+    given the ray query's own `hit` (s [N], (b1, b2) [N, 2]), take them as found (a forward pass, no gradient)."""
     ow = world.objects[j]
-    tri = ow.triangles(b, prim)
-    s, b1, b2 = ray_triangle(o, d, tri)
+    if hit is None:
+        tri = ow.triangles(b, prim)
+        s, b1, b2 = ray_triangle(o, d, tri)
+        ng = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    else:
+        s, (b1, b2) = hit[0], hit[1].unbind(-1)
+        ng = ow.face_normals(b, prim)
     bary = torch.stack([1 - b1 - b2, b1, b2], -1)
     x = o + s[:, None] * d
-    ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    ng = normalize(ng)
     if ow.vertex_normals is None:
         ns = ng
     else:

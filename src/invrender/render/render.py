@@ -11,6 +11,8 @@ import torch
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from .direct import background, shade
+from .fused import shade_fused, supported
+from .interaction import surface
 from .sampling import pixel_samples
 from .world import World, build_world, camera_rays, project, trace
 
@@ -56,17 +58,21 @@ class RenderJob:
         of a chunk. Views of a batch share their random numbers: common random numbers across perturbed views."""
         if self.sample_memo is not None and (i0, i1) in self.sample_memo:
             return self.sample_memo[(i0, i1)]
-        HW = world.H * world.W
-        # int32 arithmetic where the counters fit (it is about twice as fast as int64 on a CPU)
-        g = torch.arange(i0, i1, dtype=torch.int32 if i1 < 2**31 else torch.int64)
-        pix = g // self.spp
-        s = g - pix * self.spp  # the sample's index within its pixel
-        b = pix // HW
-        p = pix - b * HW
-        i = p * self.spp + s  # the counter within the view: every view of a batch replays the same numbers
-        u, v = pixel_samples(self.seed, p, s, self.spp)
-        px = torch.stack([(p % world.W).to(torch.float32) + u, (p // world.W).to(torch.float32) + v], -1)
-        out = i, b.long(), pix.long(), px
+        HW, spp = world.H * world.W, self.spp
+        # the samples of whole pixels p0 .. p1 - 1 (over all views) on a [pixels, spp] grid, then cut to [i0, i1)
+        p0, p1 = i0 // spp, -(-i1 // spp)
+        pixels = torch.arange(p0, p1)
+        b_pix = pixels // HW
+        p_pix = pixels - b_pix * HW  # the pixel within its view: every view of a batch replays the same numbers
+        u, v = pixel_samples(self.seed, p_pix, spp)
+        x = (p_pix % world.W).to(torch.float32)[:, None] + u
+        y = (p_pix // world.W).to(torch.float32)[:, None] + v
+        cut = slice(i0 - p0 * spp, i1 - p0 * spp)
+        px = torch.stack([x.reshape(-1)[cut], y.reshape(-1)[cut]], -1)
+        i = (p_pix[:, None] * spp + torch.arange(spp)[None]).reshape(-1)[cut]  # the counter within the view
+        b = b_pix[:, None].expand(-1, spp).reshape(-1)[cut]
+        pix = pixels[:, None].expand(-1, spp).reshape(-1)[cut]
+        out = i, b, pix, px
         if self.sample_memo is not None:
             self.sample_memo[(i0, i1)] = out
         return out
@@ -94,28 +100,38 @@ class RenderJob:
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed."""
         o, d = camera_rays(world, b, px)
-        return self.radiance_from(world, i, b, o, d, self.seed, cached)
+        return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs))
 
-    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None):
+    def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, surfaces: bool = False,
+                      fused: bool = True):
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
-        (object, primitive, visibility bits) and the surface interactions by object."""
-        if cached is None:
-            _, obj, prim = trace(world, b, o, d)
+        (object, primitive, visibility bits) and the surface interactions by object (of every object shaded in
+        torch, and with `surfaces` of all). A forward pass (no `cached`) shades what it can with the compiled
+        loops of fused.py unless `fused` is False."""
+        if cached is None:  # a forward pass: shade the query's own hits (the replays re-evaluate them)
+            s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True)
         else:
             obj, prim = cached[0].to(torch.int64), cached[1].to(torch.int64)
         L = torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
         vis = torch.zeros(i.shape[0], len(world.lights), dtype=torch.bool)
-        surfaces = {}
+        interactions = {}
         for j in range(len(world.objects)):
             idx = (obj == j).nonzero()[:, 0]
             if idx.numel() == 0:
                 continue
-            Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], seed,
-                              None if cached is None else cached[2][idx])
+            if cached is None and fused and supported(world, j):
+                Lj, vj = shade_fused(world, j, idx, b, o, d, prim, s, b12)
+                if surfaces:
+                    interactions[j] = (idx, surface(world, j, b[idx], o[idx], d[idx], prim[idx],
+                                                    (s[idx], b12[idx])))
+            else:
+                Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], seed,
+                                  None if cached is None else cached[2][idx],
+                                  (s[idx], b12[idx]) if cached is None else None)
+                interactions[j] = (idx, S)
             L = L.index_copy(0, idx, Lj.to(L.dtype))
             vis[idx] = vj
-            surfaces[j] = (idx, S)
-        return L, (obj.to(torch.int8), prim.to(torch.int32), vis), surfaces
+        return L, (obj.to(torch.int8), prim.to(torch.int32), vis), interactions
 
 
 def moved_objects(names) -> tuple[int, ...] | None:

@@ -50,20 +50,15 @@ def radical_inverse2(n: int) -> torch.Tensor:
     return torch.tensor([int(f"{s:024b}"[::-1], 2) / (1 << 24) for s in range(n)], dtype=torch.float32)
 
 
-def pixel_samples(seed: int, pixel: torch.Tensor, s: torch.Tensor, spp: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stratified positions (u, v) in [0, 1)^2 of the samples s [N] (0 <= s < spp) of pixels `pixel` [N]: the
-    Hammersley set (s / spp, radical_inverse2(s)) shifted modulo 1 by one uniform offset per pixel (a
-    Cranley-Patterson rotation). Each sample is uniform over the pixel (unbiased), and together the spp samples
-    of a pixel cover it evenly: at an edge, coverage errors fall like 1/spp instead of 1/sqrt(spp). The offsets
-    are hashed once per distinct pixel of the batch, not once per sample."""
-    if pixel.numel() == 0:
-        return torch.zeros(0), torch.zeros(0)
-    lo, hi = int(pixel.min()), int(pixel.max())
-    ids = torch.arange(lo, hi + 1, dtype=pixel.dtype, device=pixel.device)
-    k = (pixel - lo).long()
-    du, dv = uniform(seed, ids, 0)[k], uniform(seed, ids, 1)[k]
-    u = s.to(torch.float32) * (1.0 / spp) + du
-    v = radical_inverse2(spp).to(pixel.device)[s.long()] + dv
+def pixel_samples(seed: int, pixel: torch.Tensor, spp: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stratified positions (u, v) [P, spp] in [0, 1)^2 of the spp samples of each pixel in `pixel` [P] (flat
+    index within its view): the Hammersley set (s / spp, radical_inverse2(s)) shifted modulo 1 by one uniform
+    offset per pixel (a Cranley-Patterson rotation). Each sample is uniform over the pixel (unbiased), and
+    together the spp samples of a pixel cover it evenly: at an edge, coverage errors fall like 1/spp instead of
+    1/sqrt(spp)."""
+    du, dv = uniform(seed, pixel, 0)[:, None], uniform(seed, pixel, 1)[:, None]
+    u = torch.arange(spp, dtype=torch.float32, device=pixel.device)[None] * (1.0 / spp) + du
+    v = radical_inverse2(spp).to(pixel.device)[None] + dv
     return u - torch.floor(u), v - torch.floor(v)
 
 

@@ -31,6 +31,7 @@ class ObjectWorld:
     faces: torch.Tensor
     accel: RayAccel
     world_vertices: torch.Tensor  # [Bp, V, 3], X = R X_o + t
+    _face_normals: torch.Tensor | None = None  # [F, 3] object frame, e1 x e2 (not unit), made on first use
 
     def view(self, b: torch.Tensor) -> torch.Tensor:
         """Index of the pose used by views b [N]."""
@@ -42,6 +43,29 @@ class ObjectWorld:
         if Vw.shape[0] == 1:
             return Vw[0][self.faces[prim]]
         return Vw[self.view(b)[:, None], self.faces[prim]]
+
+    @property
+    def object_face_normals(self) -> torch.Tensor:
+        """e1 x e2 [F, 3] of every face in the object frame (not unit, no gradient), made on first use."""
+        if self._face_normals is None:
+            tri = self.vertices.detach()[self.faces]
+            self._face_normals = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        return self._face_normals
+
+    @property
+    def cofactor(self) -> torch.Tensor:
+        """det(R) R^-1 [Bp, 3, 3] (no gradient): for row vectors n, n @ cofactor = (cof(R) n)^T, the map that
+        takes object-frame edge cross products to world-space ones for any invertible R (also a finite-difference
+        step off a rotation matrix)."""
+        R = self.R.detach()
+        return torch.linalg.inv(R) * torch.linalg.det(R).sign()[:, None, None]
+
+    def face_normals(self, b: torch.Tensor, prim: torch.Tensor) -> torch.Tensor:
+        """Unit geometric normals [N, 3] (world, winding order, no gradient) of primitives prim [N] in views b."""
+        cof = self.cofactor
+        n = self.object_face_normals[prim]
+        n = n @ cof[0] if cof.shape[0] == 1 else (n[:, None, :] @ cof[self.view(b)])[:, 0]
+        return normalize(n)
 
     def rotate(self, b: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
         """Object-frame vectors n [N, 3] of views b to world coordinates, R n."""
@@ -168,27 +192,32 @@ def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tenso
 
 
 @torch.no_grad()
-def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
-          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Nearest hit of rays (world frame) of views b over all objects -> (s [N], object [N] (-1: miss), prim [N])."""
+def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None,
+          barycentrics: bool = False) -> tuple[torch.Tensor, ...]:
+    """Nearest hit of rays (world frame) of views b over all objects -> (s [N], object [N] (-1: miss), prim [N]),
+    and with `barycentrics` the hit's (b1, b2) [N, 2] in its triangle."""
     if world.merged is not None:
         accel, offsets = world.merged
-        s, p = accel.intersect(o.detach(), d.detach(), s_max)
+        s, p, *b12 = accel.intersect(o.detach(), d.detach(), s_max, barycentrics)
         obj = torch.searchsorted(offsets[1:], p, right=True)
         miss = p < 0
-        return s, torch.where(miss, -1, obj), torch.where(miss, -1, p - offsets[obj.clamp_max(len(offsets) - 2)])
+        out = s, torch.where(miss, -1, obj), torch.where(miss, -1, p - offsets[obj.clamp_max(len(offsets) - 2)])
+        return (*out, *b12)
     N = o.shape[0]
     s_best = torch.full((N,), float("inf"), device=o.device)
     obj = torch.full((N,), -1, dtype=torch.int64, device=o.device)
     prim = torch.full((N,), -1, dtype=torch.int64, device=o.device)
+    b_best = torch.zeros(N, 2, device=o.device)
     for j, ow in enumerate(world.objects):
         oo, dd = _to_object(ow, b, o.detach(), d.detach())
-        s, p = ow.accel.intersect(oo, dd, s_max)
+        s, p, *b12 = ow.accel.intersect(oo, dd, s_max, barycentrics)
         better = s < s_best
         s_best = torch.where(better, s, s_best)
         obj = torch.where(better, torch.full_like(obj, j), obj)
         prim = torch.where(better, p, prim)
-    return s_best, obj, prim
+        if barycentrics:
+            b_best = torch.where(better[:, None], b12[0], b_best)
+    return (s_best, obj, prim, b_best) if barycentrics else (s_best, obj, prim)
 
 
 @torch.no_grad()
