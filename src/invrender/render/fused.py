@@ -22,7 +22,7 @@ from ..scene.material import Diffuse, Microfacet
 from .world import World, occluded
 
 try:
-    from numba import njit, prange
+    from numba import njit
 except ImportError:  # numba is a dependency; without it the torch path renders everything
     njit = None
 
@@ -86,14 +86,15 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
 
 
 def _jit(fn):
-    return fn if njit is None else njit(parallel=True, cache=True)(fn)
+    # serial (a second OpenMP pool would fight torch's); IEEE division (no zero-division checks in the loop)
+    return fn if njit is None else njit(cache=True, error_model="numpy")(fn)
 
 
 @_jit
 def _geometry(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds, lvec, lpow, eps,
               origins, dirs, s_max, Li, ns_out, back_out):  # pragma: no cover - compiled
     per_view = cof.shape[0] > 1
-    for k in prange(idx.shape[0]):
+    for k in range(idx.shape[0]):
         i = idx[k]
         v = b[i] if per_view else 0
         f = prim[i]
@@ -148,7 +149,7 @@ def _geometry(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kin
 def _brdf(idx, d, ns, back, dirs, Li, vis, kind, base, rough, metal, spec, two_sided, L):  # pragma: no cover
     a = max(rough * rough, 1e-4)
     a2 = a * a
-    for k in prange(idx.shape[0]):
+    for k in range(idx.shape[0]):
         i = idx[k]
         L[k, 0], L[k, 1], L[k, 2] = 0.0, 0.0, 0.0
         if back[k] and not two_sided:

@@ -10,6 +10,7 @@ import torch
 
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
+from . import raster
 from .direct import background, shade
 from .fused import shade_fused, supported
 from .interaction import surface
@@ -96,20 +97,24 @@ class RenderJob:
                 memo[(i0, i1, moved)] = i, b, pix, px, cached
             yield i, b, pix, px, cached
 
-    def radiance(self, world: World, i, b, px, cached=None):
+    def radiance(self, world: World, i, b, px, cached=None, first: int | None = None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
-        `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed."""
+        `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed. `first`: the chunk's
+        first sample when px are the chunk's own samples, whose nearest hits raster.py then finds by binning."""
         o, d = camera_rays(world, b, px)
-        return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs))
+        hits = None
+        if cached is None and first is not None and raster.available(world):
+            hits = raster.primary_hits(world, first, self.spp, d)
+        return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs), hits=hits)
 
     def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, surfaces: bool = False,
-                      fused: bool = True):
+                      fused: bool = True, hits: tuple[torch.Tensor, ...] | None = None):
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
         (object, primitive, visibility bits) and the surface interactions by object (of every object shaded in
         torch, and with `surfaces` of all). A forward pass (no `cached`) shades what it can with the compiled
-        loops of fused.py unless `fused` is False."""
+        loops of fused.py unless `fused` is False. `hits`: the rays' nearest hits (s, obj, prim, b12) if known."""
         if cached is None:  # a forward pass: shade the query's own hits (the replays re-evaluate them)
-            s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True)
+            s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True) if hits is None else hits
         else:
             obj, prim = cached[0].to(torch.int64), cached[1].to(torch.int64)
         L = torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
@@ -179,7 +184,7 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
     with torch.no_grad():
         for i0, i1 in job.chunks(world):
             i, b, pix, px = job.samples(world, i0, i1)
-            L, cached, surfaces = job.radiance(world, i, b, px)
+            L, cached, surfaces = job.radiance(world, i, b, px, first=i0)
             img.index_add_(0, pix, L / job.spp)
             job.cache.append(cached)
             if job.aovs:
