@@ -769,3 +769,18 @@ def test_depth_aov_alone_averages_only_the_samples_that_hit():
     partial = (coverage > 0) & (coverage < 1)
     assert bool(partial.any())
     assert torch.allclose(depth[partial], torch.full_like(depth[partial], 3.0), atol=1e-4)
+
+
+@pytest.mark.parametrize("chunk_size", [1027, 1200], ids=["mid_pixel", "whole_pixels"])
+def test_chunked_render_matches_one_chunk(chunk_size):
+    """Chunks that cut a pixel's samples apart (1027 = 342 pixels of 3 samples and one more) or not: the same
+    image and the same gradient as one chunk."""
+    t = torch.tensor([0.1, 0.05, 0.0], requires_grad=True)
+    scene = tiny_scene(translation=t, camera=tiny_camera(size=40))   # 4800 samples: 4-5 chunks
+    one = ir.render(scene, spp=3, seed=2)
+    (one * one).sum().backward()
+    g_one, t.grad = t.grad.clone(), None
+    chunked = ir.render(scene, spp=3, seed=2, chunk_size=chunk_size)
+    (chunked * chunked).sum().backward()
+    torch.testing.assert_close(chunked, one, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(t.grad, g_one, atol=1e-4, rtol=1e-4)

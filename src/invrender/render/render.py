@@ -185,7 +185,10 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
         for i0, i1 in job.chunks(world):
             i, b, pix, px = job.samples(world, i0, i1)
             L, cached, surfaces = job.radiance(world, i, b, px, first=i0)
-            img.index_add_(0, pix, L / job.spp)
+            if i0 % job.spp == 0 and (i1 - i0) % job.spp == 0:  # whole pixels, in order: sum each one's samples
+                img[i0 // job.spp:i1 // job.spp] += L.view(-1, job.spp, 3).sum(1) / job.spp
+            else:
+                img.index_add_(0, pix, L / job.spp)
             job.cache.append(cached)
             if job.aovs:
                 _aov_accumulate(job, world, acc, pix, cached[0].to(torch.int64), cached[1], surfaces, i)
@@ -309,6 +312,10 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples)
     P = scene.parameters()
+    camera = scene.cameras[0]
+    if (torch.is_grad_enabled() and any(t.requires_grad for t in P.values())
+            and scene.batch_size * camera.height * camera.width * spp <= 4 * chunk_size):
+        job.sample_memo = {}  # the backward pass replays the forward's samples: keep them (at most 4 chunks)
     img = _Render.apply(job, *[P[n] for n in job.names])
     if scene.batch_size == 1 and not scene.batched:
         img = img[0]
