@@ -19,12 +19,8 @@ import numpy as np
 import torch
 
 from ..scene.material import Diffuse, Microfacet
+from .jit import compiled, njit
 from .world import World, occluded
-
-try:
-    from numba import njit
-except ImportError:  # numba is a dependency; without it the torch path renders everything
-    njit = None
 
 DIFFUSE, MICROFACET = 0, 1
 POINT, DIRECTIONAL = 0, 1
@@ -85,12 +81,7 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     return torch.from_numpy(L), vis
 
 
-def _jit(fn):
-    # serial (a second OpenMP pool would fight torch's); IEEE division (no zero-division checks in the loop)
-    return fn if njit is None else njit(cache=True, error_model="numpy")(fn)
-
-
-@_jit
+@compiled
 def _geometry(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds, lvec, lpow, eps,
               origins, dirs, s_max, Li, ns_out, back_out):  # pragma: no cover - compiled
     per_view = cof.shape[0] > 1
@@ -145,7 +136,7 @@ def _geometry(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kin
             dirs[lt, k, 0], dirs[lt, k, 1], dirs[lt, k, 2] = w0, w1, w2
 
 
-@_jit
+@compiled
 def _brdf(idx, d, ns, back, dirs, Li, vis, kind, base, rough, metal, spec, two_sided, L):  # pragma: no cover
     a = max(rough * rough, 1e-4)
     a2 = a * a

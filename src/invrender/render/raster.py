@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .fused import njit
+from .jit import compiled, njit
 from .world import World
 
 
@@ -46,7 +46,7 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     return torch.from_numpy(s), torch.from_numpy(obj), torch.from_numpy(prim), torch.from_numpy(b12)
 
 
-@njit(cache=True, error_model="numpy")
+@compiled
 def _bin_and_test(Vw, faces, j, C, R_c, t_c, K, H, W, spp, i0, d, s_best, obj, prim, b12):  # pragma: no cover
     N = d.shape[0]
     HW = H * W
