@@ -28,14 +28,14 @@ def _radiance(scene: ir.Scene, use_fused: bool):
     with torch.no_grad():
         i, b, _, px = job.samples(world, 0, world.B * SIZE * SIZE * SPP)
         o, d = camera_rays(world, b, px)
-        L, (obj, _, vis), _ = job.radiance_from(world, i, b, o, d, job.seed, fused=use_fused)
-    return world, L, obj, vis
+        L, (obj, prim, vis), _ = job.radiance_from(world, i, b, o, d, job.seed, fused=use_fused)
+    return world, L, obj, vis, (b, o, d, prim.long())
 
 
 def _assert_same(scene: ir.Scene) -> None:
-    world, L_f, obj, vis_f = _radiance(scene, True)
+    world, L_f, obj, vis_f, _ = _radiance(scene, True)
     assert any(fused.supported(world, j) for j in range(len(world.objects)))
-    _, L_t, _, vis_t = _radiance(scene, False)
+    _, L_t, _, vis_t, _ = _radiance(scene, False)
     assert int((obj >= 0).sum()) > SIZE * SIZE, "the scene should fill much of the view"
     assert float(L_t.abs().max()) > 0.05
     torch.testing.assert_close(L_f, L_t, atol=2e-6, rtol=1e-4)  # float32 torch vs float64 loop
@@ -75,3 +75,21 @@ def test_textures_and_environment_light_take_the_torch_path():
     for scene in (textured, lit):
         world = make_job(scene, "direct", 1, 0, (), False, "auto", 1 << 20, None).world(scene.parameters())
         assert not fused.supported(world, 0)
+
+
+def test_shade_crossings_matches_torch_shading():
+    """The boundary term's jump evaluation (rays through chosen triangles) gives the torch path's radiance."""
+    from invrender.render.direct import shade
+
+    objects = [ir.Object(box(1.4), ir.Microfacet((0.8, 0.6, 0.2), roughness=0.4, metallic=0.3),
+                         ir.Pose(ROT, torch.tensor([0.2, 0.1, 0.8]))), ir.Object(backdrop(8.0, -1.0), ir.Diffuse(0.5))]
+    scene = ir.Scene(objects, [ir.PointLight((2.0, 1.5, 4.0), 20.0)], _camera())
+    world, _, obj, _, (b, o, d, prim) = _radiance(scene, False)
+    hit = (obj == 0).nonzero()[:, 0]
+    prim = prim[hit]
+    counter = torch.arange(hit.numel())
+    L_f = fused.shade_crossings(world, 0, b[hit], o[hit], d[hit], prim, counter, 3)
+    L_t = shade(world, 0, b[hit], o[hit], d[hit], prim, counter, 3)[0]
+    assert hit.numel() > 100 and float(L_t.max()) > 0.05
+    torch.testing.assert_close(L_f, L_t, atol=2e-6, rtol=1e-4)
+

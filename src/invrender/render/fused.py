@@ -19,6 +19,8 @@ import numpy as np
 import torch
 
 from ..scene.material import Diffuse, Microfacet
+from .direct import shade
+from .interaction import ray_triangle
 from .jit import compiled, njit
 from .world import World, occluded
 
@@ -79,6 +81,16 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     _brdf(idx.numpy(), _f32(d), ns, back, dirs, Li, vis.numpy(), kind, base, rough, metal, spec,
           material.two_sided, L)
     return torch.from_numpy(L), vis
+
+
+def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
+                    counter: torch.Tensor, seed: int) -> torch.Tensor:
+    """Radiance [N, 3] leaving object j's triangles prim [N] towards the camera along rays (o, d) [N, 3] of views
+    b, at the rays' crossings with them (no gradient): the compiled loops where `supported`, else direct.shade."""
+    if not supported(world, j):
+        return shade(world, j, b, o, d, prim, counter, seed)[0]
+    s, b1, b2 = ray_triangle(o, d, world.objects[j].triangles(b, prim))
+    return shade_fused(world, j, torch.arange(o.shape[0]), b, o, d, prim, s, torch.stack([b1, b2], -1))[0]
 
 
 @compiled

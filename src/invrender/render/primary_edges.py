@@ -8,7 +8,6 @@ import math
 import torch
 
 from ..vecmath import dot, normalize, ray_plane
-from .direct import shade
 from .edges import (
     EdgeSamples,
     candidate_edges,
@@ -18,6 +17,7 @@ from .edges import (
     turned_normal,
     view_vertices,
 )
+from .fused import shade_crossings
 from .intersections import self_intersections
 from .world import World, camera_rays, project, trace
 
@@ -181,9 +181,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         for c in range(K):
             k = (on.any(-1) & (nearest == c)).nonzero()[:, 0]
             if k.numel():
-                Lk, _, _ = shade(world, j, b[k], o[k], shade_dir[(c, sigma)][k], F[k, c], counter[k] * (K + 1) + c,
-                                 seed)
-                L[k] = Lk
+                L[k] = shade_crossings(world, j, b[k], o[k], shade_dir[(c, sigma)][k], F[k, c],
+                                       counter[k] * (K + 1) + c, seed)
         # no adjacent face on this side: what lies behind the edge
         k = (ok & ~on.any(-1)).nonzero()[:, 0]
         if k.numel():
