@@ -142,7 +142,8 @@ def run(args: argparse.Namespace) -> dict:
                             continue
                         e0, e = pose_errors(init, truth), pose_errors(res.pose, truth)
                         row = {"scenario": name, "trial": trial, "variant": variant, "method": method,
-                               "iterations": res.iterations, "renders": res.renders, "seconds": res.seconds,
+                               "iterations": res.iterations, "renders": res.renders,
+                               "perturbed_renders": res.perturbed_renders, "seconds": res.seconds,
                                "converged": res.converged, "init_rot_deg": e0["rot_deg"],
                                "init_trans_m": e0["trans_m"], "rot_deg": e["rot_deg"], "trans_m": e["trans_m"],
                                "success": e["rot_deg"] <= setup.tol_deg and e["trans_m"] <= setup.tol_m}
@@ -154,7 +155,8 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def summarise(rows: list[dict]) -> list[dict]:
-    """Per (scenario, variant, method): success rate, medians of iterations, renders, errors, s/iteration."""
+    """Per (scenario, variant, method): success rate, medians of iterations, renders (all, and the perturbed views
+    of the Jacobian estimates alone), errors, s/iteration."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["scenario"], r["variant"], r["method"]), []).append(r)
@@ -162,6 +164,7 @@ def summarise(rows: list[dict]) -> list[dict]:
     return [{"scenario": s, "variant": v, "method": m, "trials": len(g),
              "success_rate": sum(r["success"] for r in g) / len(g),
              "iterations": med(r["iterations"] for r in g), "renders": med(r["renders"] for r in g),
+             "perturbed_renders": med(r["perturbed_renders"] for r in g),
              "trans_m": med(r["trans_m"] for r in g), "rot_deg": med(r["rot_deg"] for r in g),
              "s_per_iter": sum(r["seconds"] for r in g) / max(1, sum(r["iterations"] for r in g))}
             for (s, v, m), g in groups.items()]
@@ -171,11 +174,12 @@ def markdown(summary: list[dict], meta: dict) -> str:
     lines = [f"# Pose benchmark ({meta['date']}, {meta['machine']})", "",
              f"Settings: {json.dumps(meta['settings'])}", "",
              "Medians over trials; success = final errors within the scenario's thresholds.", "",
-             "| scenario | variant | method | trials | success | iterations | renders | trans err (m) | rot err (°) "
-             "| s / iter |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| scenario | variant | method | trials | success | iterations | renders | perturbed renders "
+             "| trans err (m) | rot err (°) | s / iter |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
         lines.append(f"| {r['scenario']} | {r['variant']} | {r['method']} | {r['trials']} | "
                      f"{100 * r['success_rate']:.0f} % | {r['iterations']:g} | {r['renders']:g} | "
+                     f"{r['perturbed_renders']:g} | "
                      f"{r['trans_m']:.4f} | {r['rot_deg']:.4f} | {r['s_per_iter']:.2f} |")
     lines += [""] + [f"- {m}" for m in meta["skipped"]]
     return "\n".join(lines) + "\n"

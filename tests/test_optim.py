@@ -235,6 +235,7 @@ def test_coarse_to_fine_chains_levels():
     assert iters == sorted(iters) and iters[-1] == res.iterations
     assert res.converged and pose_errors(res.x)["trans_m"] < 1e-4
     assert res.renders == coarse.renders + fine.renders
+    assert res.jacobian_renders == res.renders - res.iterations - 2       # less the starts and the trial steps
 
 
 def test_total_iteration_budget_spans_the_levels():
@@ -331,6 +332,7 @@ def test_rendered_problem_renders_each_iterate_once():
     # final Jacobian whose step was below eps
     assert all(r["accepted"] for r in res.history)
     assert res.renders == 1 + 7 * res.iterations + 6
+    assert res.jacobian_renders == 6 * (res.iterations + 1)             # the perturbed views alone
     assert features.linearized == 1 + sum(r["accepted"] for r in res.history[1:])
 
 

@@ -19,7 +19,8 @@ def solve_coarse_to_fine(problems: Sequence[LeastSquaresProblem], x0: Any,
     jacobian: one source for all levels, or one per level; options: passed to every level (max_iters, eps, ...).
     total_iters: a budget of trial steps over all levels (None: max_iters per level): a level may use what the
     levels before it left, less 2 for each finer level still to come (and never more than max_iters).
-    Returns the last level's x and convergence, the summed iterations and renders, and the histories
+    Returns the last level's x and convergence, the summed iterations and renders (and Jacobian renders), and
+    the histories
     concatenated, each record with its `level` and its iteration, renders and seconds counted from the start.
     A level that does not converge (or diverges) hands its best x on; its message is kept in the history.
     """
@@ -31,7 +32,7 @@ def solve_coarse_to_fine(problems: Sequence[LeastSquaresProblem], x0: Any,
     if total_iters is not None and not (isinstance(total_iters, int) and total_iters >= len(problems)):
         raise ValueError(f"total_iters: expected None or an integer >= {len(problems)} (one per level), "
                          f"got {total_iters!r}")
-    x, history, iterations, renders, seconds = x0, [], 0, 0, 0.0
+    x, history, iterations, renders, jacobian_renders, seconds = x0, [], 0, 0, 0, 0.0
     result = None
     for level, (problem, source) in enumerate(zip(problems, sources)):
         level_options = dict(options)
@@ -47,6 +48,7 @@ def solve_coarse_to_fine(problems: Sequence[LeastSquaresProblem], x0: Any,
         x = result.x
         iterations += result.iterations
         renders += result.renders
+        jacobian_renders += result.jacobian_renders
         seconds = history[-1]["seconds"] if history else seconds
     return SolveResult(x=x, converged=result.converged, iterations=iterations, renders=renders,
-                       history=history, message=result.message)
+                       history=history, message=result.message, jacobian_renders=jacobian_renders)

@@ -39,7 +39,9 @@ METHODS = ("lm", "gauss_newton")
 @dataclass
 class SolveResult:
     """x: the best estimate (the last accepted point); converged: ‖Δθ‖ < ε was reached; iterations: trial steps
-    made; renders: views rendered (problem.renders); message: why it stopped; history: one dict per iteration
+    made; renders: views rendered (problem.renders), of which jacobian_renders for Jacobian estimates (the
+    perturbed views; the others are the start's and the trial steps' renders); message: why it stopped;
+    history: one dict per iteration
     (iteration 0 = the start) with iteration, cost (F at the current x), trial_cost, lambda, step_scale,
     step_norm, accepted, gain_ratio, predicted_decrease (L(0) − L(Δθ)), renders (cumulative), seconds
     (cumulative wall time) and the error_fn fields."""
@@ -50,6 +52,7 @@ class SolveResult:
     renders: int
     history: list[dict] = field(default_factory=list)
     message: str = ""
+    jacobian_renders: int = 0
 
 
 class _Diverged(Exception):
@@ -168,7 +171,7 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
     history: list[dict] = []
     x, converged, iterations, message = x0, False, 0, f"reached max_iters = {max_iters}"
     lam = lambda0 if method == "lm" else 0.0
-    nu, alpha, rejections, stalls = 2.0, 1.0, 0, 0
+    nu, alpha, rejections, stalls, jacobian_renders = 2.0, 1.0, 0, 0, 0
     bar = tqdm(total=max_iters, desc=method, disable=not progress, leave=False)
 
     def record(entry: dict) -> None:
@@ -187,6 +190,7 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
         while iterations < max_iters:
             if est is None:
                 est = _guard("jacobian", jacobian, problem, x, lin.f)
+                jacobian_renders += est.renders
                 J = est.J.to(torch.float64)
                 if J.shape != (lin.r.numel(), problem.num_params) or not bool(torch.isfinite(J).all()):
                     raise _Diverged(f"jacobian: expected a finite J [{lin.r.numel()}, {problem.num_params}], "
@@ -243,4 +247,4 @@ def levenberg_marquardt(problem: LeastSquaresProblem, x0: Any, jacobian: Jacobia
     finally:
         bar.close()
     return SolveResult(x=x, converged=converged, iterations=iterations, renders=problem.renders - renders0,
-                       history=history, message=message)
+                       history=history, message=message, jacobian_renders=jacobian_renders)

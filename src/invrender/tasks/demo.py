@@ -95,7 +95,8 @@ def run_case(sc: Scenario, method: str, size: int, spp: int, max_iters: int, pyr
     seconds = time.perf_counter() - start
     e0, e = pose_errors(init, sc.truth), pose_errors(result.pose, sc.truth)
     row = {"scenario": sc.name, "method": method, "iterations": result.iterations, "renders": result.renders,
-           "converged": result.converged, "initial_rot_deg": e0["rot_deg"], "initial_trans_m": e0["trans_m"],
+           "perturbed_renders": result.perturbed_renders, "converged": result.converged,
+           "initial_rot_deg": e0["rot_deg"], "initial_trans_m": e0["trans_m"],
            "rot_deg": e["rot_deg"], "trans_m": e["trans_m"],
            "trans_percent": 100 * e["trans_m"] / float(sc.truth.translation.norm()), "seconds": seconds}
     write_report(out / sc.name / method, result, target, render_pose(backend, init),
@@ -106,13 +107,13 @@ def run_case(sc: Scenario, method: str, size: int, spp: int, max_iters: int, pyr
 
 def format_table(rows: list[dict]) -> str:
     """The summary rows as an aligned text table."""
-    head = f"{'scenario':<10} {'method':<9} {'iters':>5} {'renders':>7} {'rot err °':>10} {'trans err':>12} " \
-           f"{'(% range)':>9} {'time s':>7}  converged"
+    head = f"{'scenario':<10} {'method':<9} {'iters':>5} {'renders':>7} {'perturbed':>9} {'rot err °':>10} " \
+           f"{'trans err':>12} {'(% range)':>9} {'time s':>7}  converged"
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r['scenario']:<10} {r['method']:<9} {r['iterations']:>5} {r['renders']:>7} "
-                     f"{r['rot_deg']:>10.3f} {r['trans_m']:>12.4f} {r['trans_percent']:>9.3f} "
-                     f"{r['seconds']:>7.1f}  {r['converged']}")
+                     f"{r['perturbed_renders']:>9} {r['rot_deg']:>10.3f} {r['trans_m']:>12.4f} "
+                     f"{r['trans_percent']:>9.3f} {r['seconds']:>7.1f}  {r['converged']}")
     return "\n".join(lines)
 
 

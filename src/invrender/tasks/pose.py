@@ -50,8 +50,9 @@ DESIGNS = ("symmetric", "axes", "random")  # the PerturbationDesign kinds that n
 @dataclass
 class PoseResult:
     """pose: the estimate (the best pose found); iterations: LM trial steps over all pyramid levels;
-    converged: the last level's step fell below eps; renders: images rendered by the solver; seconds: wall
-    time; message: why it stopped; history: one record per iteration (cost, lambda, step_norm, accepted,
+    converged: the last level's step fell below eps; renders: images rendered by the solver, of which
+    perturbed_renders for Jacobian estimates (the others: one per trial step and one per pyramid level's start);
+    seconds: wall time; message: why it stopped; history: one record per iteration (cost, lambda, step_norm, accepted,
     renders, seconds, level, and rot_deg / trans_m against the truth when it was given)."""
 
     pose: Pose
@@ -61,12 +62,15 @@ class PoseResult:
     seconds: float
     message: str
     history: list[dict] = field(default_factory=list)
+    perturbed_renders: int = 0
 
     def to_json(self) -> dict:
-        """{"pose": {"R", "t"}, "iterations", "converged", "renders", "seconds", "message", "history"}, with
-        non-finite numbers (a rejected step's gain ratio) as null so that the file is strict JSON."""
+        """{"pose": {"R", "t"}, "iterations", "converged", "renders", "perturbed_renders", "seconds", "message",
+        "history"}, with non-finite numbers (a rejected step's gain ratio) as null so that the file is strict
+        JSON."""
         return {"pose": self.pose.to_json(), "iterations": self.iterations, "converged": self.converged,
-                "renders": self.renders, "seconds": self.seconds, "message": self.message,
+                "renders": self.renders, "perturbed_renders": self.perturbed_renders, "seconds": self.seconds,
+                "message": self.message,
                 "history": [{k: _json_number(v) for k, v in h.items()} for h in self.history]}
 
 
@@ -251,4 +255,5 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
                                stall_fraction=stall_fraction)
     seconds = time.perf_counter() - start
     return PoseResult(pose=res.x.detach(), iterations=res.iterations, converged=res.converged, renders=res.renders,
-                      seconds=seconds, message=res.message, history=res.history)
+                      seconds=seconds, message=res.message, history=res.history,
+                      perturbed_renders=res.jacobian_renders)
