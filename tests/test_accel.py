@@ -106,3 +106,21 @@ def test_ray_plane_second_derivatives_stay_finite_for_a_line_in_the_plane():
     assert torch.isfinite(second).all()
     with torch.no_grad():
         assert float(ray_plane(o, d + torch.tensor([0.0, 0.0, 1.0]), p, n)) == pytest.approx(-1e-7)
+
+
+@pytest.mark.parametrize("backend", ["embree", "torch"])
+def test_self_intersection_curve_of_a_sunk_boom_is_whole(backend):
+    """A square boom (side 0.08) sunk into a box face: the curve where it pierces the face is the closed square,
+    perimeter 0.32, although the face's diagonal passes through two of the boom's faces (every face an edge
+    passes through counts, not only the nearest; before, a side was missing: 0.247)."""
+    from invrender.models.primitives import box_part, merge, to_mesh
+    from invrender.render.intersections import self_intersections
+
+    mesh = to_mesh(merge([box_part((1.0, 1.0, 1.0)), box_part((0.6, 0.08, 0.08), (0.75, 0.15, 0.17))]), "flat")
+    cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
+    Q0, Q1 = cuts.endpoints(mesh.vertices, mesh.faces)
+    assert float((Q1 - Q0).norm(dim=-1).sum()) == pytest.approx(0.32, abs=1e-5)
+    assert torch.allclose(Q0[:, 0], torch.full_like(Q0[:, 0], 0.5)) and torch.allclose(Q1[:, 0], Q0[:, 0])
+    ends = torch.cat([Q0, Q1]).round(decimals=5)
+    _, counts = torch.unique(ends, dim=0, return_counts=True)
+    assert bool((counts == 2).all()), counts                        # a closed curve: each end point shared

@@ -14,6 +14,7 @@ import torch
 import invrender as ir
 from invrender.diagnostics.gradcheck import gradcheck
 from invrender.models import backdrop, box, icosphere
+from invrender.models.primitives import box_part, merge, to_mesh
 from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
 
 H = 32
@@ -218,3 +219,21 @@ def test_forward_mode_derivative_images_agree_with_the_reverse_pass(name):
     assert torch.equal(image2, image) and torch.allclose(dI2, dI)
     with pytest.raises(ValueError, match="forward: recorded with spp=4"):
         ir.render_derivatives(scene, [{name: v}], spp=8, seed=5, forward=ir.forward_record(scene, spp=4, seed=5))
+
+
+def _boom_in_a_box(sink: float = 0.05) -> ir.Scene:
+    """A box with a thin square boom sunk `sink` into one face (a CAD assembly): the image shows the curve where
+    the boom pierces the face, on no mesh edge. The box face's diagonal y = z crosses the boom's section twice."""
+    parts = [box_part((1.0, 1.0, 1.0)), box_part((0.6, 0.08, 0.08), (0.8 - sink, 0.15, 0.17))]
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.35, -0.6, 0.1]))
+    camera = ir.Camera.look_at((0, 0, 4.0), (0.3, 0, 0), (0, 1, 0), 35.0, 64, 64)
+    objects = [ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.7), ir.Pose(rot, torch.zeros(3))),
+               ir.Object(backdrop(10.0, -1.5), ir.Diffuse(0.8))]
+    return ir.Scene(objects, [ir.PointLight((2.5, 2.2, 5.0), 60.0)], camera)
+
+
+def test_boom_sunk_into_a_box_intersection_curve():
+    """The curve where a boom enters a box moves with the assembly: without the intersection curves' boundary term
+    this fails (tests/test_accel.py checks that the curve is whole; a missing piece of it put the procedural
+    satellite's x gradient 6 % off)."""
+    _check(_boom_in_a_box(), "objects.0.pose.translation", spp=32, seeds=6, step=0.01)

@@ -50,26 +50,22 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
         return _CACHE[key]
     V = V.detach()
     faces = mesh.faces
-    E, adj = mesh.edges()
-    a, b = V[E[:, 0]], V[E[:, 1]]
-    d = b - a
-    start = 1e-4
-    _, h = accel.intersect(a + start * d, d, torch.full((E.shape[0],), 1 - 2 * start))
-    hit = h >= 0
-    hc = h.clamp_min(0)
+    E_all, adj_all = mesh.edges()
+    e_idx, h = _edge_crossings(V[E_all[:, 0]], V[E_all[:, 1]], accel)
+    E, adj = E_all[e_idx], adj_all[e_idx]
+    d = V[E[:, 1]] - V[E[:, 0]]
     welded = mesh.welded_faces()  # edges() names vertices by their welded index
-    shares = (welded[hc] == E[:, :1]).any(-1) | (welded[hc] == E[:, 1:]).any(-1)
+    shares = (welded[h] == E[:, :1]).any(-1) | (welded[h] == E[:, 1:]).any(-1)
     # a crossing is well defined only through a proper triangle and not at a grazing angle: skip degenerate
     # faces (zero area or a sliver: the sine of the angle at their first vertex < 1e-6) and edges within
     # 1e-4 rad of the plane
-    tri = V[faces[hc]]
+    tri = V[faces[h]]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     n = torch.linalg.cross(e1, e2)
     n_len = length(n)
     proper = n_len > 1e-6 * length(e1) * length(e2)
     steep = dot(n, d).abs() > 1e-4 * n_len * length(d)
-    hit &= ~shares & proper & steep
-    e_idx = hit.nonzero()[:, 0]
+    e_idx = (~shares & proper & steep).nonzero()[:, 0]  # the crossings kept: edge E[e_idx] through face h[e_idx]
     none = Intersections(torch.zeros(0, 2, dtype=torch.int64), torch.zeros(0, 2, 3, dtype=torch.int64))
     if e_idx.numel() == 0:
         _CACHE[key] = none
@@ -96,3 +92,27 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
         _CACHE.clear()
     _CACHE[key] = out
     return out
+
+
+MAX_CROSSINGS = 16  # faces one edge may pass through (a box face's diagonal through a boom: two)
+
+
+def _edge_crossings(a: torch.Tensor, b: torch.Tensor, accel: RayAccel) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every face that the edges (a, b) [E, 3] pass through, not only the nearest: (edge index [C], face [C]).
+    Each edge is traced from a to b, and again from just past each hit until nothing is left on it; the ends
+    (1e-4 of the edge's length) are skipped, where the edge meets its own faces."""
+    d = b - a
+    start = 1e-4
+    s0 = torch.full((a.shape[0],), start, dtype=a.dtype)
+    live = torch.arange(a.shape[0])
+    edges, hits = [], []
+    for _ in range(MAX_CROSSINGS):
+        if live.numel() == 0:
+            break
+        s, h = accel.intersect(a[live] + s0[live, None] * d[live], d[live], (1 - start) - s0[live])
+        found = h >= 0
+        edges.append(live[found])
+        hits.append(h[found])
+        s0[live[found]] += s[found] + start
+        live = live[found]
+    return torch.cat(edges), torch.cat(hits)
