@@ -66,9 +66,9 @@ def bench_invrender(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: f
     f = _median_time(forward, repeats)
     fb = _median_time(forward_backward, repeats)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    ad = np.stack([forward_backward(s).numpy() for s in range(fd_seeds)]).mean(0)
+    ads = np.stack([forward_backward(s).numpy() for s in range(fd_seeds)])
     base = t.detach().clone()
-    fd = np.zeros(3)
+    fds = np.zeros((fd_seeds, 3))
     with torch.no_grad():
         for s in range(fd_seeds):
             for k in range(3):
@@ -78,10 +78,12 @@ def bench_invrender(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: f
                 plus = float((ir.render(scene, spp=spp, seed=s) * w).sum())
                 t.copy_(base - e)
                 minus = float((ir.render(scene, spp=spp, seed=s) * w).sum())
-                fd[k] += (plus - minus) / (2 * h) / fd_seeds
+                fds[s, k] = (plus - minus) / (2 * h)
         t.copy_(base)
+    ad, fd = ads.mean(0), fds.mean(0)
+    se = (lambda x: (x.std(0, ddof=1) / np.sqrt(len(x))).tolist()) if fd_seeds > 1 else (lambda x: [0.0] * 3)
     return {"forward_s": f, "forward_backward_s": fb, "peak_rss_mib": rss, "grad": ad.tolist(), "fd": fd.tolist(),
-            "grad_rel_err": _rel_err(ad, fd)}
+            "grad_se": se(ads), "fd_se": se(fds), "grad_rel_err": _rel_err(ad, fd)}
 
 
 # ---- Mitsuba 3 --------------------------------------------------------------------------------------------
@@ -180,6 +182,15 @@ def main() -> None:
             m, i = row["mitsuba"], row["invrender"]
             lines.append(f"| {row['scene']} | ratio invrender / Mitsuba | {i['forward_s'] / m['forward_s']:.2f}x | "
                          f"{i['forward_backward_s'] / m['forward_backward_s']:.2f}x | | |")
+    lines += ["", f"invrender's translation gradient per component, mean +- standard error over {args.fd_seeds} seeds "
+              f"(finite differences: step {args.step}, common random numbers):", "",
+              "| scene | component | autodiff | finite differences | relative difference |", "|---|---|---|---|---|"]
+    for row in rows:
+        r = row["invrender"]
+        for k, axis in enumerate("xyz"):
+            lines.append(f"| {row['scene']} | {axis} | {r['grad'][k]:.1f} +- {r['grad_se'][k]:.1f} | "
+                         f"{r['fd'][k]:.1f} +- {r['fd_se'][k]:.1f} | "
+                         f"{100 * abs(r['grad'][k] - r['fd'][k]) / max(abs(r['fd'][k]), 1e-12):.1f}% |")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_direct.json").write_text(json.dumps({"machine": machine, "date": date, "args": vars(args),
