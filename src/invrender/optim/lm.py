@@ -39,8 +39,9 @@ METHODS = ("lm", "gauss_newton")
 @dataclass
 class SolveResult:
     """x: the best estimate (the last accepted point); converged: ‖Δθ‖ < ε was reached; iterations: trial steps
-    made; renders: views rendered (problem.renders), of which jacobian_renders for Jacobian estimates (the
-    perturbed views; the others are the start's and the trial steps' renders); message: why it stopped;
+    made; renders: views rendered through the problem (problem.renders); jacobian_renders: the renders the
+    Jacobian estimates reported (finite differences: their perturbed views, part of `renders`; the exact
+    Jacobian: its derivative renders, made outside the problem and not part of it); message: why it stopped;
     history: one dict per iteration
     (iteration 0 = the start) with iteration, cost (F at the current x), trial_cost, lambda, step_scale,
     step_norm, accepted, gain_ratio, predicted_decrease (L(0) − L(Δθ)), renders (cumulative), seconds

@@ -50,8 +50,10 @@ DESIGNS = ("symmetric", "axes", "random")  # the PerturbationDesign kinds that n
 @dataclass
 class PoseResult:
     """pose: the estimate (the best pose found); iterations: LM trial steps over all pyramid levels;
-    converged: the last level's step fell below eps; renders: images rendered by the solver, of which
-    perturbed_renders for Jacobian estimates (the others: one per trial step and one per pyramid level's start);
+    converged: the last level's step fell below eps; renders: images rendered through the backend;
+    perturbed_renders: the renders of the Jacobian estimates (finite differences: their perturbed views, part of
+    `renders`, whose others are one per trial step and one per pyramid level's start; the exact Jacobian: its
+    derivative renders, not part of `renders`);
     seconds: wall time; message: why it stopped; history: one record per iteration (cost, lambda, step_norm, accepted,
     renders, seconds, level, and rot_deg / trans_m against the truth when it was given)."""
 
