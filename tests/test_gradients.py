@@ -237,3 +237,17 @@ def test_boom_sunk_into_a_box_intersection_curve():
     this fails (tests/test_accel.py checks that the curve is whole; a missing piece of it put the procedural
     satellite's x gradient 6 % off)."""
     _check(_boom_in_a_box(), "objects.0.pose.translation", spp=32, seeds=6, step=0.01)
+
+
+def test_shadow_of_a_bar_at_a_low_phase_angle():
+    """A bar floating off a box's face, lit from near the camera (about 18 degrees off the view): its shadow is
+    a sliver beside its silhouette on a face the light grazes. The lit side's light path is checked against the
+    receiver's plane along that path (the old test against the camera point's distance failed on grazing
+    receivers: at 6 degrees, 38 of the bar's 92 visible shadow samples got no jump)."""
+    parts = [box_part((1.0, 1.2, 1.0)), box_part((0.15, 0.06, 0.06), (0.63, 0.0, 0.0))]
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.35, -0.4, 0.1]))
+    camera = ir.Camera.look_at((0, 0, 9.0), (0, 0, 0), (0, 1, 0), 40.0, 128, 128)
+    objects = [ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.75), ir.Pose(rot, torch.zeros(3))),
+               ir.Object(backdrop(24.0, -2.7), ir.Diffuse(0.8))]
+    scene = ir.Scene(objects, [ir.PointLight((3.0, 0.0, 9.0), 400.0)], camera)
+    _check(scene, "objects.0.pose.translation", spp=32, seeds=6, step=0.02)

@@ -172,15 +172,17 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, 
     o, d = camera_rays(world, b, x)
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
     bits[:, l_idx] = True
-    L_l, _, S = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
-    dist_r = (S.x - q).norm(dim=-1)
+    L_l, _, _ = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
 
     def free(sign):
-        """The light path through q + sign 4 eps across is free from the light to the receiver."""
+        """The light path through q + sign 4 eps across is free from the light to the receiver: nothing before
+        the light and nothing between q and the receiver's plane (measured along that path: on a receiver the
+        light grazes, the offset path meets the plane well before or after the shadow edge point)."""
         q_out = q + sign * across * (4 * eps)
         ok = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
         s_r, _, _ = trace(world, b, q_out, w)
-        return ok & (s_r >= dist_r * (1 - 1e-3) - 4 * eps)
+        s_plane = ray_plane(q_out, w, tri_r[:, 0], nr)
+        return ok & (s_r >= s_plane * (1 - 1e-3) - 4 * eps)
 
     # mesh edges: the shadowed side from the faces' cast third vertices; the lit path passes on the other side
     offsets = [screen_side(t) for t in thirds]
