@@ -42,8 +42,8 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
                 raise ValueError(f"directions[{k}][{name!r}]: expected a tensor of shape {list(P[name].shape)}, "
                                  f"got {getattr(v, 'shape', type(v).__name__)}")
     camera = scene.cameras[0]
-    if directions and scene.batch_size * camera.height * camera.width * spp <= 4 * chunk_size:
-        job.sample_memo = {}  # the 1 + K passes replay the same samples: draw them once (at most 4 chunks kept)
+    if directions:
+        job.keep_samples()  # the 1 + K passes replay the same samples: draw them once
     if forward is None:
         image = forward_pass(job, P)
     else:

@@ -46,6 +46,12 @@ class RenderJob:
     aov_out: dict = field(default_factory=dict)
     sample_memo: dict | None = None  # (i0, i1[, subset]) -> samples, kept while a caller replays the chunks many times
 
+    def keep_samples(self) -> None:
+        """Keep the samples drawn from now on for the replays to come (sample_memo), where they fit in 4 chunks."""
+        camera = self.scene.cameras[0]
+        if self.scene.batch_size * camera.height * camera.width * self.spp <= 4 * self.chunk:
+            self.sample_memo = {}
+
     def world(self, P: dict[str, torch.Tensor]) -> World:
         return build_world(self.scene, P, self.backend)
 
@@ -312,10 +318,8 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples)
     P = scene.parameters()
-    camera = scene.cameras[0]
-    if (torch.is_grad_enabled() and any(t.requires_grad for t in P.values())
-            and scene.batch_size * camera.height * camera.width * spp <= 4 * chunk_size):
-        job.sample_memo = {}  # the backward pass replays the forward's samples: keep them (at most 4 chunks)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in P.values()):
+        job.keep_samples()  # the backward pass replays the forward's samples
     img = _Render.apply(job, *[P[n] for n in job.names])
     if scene.batch_size == 1 and not scene.batched:
         img = img[0]
