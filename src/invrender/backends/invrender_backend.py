@@ -72,7 +72,7 @@ class InvrenderBackend:
     def render(self, poses: Pose | Sequence[Pose]) -> torch.Tensor:
         """Linear radiance images [B, H, W, 3] float32, one per pose, from one batched ir.render call."""
         pose = stack_poses(poses, self.object.mesh.vertices.dtype)
-        record = forward_record(self.scene_at(pose), spp=self.spp, seed=self.seed)
+        record = forward_record(self.scene.with_pose(self.object_index, pose), spp=self.spp, seed=self.seed)
         kept = pose.batch_size == 1 and record.samples <= self.MAX_KEPT_SAMPLES
         self._last = (pose, record) if kept else None
         return record.image
