@@ -21,7 +21,7 @@ import torch
 from ..scene.material import Diffuse, Microfacet
 from .direct import shade
 from .interaction import ray_triangle
-from .jit import compiled, njit
+from .jit import as_f32, compiled, njit
 from .world import World, occluded
 
 DIFFUSE, MICROFACET = 0, 1
@@ -40,21 +40,17 @@ def supported(world: World, j: int) -> bool:
         v.dim() < 3 for v in world.material_params[j].values())
 
 
-def _f32(x: torch.Tensor) -> np.ndarray:
-    return x.detach().to(torch.float32).numpy()
-
-
 def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                 prim: torch.Tensor, s: torch.Tensor, b12: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Radiance [n, 3] and visibility bits [n, L] of the samples idx [n] (rows of the chunk's rays o, d [N, 3],
     views b, hits prim, s [N], b12 [N, 2]) that hit object j; what direct.shade returns, without a graph."""
     ow = world.objects[j]
     smooth = ow.vertex_normals is not None
-    vn = _f32(ow.vertex_normals) if smooth else np.zeros((1, 3), np.float32)
+    vn = as_f32(ow.vertex_normals) if smooth else np.zeros((1, 3), np.float32)
     kinds = np.array([POINT if kind == "point" else DIRECTIONAL for kind, _, _ in world.lights], np.int64)
-    lvec = np.stack([_f32(p["position"]) if kind == "point" else _f32(-p["direction"] / p["direction"].norm())
+    lvec = np.stack([as_f32(p["position"]) if kind == "point" else as_f32(-p["direction"] / p["direction"].norm())
                      for kind, p, _ in world.lights]).reshape(-1, 3)
-    lpow = np.stack([np.broadcast_to(_f32(p["intensity"] if kind == "point" else p["irradiance"]), (3,))
+    lpow = np.stack([np.broadcast_to(as_f32(p["intensity"] if kind == "point" else p["irradiance"]), (3,))
                      for kind, p, _ in world.lights])
     n, nl = idx.shape[0], len(world.lights)
     origins = np.empty((nl, n, 3), np.float32)
@@ -63,9 +59,9 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     Li = np.empty((nl, n, 3), np.float32)
     ns = np.empty((n, 3), np.float32)
     back = np.empty(n, np.bool_)
-    _geometry(idx.numpy(), _f32(o), _f32(d), b.numpy(), prim.numpy(), _f32(s), _f32(b12), ow.faces.numpy(),
-              _f32(ow.object_face_normals), _f32(ow.cofactor), _f32(ow.R), vn, smooth, kinds, lvec, lpow, world.ray_eps,
-              origins, dirs, s_max, Li, ns, back)
+    _geometry(idx.numpy(), as_f32(o), as_f32(d), b.numpy(), prim.numpy(), as_f32(s), as_f32(b12),
+              ow.faces.numpy(), as_f32(ow.object_face_normals), as_f32(ow.cofactor), as_f32(ow.R), vn, smooth, kinds,
+              lvec, lpow, world.ray_eps, origins, dirs, s_max, Li, ns, back)
     bv = b[idx]
     vis = torch.stack([~occluded(world, bv, torch.from_numpy(origins[k]), torch.from_numpy(dirs[k]),
                                  torch.from_numpy(s_max[k])) for k in range(nl)], -1)
@@ -76,9 +72,9 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     else:
         kind, base = MICROFACET, p["base_color"]
         rough, metal, spec = (float(p[k].reshape(-1)[0]) for k in ("roughness", "metallic", "specular"))
-    base = np.broadcast_to(_f32(base).reshape(-1), (3,)).copy()
+    base = np.broadcast_to(as_f32(base).reshape(-1), (3,)).copy()
     L = np.empty((n, 3), np.float32)
-    _brdf(idx.numpy(), _f32(d), ns, back, dirs, Li, vis.numpy(), kind, base, rough, metal, spec,
+    _brdf(idx.numpy(), as_f32(d), ns, back, dirs, Li, vis.numpy(), kind, base, rough, metal, spec,
           material.two_sided, L)
     return torch.from_numpy(L), vis
 

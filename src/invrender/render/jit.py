@@ -3,6 +3,9 @@ does not import the loops are not used (`njit` is None) and the torch code rende
 
 from __future__ import annotations
 
+import numpy as np
+import torch
+
 try:
     from numba import njit
 except ImportError:  # pragma: no cover - numba is a dependency
@@ -13,3 +16,8 @@ def compiled(fn):
     """fn compiled serially (a second OpenMP pool would fight torch's), with IEEE division (no zero-division
     checks inside the loops), cached on disk."""
     return fn if njit is None else njit(cache=True, error_model="numpy")(fn)
+
+
+def as_f32(x: torch.Tensor) -> np.ndarray:
+    """A tensor as the float32 array the loops take (no copy when it already is one)."""
+    return x.detach().to(torch.float32).numpy()

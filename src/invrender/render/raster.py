@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .jit import compiled, njit
+from .jit import as_f32, compiled, njit
 from .world import World
 
 
@@ -39,7 +39,7 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     R_c = world.R_c.detach().double().numpy()
     t_c = world.t_c.detach().double().numpy()
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
-    dn = d.detach().to(torch.float32).numpy()
+    dn = as_f32(d)
     for j, ow in enumerate(world.objects):
         Vw = ow.world_vertices.detach().double().numpy()
         _bin_and_test(Vw, ow.faces.numpy(), j, C, R_c, t_c, K, world.H, world.W, spp, i0, dn, s, obj, prim, b12)
