@@ -20,8 +20,8 @@ from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
 H = 32
 
 
-def _camera():
-    return ir.Camera.look_at((0, 0, 6), (0, 0, 0), (0, 1, 0), 40.0, H, H)
+def _camera(size: int = H):
+    return ir.Camera.look_at((0, 0, 6), (0, 0, 0), (0, 1, 0), 40.0, size, size)
 
 
 def _interior_would_fail(result) -> bool:
@@ -251,3 +251,30 @@ def test_shadow_of_a_bar_at_a_low_phase_angle():
                ir.Object(backdrop(24.0, -2.7), ir.Diffuse(0.8))]
     scene = ir.Scene(objects, [ir.PointLight((3.0, 0.0, 9.0), 400.0)], camera)
     _check(scene, "objects.0.pose.translation", spp=32, seeds=6, step=0.02)
+
+
+def test_smooth_coarse_sphere_terminator():
+    """Smooth normals light the faces the light's silhouette turns away, which the sphere itself shadows: the
+    radiance jumps across those edges (the terminator), whose normals are shared. Without them as primary
+    candidates x was 13 % off (a thin smooth rod of the ISS model: -13 against FD -0.7)."""
+    t = torch.tensor([0.2, 0.1, 1.5])
+    scene = ir.Scene([ir.Object(icosphere(1), ir.Diffuse(0.7), ir.Pose(translation=t))],
+                     [ir.DirectionalLight((-1.0, -0.3, -0.4), 3.0)], _camera(48))
+    _check(scene, "objects.0.pose.translation", spp=32, seeds=6, step=0.02)
+
+
+@pytest.mark.parametrize("gap", [1e-4, 1e-2])
+def test_two_sheets_a_hair_apart(gap):
+    """A panel as CAD spacecraft model it: two sheets `gap` apart (1e-4: below the shadow rays' offset, so the
+    back sheet is lit; 1e-2: the front sheet shadows it, and a dark sliver shows beside the outline). The probes
+    through the edge itself see the back sheet poking out by a hundredth of a pixel, and a shadow cast a few
+    millimetres from its caster counts (the old offset probes counted the outline twice: x -109 and -186 against
+    FD -19 and -20)."""
+    q = torch.tensor([[-0.7, -0.5, 0], [0.7, -0.5, 0], [0.7, 0.5, 0], [-0.7, 0.5, 0]])
+    V = torch.cat([q, q + torch.tensor([0, 0, -gap])])
+    sheets = ir.Mesh(V, torch.tensor([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]]), shading="flat")
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.4, 0.7, 0.1]))
+    scene = ir.Scene([ir.Object(sheets, ir.Diffuse(0.8), ir.Pose(rot, torch.tensor([0.1, 0.05, 1.0]))),
+                      ir.Object(backdrop(8.0, -1.0), ir.Diffuse(0.5))],
+                     [ir.DirectionalLight((-0.3, -0.2, -1.0), 3.0)], _camera(48))
+    _check(scene, "objects.0.pose.translation", seeds=4, step=0.02)

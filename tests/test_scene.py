@@ -424,6 +424,21 @@ def test_mesh_edges_weld_split_vertices_and_skip_repeated_faces():
     assert not same.seams().any()                                            # split, but nothing jumps
 
 
+def test_mesh_edges_weld_copies_a_few_ulps_apart():
+    """A double-sided quad as the ISS model stores its panels: the back copy's corners a few float32 ulps off
+    the front's (the exporter's transforms). Within WELD_TOL of the mesh's size they are one point, so the back
+    copy repeats the front and its edges are not found a second time (they were: a silhouette counted twice)."""
+    q = torch.tensor([[33.9935, -3.2029252, 1.5526435], [36.71904, -3.198595, 1.5528939],
+                      [36.716324, -1.5248616, 2.1680603], [33.990784, -1.5291908, 2.16781]])
+    back = q + torch.tensor([[0.0, 0, 0], [0, 0, 0], [0, 7e-7, 0], [0, 0, 1.9e-6]])
+    m = ir.Mesh(torch.cat([q, back]), torch.tensor([[0, 1, 2], [0, 2, 3], [6, 5, 4], [7, 6, 4]]))
+    edges, adj = m.edges()
+    assert edges.shape[0] == 5 and (adj[:, 1] >= 0).sum() == 1                # one quad: 4 boundaries, a diagonal
+    assert int(adj.max()) <= 1                                               # the back copy is left out
+    apart = ir.Mesh(torch.cat([q, back + torch.tensor([0, 0, 1e-3])]), m.faces)  # a sheet 1 mm behind
+    assert apart.edges()[0].shape[0] == 10
+
+
 def test_mesh_edges_on_an_open_quad():
     m = ir.Mesh(torch.tensor([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2], [0, 2, 3]]))
     edges, adj = m.edges()

@@ -10,7 +10,9 @@ import torch
 
 from ..vecmath import dot, normalize
 from .sampling import uniform
-from .world import World
+from .world import World, trace
+
+DEPTH_TOL = 2e-6  # relative depth within which a surface is at an edge point, neither in front of it nor behind
 
 
 def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Tensor
@@ -27,6 +29,25 @@ def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Ten
     before = cum[pick] - lengths[pick].double()
     u = ((s - before) / lengths[pick].double().clamp_min(1e-30)).clamp(0, 1)
     return pick, u.to(lengths.dtype)
+
+
+def trace_past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: int, F: torch.Tensor,
+               step: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Nearest hit (s, obj, prim, b12) along rays o + s d [N, 3] of views b that is none of object j's faces
+    F [N, K] (-1 pads): the faces of an edge, which a ray through the edge grazes, are stepped over (by `step`
+    [N] past each such hit). Rays through the edge itself rather than beside it: an offset ray would step over
+    whatever lies closer to the edge than the offset (the panels of CAD spacecraft are two sheets millimetres
+    apart)."""
+    hits = trace(world, b, o, d, barycentrics=True)
+    for _ in range(F.shape[1]):
+        own = ((hits[1] == j) & (hits[2][:, None] == F).any(-1)).nonzero()[:, 0]
+        if own.numel() == 0:
+            break
+        s0 = hits[0][own] + step[own]
+        again = trace(world, b[own], o[own] + s0[:, None] * d[own], d[own], barycentrics=True)
+        again = (again[0] + s0, *again[1:])
+        hits = tuple(h.index_copy(0, own, a) for h, a in zip(hits, again))
+    return hits
 
 
 def view_vertices(world: World, j: int, b: int) -> torch.Tensor:
@@ -63,8 +84,11 @@ def third_vertex(tri: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor) -> torch
 def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, creases: bool = False):
     """Edges [E', 2] of object j in view b that can bound a discontinuity seen from `eye` (or along
     `direction`): silhouettes (folds) and boundaries, plus creases when asked (flat shading: adjacent face
-    normals differ; smooth shading: seams, where split vertices carry different normals or UVs); with their
-    adjacent faces [E', K] (-1: none). Edges of more than two faces (parts meeting along them) are always kept."""
+    normals differ; smooth shading: seams, where split vertices carry different normals or UVs, and the
+    terminators, the silhouettes seen from each point or directional light: smooth normals still light the
+    faces turned away from the light, which their own mesh shadows, so the radiance jumps across an edge whose
+    normals are shared); with their adjacent faces [E', K] (-1: none). Edges of more than two faces (parts
+    meeting along them) are always kept."""
     ow = world.objects[j]
     mesh = ow.source.mesh
     edges, adj = mesh.edges()
@@ -81,6 +105,11 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
             keep |= dot(nn[f0], nn[f1.clamp_min(0)]) < 1 - 1e-5
         elif creases:
             keep |= mesh.seams()
+            for kind, params, _ in world.lights:
+                if kind == "point":
+                    keep |= folds(V, ow.faces, edges, adj, params["position"].detach(), None)
+                elif kind == "directional":
+                    keep |= folds(V, ow.faces, edges, adj, None, params["direction"].detach())
     return edges[keep], adj[keep]
 
 

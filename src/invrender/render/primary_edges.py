@@ -9,11 +9,13 @@ import torch
 
 from ..vecmath import dot, normalize, ray_plane
 from .edges import (
+    DEPTH_TOL,
     EdgeSamples,
     candidate_edges,
     inside_image,
     stratified_pick,
     third_vertex,
+    trace_past,
     turned_normal,
     view_vertices,
 )
@@ -142,7 +144,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     adjacent = (obj_hit == j) & (prim_hit[:, None] == F).any(-1)
     # visible: the ray through x first meets one of the edge's own faces, or nothing before the edge (a sliver of
     # another face a hair in front still hides it, so the depth tolerance is tight)
-    ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - 1e-5)))
+    ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - DEPTH_TOL)))
     faces = world.objects[j].faces
     # probe rays a hundredth of a pixel off the edge on either side decide which face each side shows
     probe = {sigma: camera_rays(world, b, x + 1e-2 * sigma * n)[1] for sigma in (-1.0, 1.0)}
@@ -186,9 +188,11 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         # no adjacent face on this side: what lies behind the edge
         k = (ok & ~on.any(-1)).nonzero()[:, 0]
         if k.numel():
-            ob, db = camera_rays(world, b[k], x[k] + 1e-3 * sigma * n[k])
-            start = ob + (s_e[k] + 4 * world.ray_eps)[:, None] * db
-            Lb, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], start, db, seed)
+            # along the ray through the edge point, from just past the surfaces counted as at the edge
+            start = o[k] + (s_e[k] * (1 + DEPTH_TOL))[:, None] * d[k]
+            hits = trace_past(world, b[k], start, d[k], j, F[k], DEPTH_TOL * s_e[k])
+            Lb, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], start, d[k], seed, hits=hits)
             L[k] = Lb
         L_side.append(L)
     return L_side[0] - L_side[1]
+

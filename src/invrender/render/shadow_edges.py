@@ -7,8 +7,17 @@ import torch
 
 from ..vecmath import dot, normalize, ray_plane
 from .direct import shade
-from .edges import EdgeSamples, candidate_edges, facing, stratified_pick, third_vertex, turned_normal, view_vertices
-from .interaction import ray_triangle
+from .edges import (
+    DEPTH_TOL,
+    EdgeSamples,
+    candidate_edges,
+    facing,
+    stratified_pick,
+    third_vertex,
+    trace_past,
+    turned_normal,
+    view_vertices,
+)
 from .intersections import self_intersections
 from .world import World, camera_rays, occluded, project, trace
 
@@ -102,8 +111,8 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         else:
             dirn = (params["direction"] / params["direction"].norm()).expand(ridx.shape[0], 3)
             origin = q[ridx]
-        sr, _, _ = ray_triangle(origin, dirn, tri)
-        y = origin + sr[:, None] * dirn  # receiver point, differentiable in light, occluder and receiver
+        # receiver point, differentiable in light, occluder and receiver
+        y, sr, beyond = _cast(origin, dirn, tri, 1.0 if kind == "point" else 0.0, eps)
         x, z = project(world, bv[ridx], y)
         with torch.no_grad():
             nr = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).detach()
@@ -117,8 +126,8 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
             else:
                 dy = e3 - dot(nr, e3)[:, None] / denom * dd
             dx = _project_jacobian(world, bv[ridx], y.detach(), dy)
-            ok = (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
-                                                                                  qd[ridx])
+            ok = beyond & (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
+                                                                                  qd[ridx], r, prim[ridx])
         if not bool(ok.any()):
             continue
         sub = ok.nonzero()[:, 0]
@@ -130,24 +139,40 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         V = view_vertices(world, j, b).detach()
         # the faces' third vertices: where the edge's faces lie (meaningless for an intersection curve)
         thirds = [third_vertex(V[faces[F[k, c].clamp_min(0)]], P0[k].detach(), P1[k].detach()) for c in range(2)]
-        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], thirds, F[k, 1] >= 0, implicit[k],
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], j, F[k], thirds, implicit[k],
                           tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
         out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
     return out
 
 
+def _cast(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: float, eps: float):
+    """Where the light ray origin + s dirn [N, 3] through an occluder point (at s = s_q) casts the edge of the
+    forward pass's shadows onto receiver triangles tri [N, 3, 3]. A receiver point's shadow ray leaves it eps along
+    its geometric normal on the light's side (direct.visible), so its shadow test grazes the occluder point where
+    the light ray meets the receiver's plane raised by eps: the shadow edge is that point lowered back onto the
+    plane (on sheets a few eps apart the shift is a large part of the shadow's width).
+    -> (y [N, 3] differentiable, s [N], beyond [N] bool: the raised plane lies past the occluder point; where it
+    does not, the receiver's shadow rays start beyond the occluder and the forward pass casts no shadow there)."""
+    ng = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    lift = (-eps * torch.sign(dot(ng, dirn)).detach())[:, None] * ng  # eps towards the light
+    s = ray_plane(origin, dirn, tri[:, 0] + lift, ng)
+    return origin + s[:, None] * dirn - lift, s, s.detach() > s_q
+
+
 @torch.no_grad()
-def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, implicit, tri_r, x, n, counter,
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, implicit, tri_r, x, n, counter,
                  seed) -> torch.Tensor:
-    """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an occluder edge (direction edge [N, 3]) casts on
-    receiver triangles tri_r (object r), seen at image points x with normals n: +-(light l_idx's contribution at
-    the receiver), or 0 where the lit side is shadowed by something else too.
+    """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an occluder edge (direction edge [N, 3], faces
+    F [N, 2] of object j) casts on receiver triangles tri_r (object r), seen at image points x with normals n:
+    +-(light l_idx's contribution at the receiver), or 0 where the lit side is shadowed by something else too.
 
     The lit side is the one away from the occluder. For a mesh edge, the third vertices of its faces, cast from
     the light onto the receiver plane, land on the shadowed side (the one cast farther from the edge decides: a
-    face seen edge-on from the light casts onto the edge itself). An intersection curve has no third vertex: there
-    both light paths beside it are traced, and the side whose path alone is free is the lit one. Paths pass q at
-    +-4 eps along `across`, perpendicular to the edge and to the light ray, which keeps them off faces seen edge-on.
+    face seen edge-on from the light casts onto the edge itself), and the lit side's light path is the one through
+    q itself, the edge's own faces apart (a path beside q would pass outside another sheet a hair away, whose
+    shadow hides this edge's). An intersection curve has no third vertex: there both light paths beside it are
+    traced, +-4 eps along `across` (perpendicular to the edge and to the light ray), and the side whose path
+    alone is free is the lit one.
     """
     kind, params, _ = world.lights[l_idx]
     eps = world.ray_eps
@@ -174,45 +199,53 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, thirds, two_faces, 
     bits[:, l_idx] = True
     L_l, _, _ = shade(world, r, b, o, d, prim_r, counter, seed, vis=bits)
 
-    def free(sign):
-        """The light path through q + sign 4 eps across is free from the light to the receiver: nothing before
-        the light and nothing between q and the receiver's plane (measured along that path: on a receiver the
-        light grazes, the offset path meets the plane well before or after the shadow edge point)."""
+    def lit_path(q_out, to_light, s_r):
+        """The light path through q_out is free from the light to the receiver: nothing before the light
+        (to_light) and nothing before the receiver's plane at s_r along it (measured along that path: on a
+        receiver the light grazes, an offset path meets the plane well before or after the shadow edge point)."""
+        return to_light & (s_r >= ray_plane(q_out, w, tri_r[:, 0], nr) * (1 - 1e-3) - 4 * eps)
+
+    def free_beside(sign):
         q_out = q + sign * across * (4 * eps)
-        ok = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
-        s_r, _, _ = trace(world, b, q_out, w)
-        s_plane = ray_plane(q_out, w, tri_r[:, 0], nr)
-        return ok & (s_r >= s_plane * (1 - 1e-3) - 4 * eps)
+        to_light = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
+        return lit_path(q_out, to_light, trace(world, b, q_out, w)[0])
+
+    def free_through_q():
+        step = DEPTH_TOL * (world.extent + q.norm(dim=-1))
+        s_l = trace_past(world, b, q - step[:, None] * w, -w, j, F, step)[0]
+        to_light = s_l >= (float("inf") if dist_l is None else dist_l - 2 * eps)
+        return lit_path(q, to_light, trace_past(world, b, q + step[:, None] * w, w, j, F, step)[0] + step)
 
     # mesh edges: the shadowed side from the faces' cast third vertices; the lit path passes on the other side
     offsets = [screen_side(t) for t in thirds]
-    second = two_faces & (offsets[1].abs() > offsets[0].abs())
+    second = (F[:, 1] >= 0) & (offsets[1].abs() > offsets[0].abs())
     shadow_side = torch.sign(torch.where(second, offsets[1], offsets[0]))  # +1: the shadow lies along +n
-    third = torch.where(second[:, None], thirds[1], thirds[0])
-    away = -torch.sign(dot(third - q, across)[:, None])
-    lit_mesh = -shadow_side * free(away)
+    lit_mesh = -shadow_side * free_through_q()
     # intersection curves: the side whose path alone is free
     side_plus = torch.sign(screen_side(q + across * (1e-3 * world.extent)))
-    f_plus, f_minus = free(1.0), free(-1.0)
+    f_plus, f_minus = free_beside(1.0), free_beside(-1.0)
     lit_cut = torch.where(f_plus, side_plus, -side_plus) * (f_plus ^ f_minus)
     lit_side = torch.where(implicit, lit_cut, lit_mesh)  # +1: lit along +n
     return -L_l * lit_side[:, None]
 
 
-def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """bool [N]: the camera's first hit along its ray towards y [N, 3] is y itself (the shadow edge on the
-    receiver is what the image shows there, not something in front of it), and that ray does not graze the
-    occluding edge point q (within a quarter pixel): there the shadow edge hides behind the occluder's own
-    silhouette (a light next to the camera), whose jump the primary estimator already counts."""
+def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Tensor, r: int,
+                    prim_r: torch.Tensor) -> torch.Tensor:
+    """bool [N]: the camera's first hit along its ray towards y [N, 3] is y itself, on receiver r's triangle
+    prim_r or within float precision of it (the shadow edge on the receiver is what the image shows there, not a
+    surface in front of it, however close: the panels of CAD spacecraft are two sheets millimetres apart), and
+    that ray does not pass through the occluding edge point q itself (to float precision): then the light sits
+    on the camera ray through q (a flash), the shadow edge hides exactly behind the occluder's own silhouette,
+    and the primary estimator counts the jump there."""
     C = world.centers[b].detach()
     d = y - C
     dist = d.norm(dim=-1)
     u = d / dist[:, None]
-    s, _, _ = trace(world, b, C, u)
-    seen = (s - dist).abs() <= 1e-3 * dist + 4 * world.ray_eps
+    s, obj, prim = trace(world, b, C, u)
+    seen = ((obj == r) & (prim == prim_r)) | ((s - dist).abs() <= 1e-5 * dist)
     along = dot(q - C, u)
     miss = (q - C - along[:, None] * u).norm(dim=-1)  # distance of q from the camera ray
-    return seen & ~((along > 0) & (along < dist) & (miss < 0.25 / world.fx[b] * along))
+    return seen & ~((along > 0) & (along < dist) & (miss < 1e-6 * along))
 
 
 def _project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:

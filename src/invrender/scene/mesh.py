@@ -11,6 +11,7 @@ from .checks import as_tensor
 
 _NORMAL_MODES = ("file", "smooth", "flat")
 MAX_EDGE_FACES = 4  # faces kept per edge (a non-manifold edge of more drops the rest)
+WELD_TOL = 1e-6  # vertices closer than this times the bounding-box diagonal are one point of the edge topology
 
 
 class Mesh:
@@ -66,7 +67,9 @@ class Mesh:
         MAX_EDGE_FACES where parts of a CAD assembly meet along an edge; -1 pads, so a boundary edge has
         [f, -1, ...]). Vertices at the same position are welded first (files split them to carry per-corner
         normals or UVs; unwelded, every edge of such a mesh would be a boundary, and a silhouette would be
-        found twice): an edge's end points are the first vertex index at each position. A face coincident with
+        found twice); split copies count as one point within WELD_TOL of the mesh's size (float32 transforms in
+        the exporter leave a CAD model's copies a few ulps apart), and an edge's end points are the first vertex
+        index of each point. A face coincident with
         an earlier one (CAD shells often repeat each face with the opposite winding to make it double-sided) is
         the same surface and is left out of the adjacency. Cached: topology does not change."""
         return self._edge_topology()[0]
@@ -84,7 +87,7 @@ class Mesh:
         """((edges, adjacency), seams, welded faces), built once (see `edges`)."""
         if self._topology is None:
             F, V = self.faces.shape[0], int(self.vertices.shape[0])
-            _, same_position = torch.unique(self.vertices.detach(), dim=0, return_inverse=True)
+            same_position = _weld_groups(self.vertices.detach(), WELD_TOL)
             faces_w = _first_of_group(same_position)[self.faces]                  # welded vertex indices
             _, same_face = torch.unique(faces_w.sort(1).values, dim=0, return_inverse=True)
             kept = _first_of_group(same_face) == torch.arange(F)                # not a repeat of an earlier face
@@ -118,6 +121,21 @@ class Mesh:
 
     def __repr__(self) -> str:
         return f"Mesh(V={self.vertices.shape[0]}, F={self.faces.shape[0]}, shading={self.shading!r})"
+
+
+def _weld_groups(vertices: torch.Tensor, rel_tol: float) -> torch.Tensor:
+    """Group labels [V] joining vertices [V, 3] within rel_tol times the bounding-box diagonal of each other
+    (transitively, as connected components of the 'close' relation)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    P = vertices.double().numpy()
+    radius = rel_tol * float(np.linalg.norm(P.max(0) - P.min(0)))
+    pairs = cKDTree(P).query_pairs(radius, output_type="ndarray")
+    n = P.shape[0]
+    close = coo_matrix((np.ones(pairs.shape[0]), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return torch.from_numpy(connected_components(close, directed=False)[1]).long()
 
 
 def _first_of_group(group: torch.Tensor) -> torch.Tensor:
