@@ -263,13 +263,14 @@ def test_smooth_coarse_sphere_terminator():
     _check(scene, "objects.0.pose.translation", spp=32, seeds=6, step=0.02)
 
 
-@pytest.mark.parametrize("gap", [1e-4, 1e-2])
+@pytest.mark.parametrize("gap", [1e-4, 1e-3, 1e-2])
 def test_two_sheets_a_hair_apart(gap):
     """A panel as CAD spacecraft model it: two sheets `gap` apart (1e-4: below the shadow rays' offset, so the
-    back sheet is lit; 1e-2: the front sheet shadows it, and a dark sliver shows beside the outline). The probes
-    through the edge itself see the back sheet poking out by a hundredth of a pixel, and a shadow cast a few
-    millimetres from its caster counts (the old offset probes counted the outline twice: x -109 and -186 against
-    FD -19 and -20)."""
+    back sheet is lit; 1e-3 and 1e-2: the front sheet shadows it, and a dark sliver shows beside the outline,
+    lit near the back sheet's own edge). The probes through the edge itself see the back sheet poking out by a
+    hundredth of a pixel, a shadow cast a few millimetres from its caster counts, and the back sheet's outline
+    is shaded just past it, in the lit strip (the old offset probes counted the outline twice: x -109 and -186
+    against FD -19 and -20; shading 4 ray epsilons in gave x +158 against -18 at 1e-3)."""
     q = torch.tensor([[-0.7, -0.5, 0], [0.7, -0.5, 0], [0.7, 0.5, 0], [-0.7, 0.5, 0]])
     V = torch.cat([q, q + torch.tensor([0, 0, -gap])])
     sheets = ir.Mesh(V, torch.tensor([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]]), shading="flat")
