@@ -279,3 +279,16 @@ def test_two_sheets_a_hair_apart(gap):
                       ir.Object(backdrop(8.0, -1.0), ir.Diffuse(0.5))],
                      [ir.DirectionalLight((-0.3, -0.2, -1.0), 3.0)], _camera(48))
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.02)
+
+
+def test_part_poking_4_mm_out_of_a_plate():
+    """A block sunk into a plate up to 4 mm below its top (a mast through a dish, as in the procedural
+    satellite): the light, grazing, casts a shadow sliver beside the block's outline, on the plate right at the
+    curve where the parts cross. That curve's faces are shaded just past it, inside the sliver (4 ray epsilons
+    in, past it, x came out -91 against FD +78)."""
+    parts = [box_part((1.6, 1.6, 0.1)), box_part((0.3, 0.3, 0.4), (0.1, 0.05, 0.05 + 0.004 - 0.2))]
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.5, -0.3, 0.1]))
+    camera = ir.Camera.look_at((0, 0, 4.0), (0, 0, 0), (0, 1, 0), 35.0, 64, 64)
+    scene = ir.Scene([ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.7), ir.Pose(rot, torch.zeros(3)))],
+                     [ir.DirectionalLight((0.3, 1.5, -1.0), 3.0)], camera)
+    _check(scene, "objects.0.pose.translation", seeds=4, step=0.01)

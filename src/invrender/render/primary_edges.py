@@ -169,7 +169,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
             # the face is shaded off the edge point in 3D, along the face (an image-plane offset would slide
             # far along a face seen edge-on)
             t_c = normalize(o + torch.where(torch.isfinite(s_f), s_f, torch.zeros_like(s_f))[:, None] * dp - X_e)
-            X_n = X_e + t_c * _shading_offset(world, c, F, s_e)[:, None]
+            X_n = X_e + t_c * _shading_offset(world, c, F, implicit, s_e)[:, None]
             shade_dir[(c, sigma)] = normalize(X_n - o)
         depth.append(depth_c)
     L_side = []
@@ -197,18 +197,18 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
 
 
 
-def _shading_offset(world: World, c: int, F: torch.Tensor, s_e: torch.Tensor) -> torch.Tensor:
+def _shading_offset(world: World, c: int, F: torch.Tensor, implicit: torch.Tensor, s_e: torch.Tensor
+                    ) -> torch.Tensor:
     """How far [N] into face c of the edge's faces F [N, K] its side of the jump is shaded. On an open boundary
-    (no other face) just past the edge: a sliver of shadow there is real (the back sheet of a two-sheet panel,
-    lit in a strip narrower than the shadow rays' offset beside its outline). Where the edge has other faces, 4
-    ray epsilons in: the forward pass's shadow rays leave a face eps along its normal, which at a concave crease
-    starts them behind the other face, a strip of false shadow along the crease that moves with it and whose far
-    boundary no estimator samples; shading past it counts the crease as if the strip were not there. (Shading
-    every face just past its edge, and past the false strip only where the crease's angle makes one, was tried:
-    right on a part poking 1-2 mm out of a dish, but the ISS's exact-Jacobian pose solves fell from 100 % to
-    80 %, so the simple rule stays.)"""
+    (no other face) and on a curve where parts cross (`implicit` [N]), just past the edge: a sliver of shadow there
+    is real (the back sheet of a two-sheet panel lit in a strip narrower than the shadow rays' offset beside its
+    outline; the sliver a part poking 1-2 mm out of a dish casts beside itself). Where a mesh edge has other
+    faces, 4 ray epsilons in: the forward pass's shadow rays leave a face eps along its normal, which at a concave
+    crease starts them behind the other face, a strip of false shadow along the crease that moves with it and
+    whose far boundary no estimator samples; shading past it counts the crease as if the strip were not there.
+    (Every edge shaded just past it was tried: the ISS's exact-Jacobian pose solves fell from 100 % to 80 %.)"""
     others = torch.zeros_like(s_e, dtype=torch.bool)
     for c2 in range(F.shape[1]):
         if c2 != c:
             others |= F[:, c2] >= 0
-    return torch.where(others, torch.full_like(s_e, 4 * world.ray_eps), DEPTH_TOL * s_e)
+    return torch.where(others & ~implicit, torch.full_like(s_e, 4 * world.ray_eps), DEPTH_TOL * s_e)
