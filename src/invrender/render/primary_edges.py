@@ -196,7 +196,6 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     return L_side[0] - L_side[1]
 
 
-
 def _shading_offset(world: World, c: int, F: torch.Tensor, implicit: torch.Tensor, s_e: torch.Tensor
                     ) -> torch.Tensor:
     """How far [N] into face c of the edge's faces F [N, K] its side of the jump is shaded. On an open boundary
