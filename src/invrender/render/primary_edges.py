@@ -152,6 +152,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
     sides, depth, shade_dir = [], [], {}
     K = F.shape[1]
+    offset = _shading_offset(world, F, implicit, s_e)[:, None]
     for c in range(K):
         f = F[:, c].clamp_min(0)
         tri = V[faces[f]]
@@ -169,7 +170,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
             # the face is shaded off the edge point in 3D, along the face (an image-plane offset would slide
             # far along a face seen edge-on)
             t_c = normalize(o + torch.where(torch.isfinite(s_f), s_f, torch.zeros_like(s_f))[:, None] * dp - X_e)
-            X_n = X_e + t_c * _shading_offset(world, c, F, implicit, s_e)[:, None]
+            X_n = X_e + t_c * offset
             shade_dir[(c, sigma)] = normalize(X_n - o)
         depth.append(depth_c)
     L_side = []
@@ -196,18 +197,14 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     return L_side[0] - L_side[1]
 
 
-def _shading_offset(world: World, c: int, F: torch.Tensor, implicit: torch.Tensor, s_e: torch.Tensor
-                    ) -> torch.Tensor:
-    """How far [N] into face c of the edge's faces F [N, K] its side of the jump is shaded. On an open boundary
-    (no other face) and on a curve where parts cross (`implicit` [N]), just past the edge: a sliver of shadow there
-    is real (the back sheet of a two-sheet panel lit in a strip narrower than the shadow rays' offset beside its
-    outline; the sliver a part poking 1-2 mm out of a dish casts beside itself). Where a mesh edge has other
-    faces, 4 ray epsilons in: the forward pass's shadow rays leave a face eps along its normal, which at a concave
-    crease starts them behind the other face, a strip of false shadow along the crease that moves with it and
-    whose far boundary no estimator samples; shading past it counts the crease as if the strip were not there.
-    (Every edge shaded just past it was tried: the ISS's exact-Jacobian pose solves fell from 100 % to 80 %.)"""
-    others = torch.zeros_like(s_e, dtype=torch.bool)
-    for c2 in range(F.shape[1]):
-        if c2 != c:
-            others |= F[:, c2] >= 0
-    return torch.where(others & ~implicit, torch.full_like(s_e, 4 * world.ray_eps), DEPTH_TOL * s_e)
+def _shading_offset(world: World, F: torch.Tensor, implicit: torch.Tensor, s_e: torch.Tensor) -> torch.Tensor:
+    """How far [N] into its faces F [N, K] the sides of an edge's jump are shaded. On an open boundary (one
+    face) and on a curve where parts cross (`implicit` [N]), just past the edge: a sliver of shadow there is real
+    (the back sheet of a two-sheet panel lit in a strip narrower than the shadow rays' offset beside its outline;
+    the sliver a part poking 1-2 mm out of a dish casts beside itself). On a mesh edge of two or more faces, 4 ray
+    epsilons in: the forward pass's shadow rays leave a face eps along its normal, which at a concave crease
+    starts them behind the other face, a strip of false shadow along the crease that moves with it and whose far
+    boundary no estimator samples; shading past it counts the crease as if the strip were not there. (Every edge
+    shaded just past it was tried: the ISS's exact-Jacobian pose solves fell from 100 % to 80 %.)"""
+    crease = ((F >= 0).sum(-1) > 1) & ~implicit
+    return torch.where(crease, torch.full_like(s_e, 4 * world.ray_eps), DEPTH_TOL * s_e)
