@@ -65,12 +65,9 @@ class InvrenderBackend:
         """The object the poses move."""
         return self.scene.objects[self.object_index]
 
-    def scene_at(self, poses: Pose | Sequence[Pose]) -> Scene:
-        """A copy of the scene with the moving object at the B poses (a batched pose): renders [B, H, W, 3]."""
-        return self.scene.with_pose(self.object_index, stack_poses(poses, self.object.mesh.vertices.dtype))
-
     def render(self, poses: Pose | Sequence[Pose]) -> torch.Tensor:
-        """Linear radiance images [B, H, W, 3] float32, one per pose, from one batched ir.render call."""
+        """Linear radiance images [B, H, W, 3] float32, one per pose, from one batched forward pass (the scene
+        with the moving object at the B poses as a batched pose)."""
         pose = stack_poses(poses, self.object.mesh.vertices.dtype)
         record = forward_record(self.scene.with_pose(self.object_index, pose), spp=self.spp, seed=self.seed)
         kept = pose.batch_size == 1 and record.samples <= self.MAX_KEPT_SAMPLES
