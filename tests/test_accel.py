@@ -25,21 +25,32 @@ def _rays(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return o, d / d.norm(dim=1, keepdim=True)
 
 
-def test_embree_matches_brute_force():
+@pytest.mark.parametrize("n", [4000, 40_001])  # one thread, whole packets; split over threads, a partial packet
+def test_embree_matches_brute_force(n):
     mesh = icosphere(2)
-    o, d = _rays(4000)
-    s_e, p_e = make_accel(mesh.vertices, mesh.faces, "embree").intersect(o, d)
-    s_t, p_t = make_accel(mesh.vertices, mesh.faces, "torch").intersect(o, d)
+    o, d = _rays(n)
+    s_e, p_e, b_e = make_accel(mesh.vertices, mesh.faces, "embree").intersect(o, d, barycentrics=True)
+    s_t, p_t, b_t = make_accel(mesh.vertices, mesh.faces, "torch").intersect(o, d, barycentrics=True)
     hit = p_t >= 0
     assert 0.2 < float(hit.float().mean()) < 0.9                      # both hits and misses are tested
     same = p_e == p_t
     assert float(same.float().mean()) > 0.995                         # differing only on shared edges
     assert torch.allclose(s_e[hit & same], s_t[hit & same], rtol=1e-4, atol=1e-5)
     assert torch.isinf(s_e[~hit & same]).all()
+    assert torch.allclose(b_e[hit & same], b_t[hit & same], atol=1e-4)
     s_max = torch.where(hit, s_t * 0.5, torch.full_like(s_t, 10.0))   # half way to the hit: nothing in between
     assert not make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d, s_max)[hit].any()
     occ_t = make_accel(mesh.vertices, mesh.faces, "torch").occluded(o, d)
     assert torch.equal(make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d)[same], occ_t[same])
+    beyond = torch.where(hit, s_t * 1.01, torch.full_like(s_t, 10.0))  # just past the hit: occluded exactly there
+    assert torch.equal(make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d, beyond)[same], hit[same])
+
+
+def test_embree_answers_an_empty_batch():
+    mesh = box(1.0)
+    s, p = make_accel(mesh.vertices, mesh.faces, "embree").intersect(torch.zeros(0, 3), torch.zeros(0, 3))
+    assert s.shape == p.shape == (0,)
+    assert make_accel(mesh.vertices, mesh.faces, "embree").occluded(torch.zeros(0, 3), torch.zeros(0, 3)).shape == (0,)
 
 
 def test_bvh_is_cached_until_the_vertices_change():

@@ -32,12 +32,13 @@ def make_accel(vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto
     """The acceleration structure for (vertices [V, 3], faces [F, 3]); cached until the vertices change.
 
     backend: "embree" (CPU default), "torch" (brute force, the reference; also for tensors on a GPU),
-    or "auto" (embree for CPU tensors when embreex imports, else torch).
+    or "auto" (embree for CPU tensors when embreex and numba import, else torch).
     """
     if backend not in ("auto", "embree", "torch"):
         raise ValueError(f"backend: expected 'auto', 'embree' or 'torch', got {backend!r}")
     if backend == "auto":
-        backend = "embree" if vertices.device.type == "cpu" and _embree_available() else "torch"
+        from .embree import available
+        backend = "embree" if vertices.device.type == "cpu" and available() else "torch"
     key = (backend, fingerprint(vertices), fingerprint(faces))
     hit = _CACHE.get(key)
     if hit is not None:
@@ -60,10 +61,3 @@ def fingerprint(x: torch.Tensor) -> tuple:
     w = torch.linspace(1.0, 2.0, flat.numel(), dtype=torch.float64, device=flat.device)
     return tuple(x.shape), float(flat.sum()), float((flat * w).sum())
 
-
-def _embree_available() -> bool:
-    try:
-        import embreex  # noqa: F401
-    except ImportError:
-        return False
-    return True

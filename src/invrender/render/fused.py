@@ -18,6 +18,7 @@ import math
 import numpy as np
 import torch
 
+from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
 from .direct import shade
 from .interaction import ray_triangle
@@ -59,9 +60,12 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     Li = np.empty((nl, n, 3), np.float32)
     ns = np.empty((n, 3), np.float32)
     back = np.empty(n, np.bool_)
-    _geometry(idx.numpy(), as_f32(o), as_f32(d), b.numpy(), prim.numpy(), as_f32(s), as_f32(b12),
-              ow.faces.numpy(), as_f32(ow.object_face_normals), as_f32(ow.cofactor), as_f32(ow.R), vn, smooth, kinds,
-              lvec, lpow, world.ray_eps, origins, dirs, s_max, Li, ns, back)
+    idx_n, o_n, d_n, b_n, prim_n, s_n, b12_n = (
+        idx.numpy(), as_f32(o), as_f32(d), b.numpy(), prim.numpy(), as_f32(s), as_f32(b12))
+    faces, n_face, cof, R = ow.faces.numpy(), as_f32(ow.object_face_normals), as_f32(ow.cofactor), as_f32(ow.R)
+    map_rows(lambda r: _geometry(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_face, cof, R, vn, smooth,
+                                 kinds, lvec, lpow, world.ray_eps, origins[:, r], dirs[:, r], s_max[:, r], Li[:, r],
+                                 ns[r], back[r]), n)
     bv = b[idx]
     vis = torch.stack([~occluded(world, bv, torch.from_numpy(origins[k]), torch.from_numpy(dirs[k]),
                                  torch.from_numpy(s_max[k])) for k in range(nl)], -1)
@@ -74,8 +78,9 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
         rough, metal, spec = (float(p[k].reshape(-1)[0]) for k in ("roughness", "metallic", "specular"))
     base = np.broadcast_to(as_f32(base).reshape(-1), (3,)).copy()
     L = np.empty((n, 3), np.float32)
-    _brdf(idx.numpy(), as_f32(d), ns, back, dirs, Li, vis.numpy(), kind, base, rough, metal, spec,
-          material.two_sided, L)
+    vis_n = vis.numpy()
+    map_rows(lambda r: _brdf(idx_n[r], d_n, ns[r], back[r], dirs[:, r], Li[:, r], vis_n[r], kind, base, rough, metal,
+                             spec, material.two_sided, L[r]), n)
     return torch.from_numpy(L), vis
 
 

@@ -13,9 +13,10 @@ except ImportError:  # pragma: no cover - numba is a dependency
 
 
 def compiled(fn):
-    """fn compiled serially (a second OpenMP pool would fight torch's), with IEEE division (no zero-division
-    checks inside the loops), cached on disk."""
-    return fn if njit is None else njit(cache=True, error_model="numpy")(fn)
+    """fn compiled serially (a second OpenMP pool would fight torch's) and without the GIL (parallel.map_rows runs
+    it over the cores from Python threads), with IEEE division (no zero-division checks inside the loops),
+    cached on disk."""
+    return fn if njit is None else njit(cache=True, nogil=True, error_model="numpy")(fn)
 
 
 def as_f32(x: torch.Tensor) -> np.ndarray:

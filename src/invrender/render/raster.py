@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..parallel import map_rows
 from .jit import as_f32, compiled, njit
 from .world import World
 
@@ -40,9 +41,14 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     t_c = world.t_c.detach().double().numpy()
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
     dn = as_f32(d)
-    for j, ow in enumerate(world.objects):
-        Vw = ow.world_vertices.detach().double().numpy()
-        _bin_and_test(Vw, ow.faces.numpy(), j, C, R_c, t_c, K, world.H, world.W, spp, i0, dn, s, obj, prim, b12)
+    meshes = [(ow.world_vertices.detach().double().numpy(), ow.faces.numpy()) for ow in world.objects]
+
+    def part(r: slice):  # the samples r of the chunk: the triangles over other pixels are culled early
+        for j, (Vw, faces) in enumerate(meshes):
+            _bin_and_test(Vw, faces, j, C, R_c, t_c, K, world.H, world.W, spp, i0 + r.start, dn[r], s[r], obj[r],
+                          prim[r], b12[r])
+
+    map_rows(part, N)
     return torch.from_numpy(s), torch.from_numpy(obj), torch.from_numpy(prim), torch.from_numpy(b12)
 
 

@@ -1,0 +1,41 @@
+"""The worker threads that split a batch of independent rows over the cores: Embree's ray queries and the compiled
+loops release the GIL, so one pool of Python threads runs them side by side without a second OpenMP pool."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+MIN_SPLIT = 16384  # below this many rows one thread does it all (the hand-off costs more than it saves)
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def threads() -> int:
+    """Worker threads: the cores, at most 8."""
+    return max(1, min(8, os.cpu_count() or 1))
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=threads())
+    return _POOL
+
+
+def split(n: int) -> list[slice]:
+    """Rows 0 .. n-1 cut into one contiguous slice per thread (a single slice below MIN_SPLIT rows)."""
+    k = 1 if n < MIN_SPLIT else threads()
+    bounds = np.linspace(0, n, k + 1).astype(int)
+    return [slice(bounds[i], bounds[i + 1]) for i in range(k)]
+
+
+def map_rows(fn: Callable[[slice], object], n: int) -> list:
+    """[fn(rows) for rows in split(n)], the slices run on the pool's threads side by side."""
+    parts = split(n)
+    if len(parts) == 1:
+        return [fn(parts[0])]
+    return list(_pool().map(fn, parts))
