@@ -75,34 +75,36 @@ def _embree():
 
 
 class EmbreeAccel:
-    """Embree BVH over one triangle mesh (vertices [V, 3], faces [F, 3]) in its own frame."""
+    """Embree BVH over one triangle mesh (vertices [V, 3], faces [F, 3]) in its own frame. `handle` is its
+    RTCScene, `intersect16` / `occluded16` the addresses of the packet queries, for compiled loops elsewhere
+    (render/fused.py) that cast their own packets with `new_packet` and `call_packet`."""
 
     def __init__(self, vertices: torch.Tensor, faces: torch.Tensor):
-        lib, device, self._intersect16, self._occluded16 = _embree()
+        lib, device, self.intersect16, self.occluded16 = _embree()
         self._lib = lib
         V = vertices.detach().cpu().to(torch.float32).numpy()
         # shared buffers stay owned here; one spare vertex: Embree reads the last one with a 16-byte load
         self._V = np.zeros((V.shape[0] + 1, 3), np.float32)
         self._V[:-1] = V
         self._F = np.ascontiguousarray(faces.detach().cpu().numpy(), dtype=np.uint32)
-        self._scene = lib.rtcNewScene(device)
+        self.handle = lib.rtcNewScene(device)
         geometry = lib.rtcNewGeometry(device, _GEOMETRY_TRIANGLE)
         lib.rtcSetSharedGeometryBuffer(geometry, _BUFFER_VERTEX, 0, _FORMAT_FLOAT3, self._V.ctypes.data, 0, 12,
                                        V.shape[0])
         lib.rtcSetSharedGeometryBuffer(geometry, _BUFFER_INDEX, 0, _FORMAT_UINT3, self._F.ctypes.data, 0, 12,
                                        self._F.shape[0])
         lib.rtcCommitGeometry(geometry)
-        lib.rtcAttachGeometry(self._scene, geometry)
+        lib.rtcAttachGeometry(self.handle, geometry)
         lib.rtcReleaseGeometry(geometry)
-        lib.rtcCommitScene(self._scene)
+        lib.rtcCommitScene(self.handle)
         error = lib.rtcGetDeviceError(device)
         if error:
             raise RuntimeError(f"Embree: building the BVH of {self._F.shape[0]} triangles failed (error {error})")
 
     def __del__(self):
-        if getattr(self, "_scene", None):
-            self._lib.rtcReleaseScene(self._scene)
-            self._scene = None
+        if getattr(self, "handle", None):
+            self._lib.rtcReleaseScene(self.handle)
+            self.handle = None
 
     def _inputs(self, o, d, s_max):
         on, dn = as_f32(o.cpu()), as_f32(d.cpu())
@@ -114,7 +116,7 @@ class EmbreeAccel:
         on, dn, sm = self._inputs(o, d, s_max)
         n = on.shape[0]
         s, prim, b12 = np.empty(n, np.float32), np.empty(n, np.int64), np.empty((n, 2), np.float32)
-        map_rows(lambda r: _intersect16(self._intersect16, self._scene, on[r], dn[r], sm[r], s[r], prim[r],
+        map_rows(lambda r: _intersect16(self.intersect16, self.handle, on[r], dn[r], sm[r], s[r], prim[r],
                                         b12[r]), n)
         out = torch.from_numpy(s).to(o.device), torch.from_numpy(prim).to(o.device)
         return (*out, torch.from_numpy(b12).to(o.device)) if barycentrics else out
@@ -122,7 +124,7 @@ class EmbreeAccel:
     def occluded(self, o, d, s_max=None):
         on, dn, sm = self._inputs(o, d, s_max)
         hit = np.empty(on.shape[0], np.bool_)
-        map_rows(lambda r: _occluded16(self._occluded16, self._scene, on[r], dn[r], sm[r], hit[r]), on.shape[0])
+        map_rows(lambda r: _occluded16(self.occluded16, self.handle, on[r], dn[r], sm[r], hit[r]), on.shape[0])
         return torch.from_numpy(hit).to(o.device)
 
 
@@ -140,7 +142,7 @@ if njit is not None:
     from numba.extending import intrinsic
 
     @intrinsic
-    def _call(typingctx, fn, valid, scene, packet):
+    def call_packet(typingctx, fn, valid, scene, packet):
         """Call the C function at address fn with (valid, scene, packet, NULL): all four are pointers."""
         from numba.core import types
 
@@ -152,15 +154,15 @@ if njit is not None:
 
         return types.void(fn, valid, scene, packet), codegen
 else:  # pragma: no cover - numba is a dependency
-    _call = None
+    call_packet = None
 
 
 @compiled
-def _packet(n_words):  # pragma: no cover - compiled
+def new_packet():  # pragma: no cover - compiled
     """A 64-byte aligned float32 packet buffer, its uint32 view, and the int32 valid mask of 16 lanes."""
-    buf = np.empty(n_words + 16, np.float32)
+    buf = np.empty(_PACKET_WORDS + 16, np.float32)
     shift = ((64 - buf.ctypes.data % 64) % 64) // 4
-    packet = buf[shift:shift + n_words]
+    packet = buf[shift:shift + _PACKET_WORDS]
     return packet, packet.view(np.uint32), np.zeros(16, np.int32)
 
 
@@ -182,11 +184,11 @@ def _fill(packet, words, valid, o, d, s_max, start, m):  # pragma: no cover - co
 
 @compiled
 def _intersect16(fn, scene, o, d, s_max, s, prim, b12):  # pragma: no cover - compiled
-    packet, words, valid = _packet(_PACKET_WORDS)
+    packet, words, valid = new_packet()
     for start in range(0, o.shape[0], 16):
         m = min(16, o.shape[0] - start)
         _fill(packet, words, valid, o, d, s_max, start, m)
-        _call(fn, valid.ctypes.data, scene, packet.ctypes.data)
+        call_packet(fn, valid.ctypes.data, scene, packet.ctypes.data)
         for k in range(m):
             hit = words[288 + k] != INVALID_ID
             s[start + k] = packet[128 + k] if hit else np.inf
@@ -196,10 +198,10 @@ def _intersect16(fn, scene, o, d, s_max, s, prim, b12):  # pragma: no cover - co
 
 @compiled
 def _occluded16(fn, scene, o, d, s_max, hit):  # pragma: no cover - compiled
-    packet, words, valid = _packet(_PACKET_WORDS)
+    packet, words, valid = new_packet()
     for start in range(0, o.shape[0], 16):
         m = min(16, o.shape[0] - start)
         _fill(packet, words, valid, o, d, s_max, start, m)
-        _call(fn, valid.ctypes.data, scene, packet.ctypes.data)
+        call_packet(fn, valid.ctypes.data, scene, packet.ctypes.data)
         for k in range(m):
             hit[start + k] = packet[128 + k] < 0

@@ -1,14 +1,19 @@
-"""The forward pass's shading of an object's camera hits as two compiled loops (numba) instead of ~100 tensor
-operations: the eager pass is memory-bound (every operation streams [N, 3] arrays through memory), a loop keeps
-each sample in registers. Used for the no-gradient forward pass only; the replays that carry gradients run the
-torch code, and tests/test_fused.py holds the two to the same images.
+"""The forward pass's shading of an object's camera hits as one compiled loop (numba) instead of ~100 tensor
+operations and a separate shadow query: the eager pass is memory-bound (every operation streams [N, 3] arrays
+through memory), the loop takes the hits 16 at a time, keeps them in registers and small lane arrays, casts
+their shadow rays as one Embree packet per light (accel/embree.py) and shades them. Used for the no-gradient
+forward pass only; the replays that carry gradients run the torch code, and tests/test_fused.py holds the two to
+the same images and visibility bits.
 
-Covered: Diffuse and Microfacet materials with constant values, point and directional lights (the others, and
-textures, take the torch path). Per sample, with the query's hit (s, b1, b2) of triangle prim:
+Covered: Diffuse and Microfacet materials with constant values, point and directional lights, Embree ray
+queries (the others, and textures, take the torch path). Per sample, with the query's hit (s, b1, b2) of
+triangle prim:
 
     x = o + s d,  n_g = cof(R) (e1 x e2) / |.|,  n_s = R sum_c b_c n_c / |.|  (smooth) or n_g, both flipped
     towards the ray (interaction.surface);  per light: w_i, L_i, the shadow ray from x + eps n_g on the side
-    of w_i (direct.shadow_ray, direct.visible);  then L = sum_l f(w_i, w_o) cos(theta_i) L_i V_l (Material.eval).
+    of w_i (direct.shadow_ray, direct.visible) against every object (world.occluded: the merged world-space
+    BVH, or each object's own BVH with the ray taken to its frame, x_o = R^-1 (x - t));
+    then L = sum_l f(w_i, w_o) cos(theta_i) L_i V_l (Material.eval).
 """
 
 from __future__ import annotations
@@ -18,21 +23,22 @@ import math
 import numpy as np
 import torch
 
+from ..accel.embree import EmbreeAccel, call_packet, new_packet
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
 from .direct import shade
 from .interaction import ray_triangle
 from .jit import as_f32, compiled, njit
-from .world import World, occluded
+from .world import World
 
 DIFFUSE, MICROFACET = 0, 1
 POINT, DIRECTIONAL = 0, 1
 
 
 def supported(world: World, j: int) -> bool:
-    """Whether object j's forward shading can run fused: numba present, CPU tensors, constant material values,
-    and only point and directional lights."""
-    if njit is None or world.objects[j].vertices.device.type != "cpu":
+    """Whether object j's forward shading can run fused: numba present, CPU tensors, Embree ray queries,
+    constant material values, and only point and directional lights."""
+    if njit is None or world.objects[j].vertices.device.type != "cpu" or _occluders(world) is None:
         return False
     if not world.lights or any(kind not in ("point", "directional") for kind, _, _ in world.lights):
         return False
@@ -41,10 +47,33 @@ def supported(world: World, j: int) -> bool:
         v.dim() < 3 for v in world.material_params[j].values())
 
 
+def _occluders(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """What world.occluded queries, for the loop: Embree scene handles [n], their query function, and per
+    handle and pose the map to its frame x_o = A (x - t): A [n, Bp, 3, 3], t [n, Bp, 3] (the merged world-space
+    BVH: one handle, the identity). None where a query is not Embree's."""
+    if world.merged is not None:
+        accel = world.merged[0]
+        if not isinstance(accel, EmbreeAccel):
+            return None
+        return (np.array([accel.handle], np.int64), accel.occluded16, np.eye(3, dtype=np.float64)[None, None],
+                np.zeros((1, 1, 3)))
+    if not all(isinstance(ow.accel, EmbreeAccel) for ow in world.objects):
+        return None
+    Bp = max(ow.R.shape[0] for ow in world.objects)
+    A = np.stack([np.broadcast_to(torch.linalg.inv(ow.R.detach().double()).numpy(), (Bp, 3, 3))
+                  for ow in world.objects])
+    t = np.stack([np.broadcast_to(ow.t.detach().double().numpy(), (Bp, 3)) for ow in world.objects])
+    handles = np.array([ow.accel.handle for ow in world.objects], np.int64)
+    return handles, world.objects[0].accel.occluded16, A, t
+
+
 def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
-                prim: torch.Tensor, s: torch.Tensor, b12: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                prim: torch.Tensor, s: torch.Tensor, b12: torch.Tensor,
+                out: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Radiance [n, 3] and visibility bits [n, L] of the samples idx [n] (rows of the chunk's rays o, d [N, 3],
-    views b, hits prim, s [N], b12 [N, 2]) that hit object j; what direct.shade returns, without a graph."""
+    views b, hits prim, s [N], b12 [N, 2]) that hit object j; what direct.shade returns, without a graph. With
+    `out` (the chunk's radiance [N, 3] and bits [N, L], CPU, contiguous) they are written into its rows idx,
+    and `out` is returned."""
     ow = world.objects[j]
     smooth = ow.vertex_normals is not None
     vn = as_f32(ow.vertex_normals) if smooth else np.zeros((1, 3), np.float32)
@@ -53,22 +82,6 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
                      for kind, p, _ in world.lights]).reshape(-1, 3)
     lpow = np.stack([np.broadcast_to(as_f32(p["intensity"] if kind == "point" else p["irradiance"]), (3,))
                      for kind, p, _ in world.lights])
-    n, nl = idx.shape[0], len(world.lights)
-    origins = np.empty((nl, n, 3), np.float32)
-    dirs = np.empty((nl, n, 3), np.float32)
-    s_max = np.empty((nl, n), np.float32)
-    Li = np.empty((nl, n, 3), np.float32)
-    ns = np.empty((n, 3), np.float32)
-    back = np.empty(n, np.bool_)
-    idx_n, o_n, d_n, b_n, prim_n, s_n, b12_n = (
-        idx.numpy(), as_f32(o), as_f32(d), b.numpy(), prim.numpy(), as_f32(s), as_f32(b12))
-    faces, n_face, cof, R = ow.faces.numpy(), as_f32(ow.object_face_normals), as_f32(ow.cofactor), as_f32(ow.R)
-    map_rows(lambda r: _geometry(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_face, cof, R, vn, smooth,
-                                 kinds, lvec, lpow, world.ray_eps, origins[:, r], dirs[:, r], s_max[:, r], Li[:, r],
-                                 ns[r], back[r]), n)
-    bv = b[idx]
-    vis = torch.stack([~occluded(world, bv, torch.from_numpy(origins[k]), torch.from_numpy(dirs[k]),
-                                 torch.from_numpy(s_max[k])) for k in range(nl)], -1)
     material = ow.source.material
     p = world.material_params[j]
     if isinstance(material, Diffuse):
@@ -77,11 +90,20 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
         kind, base = MICROFACET, p["base_color"]
         rough, metal, spec = (float(p[k].reshape(-1)[0]) for k in ("roughness", "metallic", "specular"))
     base = np.broadcast_to(as_f32(base).reshape(-1), (3,)).copy()
-    L = np.empty((n, 3), np.float32)
-    vis_n = vis.numpy()
-    map_rows(lambda r: _brdf(idx_n[r], d_n, ns[r], back[r], dirs[:, r], Li[:, r], vis_n[r], kind, base, rough, metal,
-                             spec, material.two_sided, L[r]), n)
-    return torch.from_numpy(L), vis
+    handles, query, A, t = _occluders(world)
+    n = idx.shape[0]
+    idx_n, o_n, d_n, b_n, prim_n, s_n, b12_n = (
+        idx.numpy(), as_f32(o), as_f32(d), b.numpy(), prim.numpy(), as_f32(s), as_f32(b12))
+    if out is None:
+        L, vis, rows = torch.empty(n, 3), torch.empty(n, len(world.lights), dtype=torch.bool), np.arange(n)
+    else:
+        (L, vis), rows = out, idx_n
+    L_n, vis_n = L.numpy(), vis.numpy()
+    faces, n_face, cof, R = ow.faces.numpy(), as_f32(ow.object_face_normals), as_f32(ow.cofactor), as_f32(ow.R)
+    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_face, cof, R, vn, smooth,
+                              kinds, lvec, lpow, world.ray_eps, kind, base, rough, metal, spec, material.two_sided,
+                              query, handles, A, t, rows[r], L_n, vis_n), n)
+    return L, vis
 
 
 def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
@@ -95,95 +117,149 @@ def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: t
 
 
 @compiled
-def _geometry(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds, lvec, lpow, eps,
-              origins, dirs, s_max, Li, ns_out, back_out):  # pragma: no cover - compiled
+def _shade(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds, lvec, lpow, eps, kind, base,
+           rough, metal, spec, two_sided, query, handles, A, t, rows, L, vis):  # pragma: no cover - compiled
+    """The samples 16 at a time: each one's surface and shadow rays into the lanes, one occlusion packet per
+    light, then each one's radiance into L, vis [rows] (all in one body: a call per sample would pass every
+    array anew)."""
+    nl = kinds.shape[0]
     per_view = cof.shape[0] > 1
-    for k in range(idx.shape[0]):
-        i = idx[k]
-        v = b[i] if per_view else 0
-        f = prim[i]
-        x0, x1, x2 = o[i, 0] + s[i] * d[i, 0], o[i, 1] + s[i] * d[i, 1], o[i, 2] + s[i] * d[i, 2]
-        m0, m1, m2 = n_face[f, 0], n_face[f, 1], n_face[f, 2]
-        g0 = m0 * cof[v, 0, 0] + m1 * cof[v, 1, 0] + m2 * cof[v, 2, 0]
-        g1 = m0 * cof[v, 0, 1] + m1 * cof[v, 1, 1] + m2 * cof[v, 2, 1]
-        g2 = m0 * cof[v, 0, 2] + m1 * cof[v, 1, 2] + m2 * cof[v, 2, 2]
-        inv = 1.0 / max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
-        g0, g1, g2 = g0 * inv, g1 * inv, g2 * inv
-        if smooth:
-            c1, c2 = b12[i, 0], b12[i, 1]
-            c0 = 1.0 - c1 - c2
-            a, bb, c = faces[f, 0], faces[f, 1], faces[f, 2]
-            q0 = c0 * vn[a, 0] + c1 * vn[bb, 0] + c2 * vn[c, 0]
-            q1 = c0 * vn[a, 1] + c1 * vn[bb, 1] + c2 * vn[c, 1]
-            q2 = c0 * vn[a, 2] + c1 * vn[bb, 2] + c2 * vn[c, 2]
-            h0 = R[v, 0, 0] * q0 + R[v, 0, 1] * q1 + R[v, 0, 2] * q2
-            h1 = R[v, 1, 0] * q0 + R[v, 1, 1] * q1 + R[v, 1, 2] * q2
-            h2 = R[v, 2, 0] * q0 + R[v, 2, 1] * q1 + R[v, 2, 2] * q2
-            inv = 1.0 / max(math.sqrt(h0 * h0 + h1 * h1 + h2 * h2), 1e-30)
-            h0, h1, h2 = h0 * inv, h1 * inv, h2 * inv
-        else:
-            h0, h1, h2 = g0, g1, g2
-        is_back = g0 * d[i, 0] + g1 * d[i, 1] + g2 * d[i, 2] > 0
-        flip = -1.0 if is_back else 1.0
-        g0, g1, g2, h0, h1, h2 = g0 * flip, g1 * flip, g2 * flip, h0 * flip, h1 * flip, h2 * flip
-        back_out[k] = is_back
-        ns_out[k, 0], ns_out[k, 1], ns_out[k, 2] = h0, h1, h2
-        for lt in range(kinds.shape[0]):
-            if kinds[lt] == 0:  # point: w_i = (p - x) / r, L_i = I / r^2
-                w0, w1, w2 = lvec[lt, 0] - x0, lvec[lt, 1] - x1, lvec[lt, 2] - x2
-                r2 = w0 * w0 + w1 * w1 + w2 * w2
-                r = math.sqrt(r2)
-                w0, w1, w2 = w0 / r, w1 / r, w2 / r
-                for c in range(3):
-                    Li[lt, k, c] = lpow[lt, c] / r2
-                s_max[lt, k] = r - 2.0 * eps
-            else:  # directional: w_i = -direction, L_i = E
-                w0, w1, w2 = lvec[lt, 0], lvec[lt, 1], lvec[lt, 2]
-                for c in range(3):
-                    Li[lt, k, c] = lpow[lt, c]
-                s_max[lt, k] = 1e30
-            side = 1.0 if g0 * w0 + g1 * w1 + g2 * w2 >= 0 else -1.0
-            origins[lt, k, 0] = x0 + g0 * side * eps
-            origins[lt, k, 1] = x1 + g1 * side * eps
-            origins[lt, k, 2] = x2 + g2 * side * eps
-            dirs[lt, k, 0], dirs[lt, k, 1], dirs[lt, k, 2] = w0, w1, w2
+    packet, words, valid = new_packet()
+    org, dirs, Li = np.empty((nl, 16, 3)), np.empty((nl, 16, 3)), np.empty((nl, 16, 3))
+    s_max, lit = np.empty((nl, 16)), np.empty((nl, 16), np.bool_)
+    ns, back, views, hit = np.empty((16, 3)), np.empty(16, np.bool_), np.empty(16, np.int64), np.empty(16, np.bool_)
+    for start in range(0, idx.shape[0], 16):
+        m = min(16, idx.shape[0] - start)
+        for lane in range(m):  # the surface: x, n_g, n_s flipped towards the ray; w_i, L_i and the shadow ray
+            i = idx[start + lane]
+            v = b[i] if per_view else 0
+            views[lane] = b[i]
+            f = prim[i]
+            x0, x1, x2 = o[i, 0] + s[i] * d[i, 0], o[i, 1] + s[i] * d[i, 1], o[i, 2] + s[i] * d[i, 2]
+            m0, m1, m2 = n_face[f, 0], n_face[f, 1], n_face[f, 2]
+            g0 = m0 * cof[v, 0, 0] + m1 * cof[v, 1, 0] + m2 * cof[v, 2, 0]
+            g1 = m0 * cof[v, 0, 1] + m1 * cof[v, 1, 1] + m2 * cof[v, 2, 1]
+            g2 = m0 * cof[v, 0, 2] + m1 * cof[v, 1, 2] + m2 * cof[v, 2, 2]
+            inv = 1.0 / max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
+            g0, g1, g2 = g0 * inv, g1 * inv, g2 * inv
+            if smooth:
+                c1, c2 = b12[i, 0], b12[i, 1]
+                c0 = 1.0 - c1 - c2
+                fa, fb, fc = faces[f, 0], faces[f, 1], faces[f, 2]
+                q0 = c0 * vn[fa, 0] + c1 * vn[fb, 0] + c2 * vn[fc, 0]
+                q1 = c0 * vn[fa, 1] + c1 * vn[fb, 1] + c2 * vn[fc, 1]
+                q2 = c0 * vn[fa, 2] + c1 * vn[fb, 2] + c2 * vn[fc, 2]
+                h0 = R[v, 0, 0] * q0 + R[v, 0, 1] * q1 + R[v, 0, 2] * q2
+                h1 = R[v, 1, 0] * q0 + R[v, 1, 1] * q1 + R[v, 1, 2] * q2
+                h2 = R[v, 2, 0] * q0 + R[v, 2, 1] * q1 + R[v, 2, 2] * q2
+                inv = 1.0 / max(math.sqrt(h0 * h0 + h1 * h1 + h2 * h2), 1e-30)
+                h0, h1, h2 = h0 * inv, h1 * inv, h2 * inv
+            else:
+                h0, h1, h2 = g0, g1, g2
+            is_back = g0 * d[i, 0] + g1 * d[i, 1] + g2 * d[i, 2] > 0
+            flip = -1.0 if is_back else 1.0
+            g0, g1, g2, h0, h1, h2 = g0 * flip, g1 * flip, g2 * flip, h0 * flip, h1 * flip, h2 * flip
+            back[lane] = is_back
+            ns[lane, 0], ns[lane, 1], ns[lane, 2] = h0, h1, h2
+            for lt in range(nl):
+                if kinds[lt] == POINT:  # w_i = (p - x) / r, L_i = I / r^2
+                    w0, w1, w2 = lvec[lt, 0] - x0, lvec[lt, 1] - x1, lvec[lt, 2] - x2
+                    r2 = w0 * w0 + w1 * w1 + w2 * w2
+                    r = math.sqrt(r2)
+                    w0, w1, w2 = w0 / r, w1 / r, w2 / r
+                    for c in range(3):
+                        Li[lt, lane, c] = lpow[lt, c] / r2
+                    s_max[lt, lane] = r - 2.0 * eps
+                else:  # directional: w_i = -direction, L_i = E
+                    w0, w1, w2 = lvec[lt, 0], lvec[lt, 1], lvec[lt, 2]
+                    for c in range(3):
+                        Li[lt, lane, c] = lpow[lt, c]
+                    s_max[lt, lane] = 1e30
+                side = 1.0 if g0 * w0 + g1 * w1 + g2 * w2 >= 0 else -1.0
+                org[lt, lane, 0] = x0 + g0 * side * eps
+                org[lt, lane, 1] = x1 + g1 * side * eps
+                org[lt, lane, 2] = x2 + g2 * side * eps
+                dirs[lt, lane, 0], dirs[lt, lane, 1], dirs[lt, lane, 2] = w0, w1, w2
+        for lt in range(nl):
+            _occlusion(query, handles, A, t, org[lt], dirs[lt], s_max[lt], views, m, packet, words, valid, hit)
+            for lane in range(m):
+                lit[lt, lane] = not hit[lane]
+                vis[rows[start + lane], lt] = not hit[lane]
+        for lane in range(m):  # L = sum over the lit lights of f(w_i, w_o) cos(theta_i) L_i
+            i, row = idx[start + lane], rows[start + lane]
+            L[row, 0], L[row, 1], L[row, 2] = 0.0, 0.0, 0.0
+            if back[lane] and not two_sided:
+                continue
+            n0, n1, n2 = ns[lane, 0], ns[lane, 1], ns[lane, 2]
+            for lt in range(nl):
+                if lit[lt, lane]:
+                    f0, f1, f2 = _f_cos(kind, base[0], base[1], base[2], rough, metal, spec, n0, n1, n2,
+                                        dirs[lt, lane, 0], dirs[lt, lane, 1], dirs[lt, lane, 2],
+                                        -d[i, 0], -d[i, 1], -d[i, 2])
+                    L[row, 0] += f0 * Li[lt, lane, 0]
+                    L[row, 1] += f1 * Li[lt, lane, 1]
+                    L[row, 2] += f2 * Li[lt, lane, 2]
 
 
 @compiled
-def _brdf(idx, d, ns, back, dirs, Li, vis, kind, base, rough, metal, spec, two_sided, L):  # pragma: no cover
+def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, words, valid, hit):  # pragma: no cover
+    """hit[k] for the m lanes' segments org + s dirs, 0 < s < s_max, against every handle (in its frame)."""
+    for k in range(m):
+        hit[k] = False
+    for h in range(handles.shape[0]):
+        any_lane = False
+        for k in range(16):
+            valid[k] = 0
+            if k >= m or hit[k]:
+                continue
+            v = views[k] if A.shape[1] > 1 else 0
+            x0, x1, x2 = org[k, 0] - t[h, v, 0], org[k, 1] - t[h, v, 1], org[k, 2] - t[h, v, 2]
+            for c in range(3):
+                packet[16 * c + k] = A[h, v, c, 0] * x0 + A[h, v, c, 1] * x1 + A[h, v, c, 2] * x2
+                packet[64 + 16 * c + k] = (A[h, v, c, 0] * dirs[k, 0] + A[h, v, c, 1] * dirs[k, 1]
+                                           + A[h, v, c, 2] * dirs[k, 2])
+            packet[48 + k], packet[112 + k], packet[128 + k] = 0.0, 0.0, s_max[k]
+            words[144 + k], words[160 + k], words[176 + k] = 0xFFFFFFFF, 0, 0
+            valid[k] = -1
+            any_lane = True
+        if any_lane:
+            call_packet(query, valid.ctypes.data, handles[h], packet.ctypes.data)
+            for k in range(m):
+                if valid[k] and packet[128 + k] < 0:
+                    hit[k] = True
+
+
+@compiled
+def _f_cos(kind, c0, c1, c2, rough, metal, spec, n0, n1, n2, w0, w1, w2, o0, o1, o2):  # pragma: no cover
+    """f(w_i, w_o) cos(theta_i) per colour channel for unit n, w_i, w_o: Lambert (albedo c) or the GGX
+    microfacet model of scene/material.py (base colour c)."""
+    cos_i = n0 * w0 + n1 * w1 + n2 * w2
+    if kind == DIFFUSE:  # albedo cos / pi
+        ci = max(cos_i, 0.0) / math.pi
+        return c0 * ci, c1 * ci, c2 * ci
+    cos_o = n0 * o0 + n1 * o1 + n2 * o2
+    if not (cos_i > 0 and cos_o > 0):
+        return 0.0, 0.0, 0.0
     a = max(rough * rough, 1e-4)
     a2 = a * a
-    for k in range(idx.shape[0]):
-        i = idx[k]
-        L[k, 0], L[k, 1], L[k, 2] = 0.0, 0.0, 0.0
-        if back[k] and not two_sided:
-            continue
-        n0, n1, n2 = ns[k, 0], ns[k, 1], ns[k, 2]
-        o0, o1, o2 = -d[i, 0], -d[i, 1], -d[i, 2]
-        for lt in range(dirs.shape[0]):
-            if not vis[k, lt]:
-                continue
-            w0, w1, w2 = dirs[lt, k, 0], dirs[lt, k, 1], dirs[lt, k, 2]
-            cos_i = n0 * w0 + n1 * w1 + n2 * w2
-            if kind == 0:  # Lambert: albedo cos / pi
-                ci = max(cos_i, 0.0) / math.pi
-                for c in range(3):
-                    L[k, c] += base[c] * ci * Li[lt, k, c]
-                continue
-            cos_o = n0 * o0 + n1 * o1 + n2 * o2
-            if not (cos_i > 0 and cos_o > 0):
-                continue
-            ci, co = max(cos_i, 1e-6), max(cos_o, 1e-6)
-            h0, h1, h2 = w0 + o0, w1 + o1, w2 + o2
-            inv = 1.0 / max(math.sqrt(h0 * h0 + h1 * h1 + h2 * h2), 1e-12)
-            h0, h1, h2 = h0 * inv, h1 * inv, h2 * inv
-            cos_h = max(n0 * h0 + n1 * h1 + n2 * h2, 0.0)
-            D = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
-            G = (2 * ci / (ci + math.sqrt(a2 + (1 - a2) * ci * ci))      # separable Smith G1(i) G1(o)
-                 * 2 * co / (co + math.sqrt(a2 + (1 - a2) * co * co)))
-            schlick = (1 - min(max(o0 * h0 + o1 * h1 + o2 * h2, 0.0), 1.0)) ** 5
-            for c in range(3):
-                F0 = 0.08 * spec * (1 - metal) + base[c] * metal
-                F = F0 + (1 - F0) * schlick
-                f = (1 - metal) * (1 - F) * base[c] / math.pi + D * G * F / (4 * ci * co)
-                L[k, c] += f * ci * Li[lt, k, c]
+    ci, co = max(cos_i, 1e-6), max(cos_o, 1e-6)
+    h0, h1, h2 = w0 + o0, w1 + o1, w2 + o2
+    inv = 1.0 / max(math.sqrt(h0 * h0 + h1 * h1 + h2 * h2), 1e-12)
+    h0, h1, h2 = h0 * inv, h1 * inv, h2 * inv
+    cos_h = max(n0 * h0 + n1 * h1 + n2 * h2, 0.0)
+    D = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
+    G = (2 * ci / (ci + math.sqrt(a2 + (1 - a2) * ci * ci))      # separable Smith G1(i) G1(o)
+         * 2 * co / (co + math.sqrt(a2 + (1 - a2) * co * co)))
+    schlick = (1 - min(max(o0 * h0 + o1 * h1 + o2 * h2, 0.0), 1.0)) ** 5
+    specular = D * G / (4 * ci * co)
+    return (_microfacet_channel(c0, metal, spec, schlick, specular) * ci,
+            _microfacet_channel(c1, metal, spec, schlick, specular) * ci,
+            _microfacet_channel(c2, metal, spec, schlick, specular) * ci)
+
+
+@compiled
+def _microfacet_channel(base, metal, spec, schlick, specular):  # pragma: no cover - compiled
+    """One channel of the microfacet BRDF: (1 - metal)(1 - F) base / pi + D G F / (4 cos_i cos_o), Schlick's F."""
+    F0 = 0.08 * spec * (1 - metal) + base * metal
+    F = F0 + (1 - F0) * schlick
+    return (1 - metal) * (1 - F) * base / math.pi + specular * F

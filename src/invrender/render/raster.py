@@ -14,6 +14,8 @@ a vertex at or behind the camera plane is tested against every sample of the vie
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -25,6 +27,30 @@ from .world import World
 def available(world: World) -> bool:
     """Whether the binning applies: numba present and CPU tensors."""
     return njit is not None and world.objects[0].vertices.device.type == "cpu"
+
+
+def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """world.camera_rays in a compiled loop over the cores: rays through image points px [N, 2] of views b [N],
+    origins (the camera centres) and unit directions d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]."""
+    C = world.centers.detach()
+    K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
+    R_c, pxn, bn = world.R_c.detach().double().numpy(), as_f32(px), b.numpy()
+    d = np.empty((px.shape[0], 3), np.float32)
+    map_rows(lambda r: _directions(pxn[r], bn[r], K, R_c, d[r]), px.shape[0])
+    o = C[0].expand(px.shape[0], 3) if world.B == 1 else C[b]
+    return o, torch.from_numpy(d)
+
+
+@compiled
+def _directions(px, b, K, R_c, d):  # pragma: no cover - compiled
+    for k in range(px.shape[0]):
+        v = b[k]
+        x, y = (px[k, 0] - K[v, 2]) / K[v, 0], (px[k, 1] - K[v, 3]) / K[v, 1]
+        d0 = R_c[v, 0, 0] * x + R_c[v, 1, 0] * y + R_c[v, 2, 0]
+        d1 = R_c[v, 0, 1] * x + R_c[v, 1, 1] * y + R_c[v, 2, 1]
+        d2 = R_c[v, 0, 2] * x + R_c[v, 1, 2] * y + R_c[v, 2, 2]
+        inv = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d[k, 0], d[k, 1], d[k, 2] = d0 * inv, d1 * inv, d2 * inv
 
 
 def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor

@@ -107,10 +107,12 @@ class RenderJob:
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed. `first`: the chunk's
         first sample when px are the chunk's own samples, whose nearest hits raster.py then finds by binning."""
-        o, d = camera_rays(world, b, px)
         hits = None
         if cached is None and first is not None and raster.available(world):
+            o, d = raster.camera_rays(world, b, px)
             hits = raster.primary_hits(world, first, self.spp, d)
+        else:
+            o, d = camera_rays(world, b, px)
         return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs), hits=hits)
 
     def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, surfaces: bool = False,
@@ -123,7 +125,8 @@ class RenderJob:
             s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True) if hits is None else hits
         else:
             obj, prim = cached[0].to(torch.int64), cached[1].to(torch.int64)
-        L = torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
+        L = (torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
+             if world.environment() is not None else torch.zeros_like(d))
         vis = torch.zeros(i.shape[0], len(world.lights), dtype=torch.bool)
         interactions = {}
         for j in range(len(world.objects)):
@@ -131,7 +134,7 @@ class RenderJob:
             if idx.numel() == 0:
                 continue
             if cached is None and fused and supported(world, j):
-                Lj, vj = shade_fused(world, j, idx, b, o, d, prim, s, b12)
+                shade_fused(world, j, idx, b, o, d, prim, s, b12, out=(L, vis))  # written into L, vis in place
                 if surfaces:
                     interactions[j] = (idx, surface(world, j, b[idx], o[idx], d[idx], prim[idx],
                                                     (s[idx], b12[idx])))
@@ -140,8 +143,8 @@ class RenderJob:
                                   None if cached is None else cached[2][idx],
                                   (s[idx], b12[idx]) if cached is None else None)
                 interactions[j] = (idx, S)
-            L = L.index_copy(0, idx, Lj.to(L.dtype))
-            vis[idx] = vj
+                L = L.index_copy(0, idx, Lj.to(L.dtype))
+                vis[idx] = vj
         return L, (obj.to(torch.int8), prim.to(torch.int32), vis), interactions
 
 
