@@ -1,6 +1,9 @@
 """Primary visibility of a forward pass by binning triangles to the pixels their projection covers (numba), the
 same nearest hit as the ray query but without a BVH walk per camera ray: camera rays are coherent and share
 their origin, so each triangle is tested only against the samples of the pixels under its screen bounding box.
+The triangles are first sorted into bands of BAND pixel rows of each view; a band's samples (a few hundred kB)
+stay in cache while all of its triangles are tested against them, instead of one sweep through memory per
+triangle (a backdrop's two triangles cover every sample).
 
 For a triangle (v0, e1 = v1 - v0, e2 = v2 - v0) and rays o + s d from the camera centre o, Moller-Trumbore's
 quantities with sv = o - v0 are, by the triple-product identity, ratios of dot products of d with vectors that
@@ -53,6 +56,9 @@ def _directions(px, b, K, R_c, d):  # pragma: no cover - compiled
         d[k, 0], d[k, 1], d[k, 2] = d0 * inv, d1 * inv, d2 * inv
 
 
+BAND = 8  # pixel rows per band
+
+
 def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Nearest hits of the camera rays of samples i0 .. i0 + N - 1 (the chunk's order: view, pixel, sample) with
@@ -66,34 +72,46 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     R_c = world.R_c.detach().double().numpy()
     t_c = world.t_c.detach().double().numpy()
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
+    HW = world.H * world.W
+    views = range(i0 // (HW * spp), (i0 + N - 1) // (HW * spp) + 1)
+    # every object's world-space vertices in every view of the chunk, faces renumbered into them
+    Vw = np.concatenate([np.broadcast_to(ow.world_vertices.detach().double().numpy(),
+                                         (world.B, *ow.world_vertices.shape[1:]))[views.start:views.stop]
+                         for ow in world.objects], axis=1)
+    first = np.cumsum([0] + [ow.world_vertices.shape[1] for ow in world.objects])
+    faces = np.concatenate([ow.faces.numpy() + first[j] for j, ow in enumerate(world.objects)])
+    owner = np.concatenate([np.full(ow.faces.shape[0], j, np.int64) for j, ow in enumerate(world.objects)])
+    local = np.concatenate([np.arange(ow.faces.shape[0]) for ow in world.objects])
+    tri, box, tri_view, tri_face = _setup(Vw, faces, views.start, C, R_c, t_c, K, world.H, world.W)
+    bands = -(-world.H // BAND)
+    start, rows = _bin(box, tri_view - views.start, len(views), bands)
     dn = as_f32(d)
-    meshes = [(ow.world_vertices.detach().double().numpy(), ow.faces.numpy()) for ow in world.objects]
-
-    def part(r: slice):  # the samples r of the chunk: the triangles over other pixels are culled early
-        for j, (Vw, faces) in enumerate(meshes):
-            _bin_and_test(Vw, faces, j, C, R_c, t_c, K, world.H, world.W, spp, i0 + r.start, dn[r], s[r], obj[r],
-                          prim[r], b12[r])
-
-    map_rows(part, N)
+    map_rows(lambda r: _test_bands(tri, box, tri_face, start, rows, owner, local, views.start, bands, world.H,
+                                   world.W, spp, i0 + r.start, dn[r], s[r], obj[r], prim[r], b12[r]), N)
     return torch.from_numpy(s), torch.from_numpy(obj), torch.from_numpy(prim), torch.from_numpy(b12)
 
 
 @compiled
-def _bin_and_test(Vw, faces, j, C, R_c, t_c, K, H, W, spp, i0, d, s_best, obj, prim, b12):  # pragma: no cover
-    N = d.shape[0]
-    HW = H * W
-    B = C.shape[0]
-    for b in range(B):
-        first, last = (i0 - b * HW * spp) // spp, (i0 + N - 1 - b * HW * spp) // spp  # the chunk's pixels in b
-        if last < 0 or first >= HW:
-            continue
-        V = Vw[b if Vw.shape[0] > 1 else 0]
+def _setup(Vw, faces, view0, C, R_c, t_c, K, H, W):  # pragma: no cover - compiled
+    """Per (view, face) that can be seen: the ray-test vectors (n, a, q, c) relative to the view's camera centre
+    and the projection's three edge lines (A, B, C: A u + B v + C is the distance in pixels, >= 0 inside;
+    0, 0, 1 where the projection is unbounded or flat) [T, 19], the pixel box (x0, x1, y0, y1) [T, 4] (the
+    whole view for a face reaching behind the camera), the view [T] and the face [T]; rows ordered by view,
+    then face."""
+    nv, F = Vw.shape[0], faces.shape[0]
+    tri = np.empty((nv * F, 19))
+    pu, pw = np.empty(3), np.empty(3)
+    box = np.empty((nv * F, 4), np.int64)
+    view, face = np.empty(nv * F, np.int64), np.empty(nv * F, np.int64)
+    T = 0
+    for vi in range(nv):
+        b = view0 + vi
+        V = Vw[vi]
         o0, o1, o2 = C[b, 0], C[b, 1], C[b, 2]
-        for f in range(faces.shape[0]):
+        for f in range(F):
             ia, ib, ic = faces[f, 0], faces[f, 1], faces[f, 2]
-            # screen bounding box (pixels), unbounded if a vertex is not in front of the camera
             x_lo, x_hi, y_lo, y_hi, behind = 1e30, -1e30, 1e30, -1e30, False
-            for v in (ia, ib, ic):
+            for corner, v in enumerate((ia, ib, ic)):
                 zc = R_c[b, 2, 0] * V[v, 0] + R_c[b, 2, 1] * V[v, 1] + R_c[b, 2, 2] * V[v, 2] + t_c[b, 2]
                 if zc <= 1e-9:
                     behind = True
@@ -101,40 +119,110 @@ def _bin_and_test(Vw, faces, j, C, R_c, t_c, K, H, W, spp, i0, d, s_best, obj, p
                 xc = R_c[b, 0, 0] * V[v, 0] + R_c[b, 0, 1] * V[v, 1] + R_c[b, 0, 2] * V[v, 2] + t_c[b, 0]
                 yc = R_c[b, 1, 0] * V[v, 0] + R_c[b, 1, 1] * V[v, 1] + R_c[b, 1, 2] * V[v, 2] + t_c[b, 1]
                 u, w = K[b, 0] * xc / zc + K[b, 2], K[b, 1] * yc / zc + K[b, 3]
+                pu[corner], pw[corner] = u, w
                 x_lo, x_hi, y_lo, y_hi = min(x_lo, u), max(x_hi, u), min(y_lo, w), max(y_hi, w)
+            twice_area = (pu[1] - pu[0]) * (pw[2] - pw[0]) - (pu[2] - pu[0]) * (pw[1] - pw[0])
+            for e in range(3):
+                A_e, B_e, C_e = 0.0, 0.0, 1.0
+                if not behind and abs(twice_area) > 1e-9:
+                    i, j = e, (e + 1) % 3
+                    A_e, B_e = pw[i] - pw[j], pu[j] - pu[i]
+                    inv = (1.0 if twice_area > 0 else -1.0) / math.sqrt(A_e * A_e + B_e * B_e)
+                    A_e, B_e = A_e * inv, B_e * inv
+                    C_e = -(A_e * pu[i] + B_e * pw[i])
+                tri[T, 10 + 3 * e], tri[T, 11 + 3 * e], tri[T, 12 + 3 * e] = A_e, B_e, C_e
             if behind:
-                px0, px1, py0, py1 = 0, W - 1, 0, H - 1
+                box[T, 0], box[T, 1], box[T, 2], box[T, 3] = 0, W - 1, 0, H - 1
             else:
                 if x_hi < -1 or y_hi < -1 or x_lo > W + 1 or y_lo > H + 1:
                     continue
                 # the samples of pixel x lie in [x, x + 1): pixels floor(lo) .. floor(hi), widened by a rounding margin
-                px0, px1 = max(int(np.floor(x_lo - 1e-3)), 0), min(int(np.floor(x_hi + 1e-3)), W - 1)
-                py0, py1 = max(int(np.floor(y_lo - 1e-3)), 0), min(int(np.floor(y_hi + 1e-3)), H - 1)
-                if py1 * W + px1 < first or py0 * W + px0 > last:
+                box[T, 0] = max(int(np.floor(x_lo - 1e-3)), 0)
+                box[T, 1] = min(int(np.floor(x_hi + 1e-3)), W - 1)
+                box[T, 2] = max(int(np.floor(y_lo - 1e-3)), 0)
+                box[T, 3] = min(int(np.floor(y_hi + 1e-3)), H - 1)
+                if box[T, 0] > box[T, 1] or box[T, 2] > box[T, 3]:
                     continue
             e10, e11, e12 = V[ib, 0] - V[ia, 0], V[ib, 1] - V[ia, 1], V[ib, 2] - V[ia, 2]
             e20, e21, e22 = V[ic, 0] - V[ia, 0], V[ic, 1] - V[ia, 1], V[ic, 2] - V[ia, 2]
             sv0, sv1, sv2 = o0 - V[ia, 0], o1 - V[ia, 1], o2 - V[ia, 2]
-            n0, n1, n2 = e21 * e12 - e22 * e11, e22 * e10 - e20 * e12, e20 * e11 - e21 * e10     # e2 x e1
-            a0, a1, a2 = e21 * sv2 - e22 * sv1, e22 * sv0 - e20 * sv2, e20 * sv1 - e21 * sv0     # e2 x sv
             q0, q1, q2 = sv1 * e12 - sv2 * e11, sv2 * e10 - sv0 * e12, sv0 * e11 - sv1 * e10     # sv x e1
-            c = e20 * q0 + e21 * q1 + e22 * q2                                                  # e2 . q
-            for y in range(py0, py1 + 1):
-                for x in range(px0, px1 + 1):
+            tri[T, 0], tri[T, 1], tri[T, 2] = e21 * e12 - e22 * e11, e22 * e10 - e20 * e12, e20 * e11 - e21 * e10
+            tri[T, 3], tri[T, 4], tri[T, 5] = e21 * sv2 - e22 * sv1, e22 * sv0 - e20 * sv2, e20 * sv1 - e21 * sv0
+            tri[T, 6], tri[T, 7], tri[T, 8] = q0, q1, q2
+            tri[T, 9] = e20 * q0 + e21 * q1 + e22 * q2                                       # e2 . q
+            view[T], face[T] = b, f
+            T += 1
+    return tri[:T], box[:T], view[:T], face[:T]
+
+
+@compiled
+def _bin(box, view, views, bands):  # pragma: no cover - compiled
+    """Counting sort of the rows into the bins view * bands + band that their pixel boxes reach (view counted
+    from the chunk's first), stable: rows keep their order within a bin -> (start [bins + 1], rows [total])."""
+    count = np.zeros(views * bands + 1, np.int64)
+    for t in range(box.shape[0]):
+        for band in range(box[t, 2] // BAND, box[t, 3] // BAND + 1):
+            count[view[t] * bands + band + 1] += 1
+    start = np.cumsum(count)
+    fill = start[:-1].copy()
+    rows = np.empty(start[-1], np.int64)
+    for t in range(box.shape[0]):
+        for band in range(box[t, 2] // BAND, box[t, 3] // BAND + 1):
+            k = view[t] * bands + band
+            rows[fill[k]] = t
+            fill[k] += 1
+    return start, rows
+
+
+@compiled
+def _reaches(A_e, B_e, C_e, x, y):  # pragma: no cover - compiled
+    """Whether pixel [x, x + 1) x [y, y + 1) reaches within 1e-3 px of the inside of edge line A u + B v + C >= 0
+    (unit normal): its centre's distance plus half its extent along the normal."""
+    return A_e * (x + 0.5) + B_e * (y + 0.5) + C_e + 0.5 * (abs(A_e) + abs(B_e)) >= -1e-3
+
+
+@compiled
+def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, spp, i0, d, s_best, obj, prim, b12
+                ):  # pragma: no cover - compiled
+    """Moller-Trumbore through the per-triangle vectors for the samples i0 .. i0 + N - 1 under each binned
+    triangle's pixel box, band by band; the nearest hit wins, the first triangle in (object, face) order on
+    a tie."""
+    N = d.shape[0]
+    HW = H * W
+    for k_bin in range(start.shape[0] - 1):
+        b, band = view0 + k_bin // bands, k_bin % bands
+        y0, y1 = band * BAND, min(H, (band + 1) * BAND) - 1
+        if (b * HW + (y1 + 1) * W) * spp - i0 <= 0 or (b * HW + y0 * W) * spp - i0 >= N:
+            continue  # none of the band's samples is in this part
+        for e in range(start[k_bin], start[k_bin + 1]):
+            t = rows[e]
+            n0, n1, n2, a0, a1, a2 = tri[t, 0], tri[t, 1], tri[t, 2], tri[t, 3], tri[t, 4], tri[t, 5]
+            q0, q1, q2, c = tri[t, 6], tri[t, 7], tri[t, 8], tri[t, 9]
+            A0, B0, C0, A1, B1, C1 = tri[t, 10], tri[t, 11], tri[t, 12], tri[t, 13], tri[t, 14], tri[t, 15]
+            A2, B2, C2 = tri[t, 16], tri[t, 17], tri[t, 18]
+            for y in range(max(box[t, 2], y0), min(box[t, 3], y1) + 1):
+                for x in range(box[t, 0], box[t, 1] + 1):
                     base = (b * HW + y * W + x) * spp - i0
                     if base + spp <= 0 or base >= N:
                         continue
+                    if not (_reaches(A0, B0, C0, x, y) and _reaches(A1, B1, C1, x, y) and _reaches(A2, B2, C2, x, y)):
+                        continue  # the pixel lies outside the projected triangle
                     for k in range(max(base, 0), min(base + spp, N)):
                         dd0, dd1, dd2 = d[k, 0], d[k, 1], d[k, 2]
                         den = dd0 * n0 + dd1 * n1 + dd2 * n2
-                        if abs(den) < 1e-30:
+                        # b1 = d.a / den, b2 = d.q / den, s = c / den: the tests multiplied through by |den|
+                        sign = 1.0 if den > 0 else -1.0
+                        w1 = (dd0 * a0 + dd1 * a1 + dd2 * a2) * sign
+                        if w1 < 0.0:
+                            continue
+                        w2 = (dd0 * q0 + dd1 * q1 + dd2 * q2) * sign
+                        aden = den * sign
+                        if w2 < 0.0 or w1 + w2 > aden or aden < 1e-30:
+                            continue
+                        cs = c * sign
+                        if not (0.0 < cs < s_best[k] * aden):
                             continue
                         inv = 1.0 / den
-                        t = c * inv
-                        if not (0.0 < t < s_best[k]):
-                            continue
-                        u1 = (dd0 * a0 + dd1 * a1 + dd2 * a2) * inv
-                        u2 = (dd0 * q0 + dd1 * q1 + dd2 * q2) * inv
-                        if u1 >= 0.0 and u2 >= 0.0 and u1 + u2 <= 1.0:
-                            s_best[k], obj[k], prim[k] = t, j, f
-                            b12[k, 0], b12[k, 1] = u1, u2
+                        s_best[k], obj[k], prim[k] = c * inv, owner[face[t]], local[face[t]]
+                        b12[k, 0], b12[k, 1] = w1 * sign * inv, w2 * sign * inv
