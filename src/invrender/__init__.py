@@ -1,6 +1,7 @@
 """invrender: differentiable and inverse rendering with exact visibility gradients, and pose estimation
 with any renderer."""
 
+from .memory import keep_freed_memory
 from .scene.camera import Camera
 from .scene.light import DirectionalLight, EnvironmentLight, PointLight
 from .scene.material import Diffuse, Microfacet
@@ -9,6 +10,8 @@ from .scene.pose import Pose, Rotation
 from .scene.scene import Object, Scene
 
 __version__ = "0.1.0"
+
+keep_freed_memory()
 
 __all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
            "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]

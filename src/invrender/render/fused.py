@@ -9,10 +9,11 @@ Covered: Diffuse and Microfacet materials with constant values, point and direct
 queries (the others, and textures, take the torch path). Per sample, with the query's hit (s, b1, b2) of
 triangle prim:
 
-    x = o + s d,  n_g = cof(R) (e1 x e2) / |.|,  n_s = R sum_c b_c n_c / |.|  (smooth) or n_g, both flipped
-    towards the ray (interaction.surface);  per light: w_i, L_i, the shadow ray from x + eps n_g on the side
-    of w_i (direct.shadow_ray, direct.visible) against every object (world.occluded: the merged world-space
-    BVH, or each object's own BVH with the ray taken to its frame, x_o = R^-1 (x - t));
+    x = o + s d,  n_g = cof(R) (e1 x e2) / |.| (per face and pose, before the loop),
+    n_s = R sum_c b_c n_c / |.|  (smooth) or n_g, both flipped towards the ray (interaction.surface);
+    per light: w_i, L_i, the shadow ray from x + eps n_g on the side of w_i (direct.shadow_ray, direct.visible)
+    against every object (world.occluded: the merged world-space BVH, or each object's own BVH with the ray
+    taken to its frame, x_o = R^-1 (x - t));
     then L = sum_l f(w_i, w_o) cos(theta_i) L_i V_l (Material.eval).
 """
 
@@ -26,12 +27,14 @@ import torch
 from ..accel.embree import EmbreeAccel, call_packet, new_packet
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
+from ..vecmath import normalize
 from .direct import shade
 from .interaction import ray_triangle
 from .jit import as_f32, compiled, njit
 from .world import World
 
 DIFFUSE, MICROFACET = 0, 1
+INV_PI = 1.0 / math.pi
 POINT, DIRECTIONAL = 0, 1
 
 
@@ -47,16 +50,15 @@ def supported(world: World, j: int) -> bool:
         v.dim() < 3 for v in world.material_params[j].values())
 
 
-def _occluders(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+def _occluders(world: World) -> tuple[np.ndarray, int, np.ndarray, np.ndarray] | None:
     """What world.occluded queries, for the loop: Embree scene handles [n], their query function, and per
     handle and pose the map to its frame x_o = A (x - t): A [n, Bp, 3, 3], t [n, Bp, 3] (the merged world-space
-    BVH: one handle, the identity). None where a query is not Embree's."""
+    BVH: one handle, A and t empty: rays stay in the world frame). None where a query is not Embree's."""
     if world.merged is not None:
         accel = world.merged[0]
         if not isinstance(accel, EmbreeAccel):
             return None
-        return (np.array([accel.handle], np.int64), accel.occluded16, np.eye(3, dtype=np.float64)[None, None],
-                np.zeros((1, 1, 3)))
+        return np.array([accel.handle], np.int64), accel.occluded16, np.zeros((0, 1, 3, 3)), np.zeros((0, 1, 3))
     if not all(isinstance(ow.accel, EmbreeAccel) for ow in world.objects):
         return None
     Bp = max(ow.R.shape[0] for ow in world.objects)
@@ -99,8 +101,9 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     else:
         (L, vis), rows = out, idx_n
     L_n, vis_n = L.numpy(), vis.numpy()
-    faces, n_face, cof, R = ow.faces.numpy(), as_f32(ow.object_face_normals), as_f32(ow.cofactor), as_f32(ow.R)
-    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_face, cof, R, vn, smooth,
+    faces, R = ow.faces.numpy(), as_f32(ow.R)
+    n_g = as_f32(normalize(ow.object_face_normals @ ow.cofactor))  # [Bp, F, 3] world, as ObjectWorld.face_normals
+    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_g, R, vn, smooth,
                               kinds, lvec, lpow, world.ray_eps, kind, base, rough, metal, spec, material.two_sided,
                               query, handles, A, t, rows[r], L_n, vis_n), n)
     return L, vis
@@ -117,13 +120,13 @@ def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: t
 
 
 @compiled
-def _shade(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds, lvec, lpow, eps, kind, base,
+def _shade(idx, o, d, b, prim, s, b12, faces, n_g, R, vn, smooth, kinds, lvec, lpow, eps, kind, base,
            rough, metal, spec, two_sided, query, handles, A, t, rows, L, vis):  # pragma: no cover - compiled
     """The samples 16 at a time: each one's surface and shadow rays into the lanes, one occlusion packet per
     light, then each one's radiance into L, vis [rows] (all in one body: a call per sample would pass every
     array anew)."""
     nl = kinds.shape[0]
-    per_view = cof.shape[0] > 1
+    per_view = R.shape[0] > 1
     packet, words, valid = new_packet()
     org, dirs, Li = np.empty((nl, 16, 3)), np.empty((nl, 16, 3)), np.empty((nl, 16, 3))
     s_max, lit = np.empty((nl, 16)), np.empty((nl, 16), np.bool_)
@@ -136,12 +139,7 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds,
             views[lane] = b[i]
             f = prim[i]
             x0, x1, x2 = o[i, 0] + s[i] * d[i, 0], o[i, 1] + s[i] * d[i, 1], o[i, 2] + s[i] * d[i, 2]
-            m0, m1, m2 = n_face[f, 0], n_face[f, 1], n_face[f, 2]
-            g0 = m0 * cof[v, 0, 0] + m1 * cof[v, 1, 0] + m2 * cof[v, 2, 0]
-            g1 = m0 * cof[v, 0, 1] + m1 * cof[v, 1, 1] + m2 * cof[v, 2, 1]
-            g2 = m0 * cof[v, 0, 2] + m1 * cof[v, 1, 2] + m2 * cof[v, 2, 2]
-            inv = 1.0 / max(math.sqrt(g0 * g0 + g1 * g1 + g2 * g2), 1e-30)
-            g0, g1, g2 = g0 * inv, g1 * inv, g2 * inv
+            g0, g1, g2 = n_g[v, f, 0], n_g[v, f, 1], n_g[v, f, 2]
             if smooth:
                 c1, c2 = b12[i, 0], b12[i, 1]
                 c0 = 1.0 - c1 - c2
@@ -166,9 +164,10 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_face, cof, R, vn, smooth, kinds,
                     w0, w1, w2 = lvec[lt, 0] - x0, lvec[lt, 1] - x1, lvec[lt, 2] - x2
                     r2 = w0 * w0 + w1 * w1 + w2 * w2
                     r = math.sqrt(r2)
-                    w0, w1, w2 = w0 / r, w1 / r, w2 / r
+                    inv_r = 1.0 / r  # one division: the others are multiplications by it
+                    w0, w1, w2 = w0 * inv_r, w1 * inv_r, w2 * inv_r
                     for c in range(3):
-                        Li[lt, lane, c] = lpow[lt, c] / r2
+                        Li[lt, lane, c] = lpow[lt, c] * (inv_r * inv_r)
                     s_max[lt, lane] = r - 2.0 * eps
                 else:  # directional: w_i = -direction, L_i = E
                     w0, w1, w2 = lvec[lt, 0], lvec[lt, 1], lvec[lt, 2]
@@ -212,12 +211,16 @@ def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, words, 
             valid[k] = 0
             if k >= m or hit[k]:
                 continue
-            v = views[k] if A.shape[1] > 1 else 0
-            x0, x1, x2 = org[k, 0] - t[h, v, 0], org[k, 1] - t[h, v, 1], org[k, 2] - t[h, v, 2]
-            for c in range(3):
-                packet[16 * c + k] = A[h, v, c, 0] * x0 + A[h, v, c, 1] * x1 + A[h, v, c, 2] * x2
-                packet[64 + 16 * c + k] = (A[h, v, c, 0] * dirs[k, 0] + A[h, v, c, 1] * dirs[k, 1]
-                                           + A[h, v, c, 2] * dirs[k, 2])
+            if A.shape[0] == 0:  # the world-space BVH
+                for c in range(3):
+                    packet[16 * c + k], packet[64 + 16 * c + k] = org[k, c], dirs[k, c]
+            else:
+                v = views[k] if A.shape[1] > 1 else 0
+                x0, x1, x2 = org[k, 0] - t[h, v, 0], org[k, 1] - t[h, v, 1], org[k, 2] - t[h, v, 2]
+                for c in range(3):
+                    packet[16 * c + k] = A[h, v, c, 0] * x0 + A[h, v, c, 1] * x1 + A[h, v, c, 2] * x2
+                    packet[64 + 16 * c + k] = (A[h, v, c, 0] * dirs[k, 0] + A[h, v, c, 1] * dirs[k, 1]
+                                               + A[h, v, c, 2] * dirs[k, 2])
             packet[48 + k], packet[112 + k], packet[128 + k] = 0.0, 0.0, s_max[k]
             words[144 + k], words[160 + k], words[176 + k] = 0xFFFFFFFF, 0, 0
             valid[k] = -1
@@ -235,7 +238,7 @@ def _f_cos(kind, c0, c1, c2, rough, metal, spec, n0, n1, n2, w0, w1, w2, o0, o1,
     microfacet model of scene/material.py (base colour c)."""
     cos_i = n0 * w0 + n1 * w1 + n2 * w2
     if kind == DIFFUSE:  # albedo cos / pi
-        ci = max(cos_i, 0.0) / math.pi
+        ci = max(cos_i, 0.0) * INV_PI
         return c0 * ci, c1 * ci, c2 * ci
     cos_o = n0 * o0 + n1 * o1 + n2 * o2
     if not (cos_i > 0 and cos_o > 0):
@@ -247,7 +250,7 @@ def _f_cos(kind, c0, c1, c2, rough, metal, spec, n0, n1, n2, w0, w1, w2, o0, o1,
     inv = 1.0 / max(math.sqrt(h0 * h0 + h1 * h1 + h2 * h2), 1e-12)
     h0, h1, h2 = h0 * inv, h1 * inv, h2 * inv
     cos_h = max(n0 * h0 + n1 * h1 + n2 * h2, 0.0)
-    D = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
+    D = a2 * INV_PI / (cos_h * cos_h * (a2 - 1) + 1) ** 2
     G = (2 * ci / (ci + math.sqrt(a2 + (1 - a2) * ci * ci))      # separable Smith G1(i) G1(o)
          * 2 * co / (co + math.sqrt(a2 + (1 - a2) * co * co)))
     schlick = (1 - min(max(o0 * h0 + o1 * h1 + o2 * h2, 0.0), 1.0)) ** 5
@@ -262,4 +265,4 @@ def _microfacet_channel(base, metal, spec, schlick, specular):  # pragma: no cov
     """One channel of the microfacet BRDF: (1 - metal)(1 - F) base / pi + D G F / (4 cos_i cos_o), Schlick's F."""
     F0 = 0.08 * spec * (1 - metal) + base * metal
     F = F0 + (1 - F0) * schlick
-    return (1 - metal) * (1 - F) * base / math.pi + specular * F
+    return (1 - metal) * (1 - F) * base * INV_PI + specular * F

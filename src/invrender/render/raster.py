@@ -64,10 +64,8 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     """Nearest hits of the camera rays of samples i0 .. i0 + N - 1 (the chunk's order: view, pixel, sample) with
     unit directions d [N, 3] -> (s [N] (inf on a miss), object [N] (-1: miss), prim [N], (b1, b2) [N, 2])."""
     N = d.shape[0]
-    s = np.full(N, np.inf, np.float32)
-    obj = np.full(N, -1, np.int64)
-    prim = np.full(N, -1, np.int64)
-    b12 = np.zeros((N, 2), np.float32)
+    s, obj, prim, b12 = np.empty(N, np.float32), np.empty(N, np.int64), np.empty(N, np.int64), np.empty((N, 2),
+                                                                                                       np.float32)
     C = world.centers.detach().double().numpy()
     R_c = world.R_c.detach().double().numpy()
     t_c = world.t_c.detach().double().numpy()
@@ -190,6 +188,8 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
     a tie."""
     N = d.shape[0]
     HW = H * W
+    for k in range(N):  # no hit yet (each thread sets its own part: the pages land where they are used)
+        s_best[k], obj[k], prim[k], b12[k, 0], b12[k, 1] = np.inf, -1, -1, 0.0, 0.0
     for k_bin in range(start.shape[0] - 1):
         b, band = view0 + k_bin // bands, k_bin % bands
         y0, y1 = band * BAND, min(H, (band + 1) * BAND) - 1
