@@ -122,24 +122,29 @@ def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: t
 @compiled
 def _shade(idx, o, d, b, prim, s, b12, faces, n_g, R, vn, smooth, kinds, lvec, lpow, eps, kind, base,
            rough, metal, spec, two_sided, query, handles, A, t, rows, L, vis):  # pragma: no cover - compiled
-    """The samples 16 at a time: each one's surface and shadow rays into the lanes, one occlusion packet per
-    light, then each one's radiance into L, vis [rows] (all in one body: a call per sample would pass every
-    array anew)."""
+    """The samples 16 at a time, as a structure of arrays over the 16 lanes: gathered (x, w_o, n_g, n_s), then
+    every step a branch-free loop over the lanes that the compiler turns into vector instructions (normals
+    flipped towards the ray; per light w_i, L_i and the shadow ray, one occlusion packet; the BRDF), and the
+    radiance and bits scattered to L, vis [rows]."""
     nl = kinds.shape[0]
     per_view = R.shape[0] > 1
     packet, words, valid = new_packet()
-    org, dirs, Li = np.empty((nl, 16, 3)), np.empty((nl, 16, 3)), np.empty((nl, 16, 3))
-    s_max, lit = np.empty((nl, 16)), np.empty((nl, 16), np.bool_)
-    ns, back, views, hit = np.empty((16, 3)), np.empty(16, np.bool_), np.empty(16, np.int64), np.empty(16, np.bool_)
+    X, Wo, G, Ns, Lacc = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
+                          np.zeros((3, 16)))
+    Wi, Li, Org = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
+    s_max, lit = np.zeros((nl, 16)), np.zeros((nl, 16))
+    back, views, hit = np.zeros(16, np.bool_), np.zeros(16, np.int64), np.zeros(16, np.bool_)
     for start in range(0, idx.shape[0], 16):
         m = min(16, idx.shape[0] - start)
-        for lane in range(m):  # the surface: x, n_g, n_s flipped towards the ray; w_i, L_i and the shadow ray
+        for lane in range(m):  # gather: x = o + s d, w_o = -d, n_g, and n_s = R sum_c b_c n_c (not yet unit)
             i = idx[start + lane]
             v = b[i] if per_view else 0
             views[lane] = b[i]
             f = prim[i]
-            x0, x1, x2 = o[i, 0] + s[i] * d[i, 0], o[i, 1] + s[i] * d[i, 1], o[i, 2] + s[i] * d[i, 2]
-            g0, g1, g2 = n_g[v, f, 0], n_g[v, f, 1], n_g[v, f, 2]
+            for c in range(3):
+                X[c, lane] = o[i, c] + s[i] * d[i, c]
+                Wo[c, lane] = -d[i, c]
+                G[c, lane] = n_g[v, f, c]
             if smooth:
                 c1, c2 = b12[i, 0], b12[i, 1]
                 c0 = 1.0 - c1 - c2
@@ -147,84 +152,90 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, R, vn, smooth, kinds, lvec, l
                 q0 = c0 * vn[fa, 0] + c1 * vn[fb, 0] + c2 * vn[fc, 0]
                 q1 = c0 * vn[fa, 1] + c1 * vn[fb, 1] + c2 * vn[fc, 1]
                 q2 = c0 * vn[fa, 2] + c1 * vn[fb, 2] + c2 * vn[fc, 2]
-                h0 = R[v, 0, 0] * q0 + R[v, 0, 1] * q1 + R[v, 0, 2] * q2
-                h1 = R[v, 1, 0] * q0 + R[v, 1, 1] * q1 + R[v, 1, 2] * q2
-                h2 = R[v, 2, 0] * q0 + R[v, 2, 1] * q1 + R[v, 2, 2] * q2
-                inv = 1.0 / max(math.sqrt(h0 * h0 + h1 * h1 + h2 * h2), 1e-30)
-                h0, h1, h2 = h0 * inv, h1 * inv, h2 * inv
-            else:
-                h0, h1, h2 = g0, g1, g2
-            is_back = g0 * d[i, 0] + g1 * d[i, 1] + g2 * d[i, 2] > 0
+                for c in range(3):
+                    Ns[c, lane] = R[v, c, 0] * q0 + R[v, c, 1] * q1 + R[v, c, 2] * q2
+        for lane in range(16):  # unit n_s; both normals flipped towards the ray (n_g . w_o >= 0)
+            n0, n1, n2 = (Ns[0, lane], Ns[1, lane], Ns[2, lane]) if smooth else (G[0, lane], G[1, lane], G[2, lane])
+            inv = 1.0 / max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-30) if smooth else 1.0
+            is_back = G[0, lane] * Wo[0, lane] + G[1, lane] * Wo[1, lane] + G[2, lane] * Wo[2, lane] < 0
             flip = -1.0 if is_back else 1.0
-            g0, g1, g2, h0, h1, h2 = g0 * flip, g1 * flip, g2 * flip, h0 * flip, h1 * flip, h2 * flip
             back[lane] = is_back
-            ns[lane, 0], ns[lane, 1], ns[lane, 2] = h0, h1, h2
-            for lt in range(nl):
-                if kinds[lt] == POINT:  # w_i = (p - x) / r, L_i = I / r^2
-                    w0, w1, w2 = lvec[lt, 0] - x0, lvec[lt, 1] - x1, lvec[lt, 2] - x2
-                    r2 = w0 * w0 + w1 * w1 + w2 * w2
-                    r = math.sqrt(r2)
-                    inv_r = 1.0 / r  # one division: the others are multiplications by it
-                    w0, w1, w2 = w0 * inv_r, w1 * inv_r, w2 * inv_r
-                    for c in range(3):
-                        Li[lt, lane, c] = lpow[lt, c] * (inv_r * inv_r)
-                    s_max[lt, lane] = r - 2.0 * eps
-                else:  # directional: w_i = -direction, L_i = E
-                    w0, w1, w2 = lvec[lt, 0], lvec[lt, 1], lvec[lt, 2]
-                    for c in range(3):
-                        Li[lt, lane, c] = lpow[lt, c]
-                    s_max[lt, lane] = 1e30
-                side = 1.0 if g0 * w0 + g1 * w1 + g2 * w2 >= 0 else -1.0
-                org[lt, lane, 0] = x0 + g0 * side * eps
-                org[lt, lane, 1] = x1 + g1 * side * eps
-                org[lt, lane, 2] = x2 + g2 * side * eps
-                dirs[lt, lane, 0], dirs[lt, lane, 1], dirs[lt, lane, 2] = w0, w1, w2
+            Ns[0, lane], Ns[1, lane], Ns[2, lane] = n0 * inv * flip, n1 * inv * flip, n2 * inv * flip
+            G[0, lane], G[1, lane], G[2, lane] = G[0, lane] * flip, G[1, lane] * flip, G[2, lane] * flip
         for lt in range(nl):
-            _occlusion(query, handles, A, t, org[lt], dirs[lt], s_max[lt], views, m, packet, words, valid, hit)
+            if kinds[lt] == POINT:  # w_i = (p - x) / r, L_i = I / r^2
+                for lane in range(16):
+                    w0, w1, w2 = lvec[lt, 0] - X[0, lane], lvec[lt, 1] - X[1, lane], lvec[lt, 2] - X[2, lane]
+                    r = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+                    inv_r = 1.0 / max(r, 1e-30)  # one division: the others are multiplications by it
+                    Wi[lt, 0, lane], Wi[lt, 1, lane], Wi[lt, 2, lane] = w0 * inv_r, w1 * inv_r, w2 * inv_r
+                    for c in range(3):
+                        Li[lt, c, lane] = lpow[lt, c] * (inv_r * inv_r)
+                    s_max[lt, lane] = r - 2.0 * eps
+            else:  # directional: w_i = -direction, L_i = E
+                for lane in range(16):
+                    for c in range(3):
+                        Wi[lt, c, lane], Li[lt, c, lane] = lvec[lt, c], lpow[lt, c]
+                    s_max[lt, lane] = 1e30
+            for lane in range(16):  # the shadow ray leaves x + eps n_g on the side of w_i
+                cos_g = G[0, lane] * Wi[lt, 0, lane] + G[1, lane] * Wi[lt, 1, lane] + G[2, lane] * Wi[lt, 2, lane]
+                side = eps if cos_g >= 0 else -eps
+                for c in range(3):
+                    Org[lt, c, lane] = X[c, lane] + G[c, lane] * side
+            _occlusion(query, handles, A, t, Org[lt], Wi[lt], s_max[lt], views, m, packet, words, valid, hit)
             for lane in range(m):
-                lit[lt, lane] = not hit[lane]
+                lit[lt, lane] = 0.0 if hit[lane] else 1.0
                 vis[rows[start + lane], lt] = not hit[lane]
-        for lane in range(m):  # L = sum over the lit lights of f(w_i, w_o) cos(theta_i) L_i
-            i, row = idx[start + lane], rows[start + lane]
-            L[row, 0], L[row, 1], L[row, 2] = 0.0, 0.0, 0.0
-            if back[lane] and not two_sided:
+        for c in range(3):
+            for lane in range(16):
+                Lacc[c, lane] = 0.0
+        for lt in range(nl):  # L = sum over the lit lights of f(w_i, w_o) cos(theta_i) L_i
+            if kind == DIFFUSE:  # albedo cos / pi
+                for lane in range(16):
+                    cos_i = (Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane]
+                             + Ns[2, lane] * Wi[lt, 2, lane])
+                    ci = max(cos_i, 0.0) * INV_PI * lit[lt, lane]
+                    for c in range(3):
+                        Lacc[c, lane] += base[c] * ci * Li[lt, c, lane]
                 continue
-            n0, n1, n2 = ns[lane, 0], ns[lane, 1], ns[lane, 2]
-            for lt in range(nl):
-                if lit[lt, lane]:
-                    f0, f1, f2 = _f_cos(kind, base[0], base[1], base[2], rough, metal, spec, n0, n1, n2,
-                                        dirs[lt, lane, 0], dirs[lt, lane, 1], dirs[lt, lane, 2],
-                                        -d[i, 0], -d[i, 1], -d[i, 2])
-                    L[row, 0] += f0 * Li[lt, lane, 0]
-                    L[row, 1] += f1 * Li[lt, lane, 1]
-                    L[row, 2] += f2 * Li[lt, lane, 2]
+            for lane in range(16):
+                f0, f1, f2 = _f_cos(base[0], base[1], base[2], rough, metal, spec,
+                                    Ns[0, lane], Ns[1, lane], Ns[2, lane], Wi[lt, 0, lane], Wi[lt, 1, lane],
+                                    Wi[lt, 2, lane], Wo[0, lane], Wo[1, lane], Wo[2, lane])
+                Lacc[0, lane] += f0 * Li[lt, 0, lane] * lit[lt, lane]
+                Lacc[1, lane] += f1 * Li[lt, 1, lane] * lit[lt, lane]
+                Lacc[2, lane] += f2 * Li[lt, 2, lane] * lit[lt, lane]
+        for lane in range(m):
+            row, keep = rows[start + lane], two_sided or not back[lane]
+            for c in range(3):
+                L[row, c] = Lacc[c, lane] if keep else 0.0
 
 
 @compiled
 def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, words, valid, hit):  # pragma: no cover
-    """hit[k] for the m lanes' segments org + s dirs, 0 < s < s_max, against every handle (in its frame)."""
-    for k in range(m):
+    """hit[k] for the m lanes' segments org + s dirs (org, dirs [3, 16]), 0 < s < s_max, against every handle
+    (in its frame)."""
+    for k in range(16):
         hit[k] = False
     for h in range(handles.shape[0]):
-        any_lane = False
-        for k in range(16):
-            valid[k] = 0
-            if k >= m or hit[k]:
-                continue
-            if A.shape[0] == 0:  # the world-space BVH
-                for c in range(3):
-                    packet[16 * c + k], packet[64 + 16 * c + k] = org[k, c], dirs[k, c]
-            else:
+        if A.shape[0] == 0:  # the world-space BVH: the lanes as they are
+            for c in range(3):
+                for k in range(16):
+                    packet[16 * c + k], packet[64 + 16 * c + k] = org[c, k], dirs[c, k]
+        else:
+            for k in range(m):
                 v = views[k] if A.shape[1] > 1 else 0
-                x0, x1, x2 = org[k, 0] - t[h, v, 0], org[k, 1] - t[h, v, 1], org[k, 2] - t[h, v, 2]
+                x0, x1, x2 = org[0, k] - t[h, v, 0], org[1, k] - t[h, v, 1], org[2, k] - t[h, v, 2]
                 for c in range(3):
                     packet[16 * c + k] = A[h, v, c, 0] * x0 + A[h, v, c, 1] * x1 + A[h, v, c, 2] * x2
-                    packet[64 + 16 * c + k] = (A[h, v, c, 0] * dirs[k, 0] + A[h, v, c, 1] * dirs[k, 1]
-                                               + A[h, v, c, 2] * dirs[k, 2])
+                    packet[64 + 16 * c + k] = (A[h, v, c, 0] * dirs[0, k] + A[h, v, c, 1] * dirs[1, k]
+                                               + A[h, v, c, 2] * dirs[2, k])
+        any_lane = False
+        for k in range(16):
             packet[48 + k], packet[112 + k], packet[128 + k] = 0.0, 0.0, s_max[k]
             words[144 + k], words[160 + k], words[176 + k] = 0xFFFFFFFF, 0, 0
-            valid[k] = -1
-            any_lane = True
+            valid[k] = -1 if k < m and not hit[k] else 0
+            any_lane = any_lane or valid[k] != 0
         if any_lane:
             call_packet(query, valid.ctypes.data, handles[h], packet.ctypes.data)
             for k in range(m):
@@ -233,13 +244,10 @@ def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, words, 
 
 
 @compiled
-def _f_cos(kind, c0, c1, c2, rough, metal, spec, n0, n1, n2, w0, w1, w2, o0, o1, o2):  # pragma: no cover
-    """f(w_i, w_o) cos(theta_i) per colour channel for unit n, w_i, w_o: Lambert (albedo c) or the GGX
-    microfacet model of scene/material.py (base colour c)."""
+def _f_cos(c0, c1, c2, rough, metal, spec, n0, n1, n2, w0, w1, w2, o0, o1, o2):  # pragma: no cover
+    """f(w_i, w_o) cos(theta_i) per colour channel for unit n, w_i, w_o: the GGX microfacet model of
+    scene/material.py (base colour c)."""
     cos_i = n0 * w0 + n1 * w1 + n2 * w2
-    if kind == DIFFUSE:  # albedo cos / pi
-        ci = max(cos_i, 0.0) * INV_PI
-        return c0 * ci, c1 * ci, c2 * ci
     cos_o = n0 * o0 + n1 * o1 + n2 * o2
     if not (cos_i > 0 and cos_o > 0):
         return 0.0, 0.0, 0.0
