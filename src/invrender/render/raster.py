@@ -208,21 +208,17 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
                         continue
                     if not (_reaches(A0, B0, C0, x, y) and _reaches(A1, B1, C1, x, y) and _reaches(A2, B2, C2, x, y)):
                         continue  # the pixel lies outside the projected triangle
+                    obj_t, prim_t = owner[face[t]], local[face[t]]
                     for k in range(max(base, 0), min(base + spp, N)):
                         dd0, dd1, dd2 = d[k, 0], d[k, 1], d[k, 2]
                         den = dd0 * n0 + dd1 * n1 + dd2 * n2
                         # b1 = d.a / den, b2 = d.q / den, s = c / den: the tests multiplied through by |den|
                         sign = 1.0 if den > 0 else -1.0
                         w1 = (dd0 * a0 + dd1 * a1 + dd2 * a2) * sign
-                        if w1 < 0.0:
-                            continue
                         w2 = (dd0 * q0 + dd1 * q1 + dd2 * q2) * sign
-                        aden = den * sign
-                        if w2 < 0.0 or w1 + w2 > aden or aden < 1e-30:
-                            continue
-                        cs = c * sign
-                        if not (0.0 < cs < s_best[k] * aden):
-                            continue
-                        inv = 1.0 / den
-                        s_best[k], obj[k], prim[k] = c * inv, owner[face[t]], local[face[t]]
-                        b12[k, 0], b12[k, 1] = w1 * sign * inv, w2 * sign * inv
+                        aden, cs = den * sign, c * sign
+                        inside = (w1 >= 0.0) & (w2 >= 0.0) & (w1 + w2 <= aden) & (aden >= 1e-30)
+                        if inside & (cs > 0.0) & (cs < s_best[k] * aden):  # one branch per sample
+                            inv = 1.0 / den
+                            s_best[k], obj[k], prim[k] = c * inv, obj_t, prim_t
+                            b12[k, 0], b12[k, 1] = w1 * sign * inv, w2 * sign * inv
