@@ -62,10 +62,11 @@ BAND = 8  # pixel rows per band
 def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Nearest hits of the camera rays of samples i0 .. i0 + N - 1 (the chunk's order: view, pixel, sample) with
-    unit directions d [N, 3] -> (s [N] (inf on a miss), object [N] (-1: miss), prim [N], (b1, b2) [N, 2])."""
+    unit directions d [N, 3] -> (s [N] (inf on a miss), object [N] int8 (-1: miss), prim [N] int32, (b1, b2)
+    [N, 2]): the replay record's types, ready to keep."""
     N = d.shape[0]
-    s, obj, prim, b12 = np.empty(N, np.float32), np.empty(N, np.int64), np.empty(N, np.int64), np.empty((N, 2),
-                                                                                                       np.float32)
+    s, obj, prim, b12 = np.empty(N, np.float32), np.empty(N, np.int8), np.empty(N, np.int32), np.empty((N, 2),
+                                                                                                      np.float32)
     C = world.centers.detach().double().numpy()
     R_c = world.R_c.detach().double().numpy()
     t_c = world.t_c.detach().double().numpy()
