@@ -135,3 +135,32 @@ def test_self_intersection_curve_of_a_sunk_boom_is_whole(backend):
     ends = torch.cat([Q0, Q1]).round(decimals=5)
     _, counts = torch.unique(ends, dim=0, return_counts=True)
     assert bool((counts == 2).all()), counts                        # a closed curve: each end point shared
+
+
+def test_embree_packets_do_not_pass_between_faces_that_share_an_edge():
+    """Edge sampling aims rays exactly at mesh edges: such a ray must hit one of the faces that share the edge,
+    not pass between them to something behind. Embree's packet queries do so only in its robust mode (without
+    it, 14 % of a satellite's silhouette samples came back with the backdrop's hit, and its y gradient moved by
+    8 %): here they must do no worse than Embree's one-ray query (embreex), ray by ray."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    mesh = icosphere(3)
+    V, E = mesh.vertices, mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    one_ray = rtcore_scene.EmbreeScene()
+    TriangleMesh(one_ray, V.numpy(), mesh.faces.numpy().astype("int32"))
+    g = torch.Generator().manual_seed(0)
+    far, far_one_ray = 0, 0
+    for _ in range(4):
+        o = torch.randn(3, generator=g)
+        o = 4.0 * o / o.norm()
+        m = 0.5 * (V[E[:, 0]] + V[E[:, 1]])
+        d = m[((m - o) * m).sum(-1) < -0.05] - o      # edges on the side that faces o, away from the silhouette
+        dist = d.norm(dim=1)
+        d = d / dist[:, None]
+        s, _ = make_accel(V, mesh.faces, "embree").intersect(o.expand_as(d), d)
+        far += int((s > dist * (1 + 1e-4)).sum())
+        s1 = torch.from_numpy(one_ray.run(o.expand_as(d).contiguous().numpy(), d.numpy(), output=1)["tfar"])
+        far_one_ray += int((s1 > dist * (1 + 1e-4)).sum())
+    assert far <= far_one_ray + 2, (far, far_one_ray)
+    assert far_one_ray < 100                          # of about 5700 rays: the rare float32 cracks of Embree itself

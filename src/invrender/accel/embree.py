@@ -4,7 +4,9 @@ The library is the one the embreex wheel ships; scenes are built through Embree'
 loops fill the packets, call the two queries by address and read the answers, over the cores
 (parallel.map_rows; the loops release the GIL). Consecutive rays of a batch (the samples of one pixel, the
 shadow rays of neighbouring samples) go into one packet, so Embree traverses the BVH once for all 16 where they
-agree: about 3x the rays per second of one query per ray.
+agree: about 3x the rays per second of one query per ray. Scenes are built in Embree's robust mode: edge sampling
+aims rays exactly at mesh edges, and the packet kernels' faster arithmetic lets such rays pass between the two
+faces of an edge (tests/test_accel.py).
 
 A packet (RTCRay16 / RTCRayHit16, structure of arrays, 64-byte aligned) as float32 words:
 org_x 0, org_y 16, org_z 32, tnear 48, dir_x 64, dir_y 80, dir_z 96, time 112, tfar 128, mask 144, id 160,
@@ -28,6 +30,7 @@ from ..render.jit import as_f32, compiled, njit
 INVALID_ID = 0xFFFFFFFF
 _GEOMETRY_TRIANGLE, _BUFFER_INDEX, _BUFFER_VERTEX = 0, 0, 1
 _FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
+_SCENE_ROBUST = 4  # RTC_SCENE_FLAG_ROBUST
 _PACKET_WORDS = 512  # RTCRayHit16 is 320 words; room for optional hit fields of other builds, and alignment
 
 
@@ -62,7 +65,7 @@ def _embree():
                                               ctypes.c_size_t, ctypes.c_size_t]),
         "rtcCommitGeometry": (None, [P]), "rtcAttachGeometry": (ctypes.c_uint, [P, P]),
         "rtcReleaseGeometry": (None, [P]), "rtcCommitScene": (None, [P]), "rtcReleaseScene": (None, [P]),
-        "rtcGetDeviceError": (ctypes.c_int, [P]),
+        "rtcGetDeviceError": (ctypes.c_int, [P]), "rtcSetSceneFlags": (None, [P, ctypes.c_int]),
     }
     for name, (res, args) in signatures.items():
         fn = getattr(lib, name)
@@ -88,6 +91,7 @@ class EmbreeAccel:
         self._V[:-1] = V
         self._F = np.ascontiguousarray(faces.detach().cpu().numpy(), dtype=np.uint32)
         self.handle = lib.rtcNewScene(device)
+        lib.rtcSetSceneFlags(self.handle, _SCENE_ROBUST)
         geometry = lib.rtcNewGeometry(device, _GEOMETRY_TRIANGLE)
         lib.rtcSetSharedGeometryBuffer(geometry, _BUFFER_VERTEX, 0, _FORMAT_FLOAT3, self._V.ctypes.data, 0, 12,
                                        V.shape[0])
