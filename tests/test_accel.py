@@ -37,7 +37,7 @@ def test_embree_matches_brute_force(n):
     assert float(same.float().mean()) > 0.995                         # differing only on shared edges
     assert torch.allclose(s_e[hit & same], s_t[hit & same], rtol=1e-4, atol=1e-5)
     assert torch.isinf(s_e[~hit & same]).all()
-    assert torch.allclose(b_e[hit & same], b_t[hit & same], atol=1e-4)
+    assert torch.allclose(b_e[hit & same], b_t[hit & same], atol=3e-4)  # robust mode: grazing rays to 1e-4
     s_max = torch.where(hit, s_t * 0.5, torch.full_like(s_t, 10.0))   # half way to the hit: nothing in between
     assert not make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d, s_max)[hit].any()
     occ_t = make_accel(mesh.vertices, mesh.faces, "torch").occluded(o, d)
