@@ -168,3 +168,48 @@ def test_learned_jacobian_resets_when_feature_length_changes():
         LearnedJacobian(object())
     with pytest.raises(ValueError, match="threshold"):
         LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(MAGNITUDES)), threshold=0.0)
+
+
+def test_an_added_anchor_is_trusted_at_once():
+    problem = linear_problem()
+    f0 = f0_of(problem, X0)
+    learned = LearnedJacobian(LeastSquaresJacobian(PerturbationDesign(MAGNITUDES)))
+    learned.add_anchor(f0, A)
+    est = learned(problem, X0, f0)
+    assert est.predicted and est.renders == 0
+    torch.testing.assert_close(est.J, A)
+    with pytest.raises(ValueError, match="J: expected"):
+        learned.add_anchor(f0, A[:5])
+
+
+def _blob_images(x: torch.Tensor, size: int = 32) -> torch.Tensor:
+    """A Gaussian blob at (x0, x1) px with radius x2 px [B, H, W, 1]: a smooth image of 3 parameters."""
+    x = x.reshape(-1, 3)
+    g = torch.arange(size, dtype=torch.float64) + 0.5
+    v, u = g[None, :, None], g[None, None, :]
+    r2 = (u - x[:, 0, None, None]) ** 2 + (v - x[:, 1, None, None]) ** 2
+    return torch.exp(-r2 / (2 * x[:, 2, None, None] ** 2))[..., None]
+
+
+def test_a_coarse_level_batch_seeds_the_finer_level():
+    """SeedsFinerLevels: the coarse level's perturbed renders, featurised at the fine level, give the fine J by
+    the same least squares, so the fine level's first Jacobian is a prediction costing no render."""
+    from invrender.features import DenseFeatures
+    from invrender.jacobian.learned import SeedsFinerLevels
+    from invrender.optim import RenderedProblem
+
+    x = torch.tensor([15.0, 17.0, 4.0], dtype=torch.float64)
+    design = PerturbationDesign(torch.tensor([0.5, 0.5, 0.25]), "symmetric")
+    extractors = [DenseFeatures("intensity", level=1), DenseFeatures("intensity", level=0)]
+    for e in extractors:
+        e.set_reference(_blob_images(torch.tensor([16.0, 16.0, 4.5], dtype=torch.float64))[0])
+    coarse, fine = (RenderedProblem(_blob_images, e, vector_manifold(3)) for e in extractors)
+    learned_fine = LearnedJacobian(LeastSquaresJacobian(design))
+    source = SeedsFinerLevels(LearnedJacobian(LeastSquaresJacobian(design)), [(extractors[1], learned_fine)])
+    assert source(coarse, x, f0_of(coarse, x)).renders == 6
+    f0_fine = f0_of(fine, x)
+    J_fine = LeastSquaresJacobian(design)(fine, x, f0_fine).J                    # measured at the fine level
+    est = learned_fine(fine, x, f0_fine)
+    assert est.predicted and est.renders == 0
+    torch.testing.assert_close(est.J, J_fine, rtol=1e-6, atol=1e-9)
+    assert float(J_fine.norm()) > 0.1                                            # the blob's image moves

@@ -26,7 +26,9 @@ Trust policy: each call predicts J_pred and returns it (0 renders) when
   - fewer than `check_every` predictions were made since the base was last called (None: no forced checks);
 otherwise it calls the base source (counting its renders), validates the prediction against it, adds the pair
 to the buffer and refits. The buffer and G_w persist across solves (e.g. frames of a tracking sequence); a
-change of the feature length M resets them.
+change of the feature length M resets them. In a coarse-to-fine solve the finer levels need not start with a
+finite-difference batch: `SeedsFinerLevels` featurises each coarse batch at the finer levels too, and the
+finer level's source takes the result as an anchor (`add_anchor`).
 """
 
 from __future__ import annotations
@@ -37,8 +39,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from .base import JacobianEstimate, JacobianSource, check_f0
+from .finite_diff import least_squares_jacobian
 
 if TYPE_CHECKING:
+    from ..features.base import Features
     from ..optim.problem import LeastSquaresProblem
 
 
@@ -59,16 +63,21 @@ class LearnedJacobian(JacobianSource):
         renders against 245 for plain forward differences, every frame converged in ≤ 6 iterations).
     optimistic: trust a buffer before it has `window` validations (see the trust policy above).
     buffer_size: finite-difference pairs kept; ridge: the relative ridge weight μ of the W₂ fit.
+    anchor_predictions: how many predictions an anchor added from elsewhere (`add_anchor`: another pyramid
+        level's renders, featurised at this level) answers before the base is asked (with check_every set):
+        1, because the coarse level's larger steps bias it (ISS: a seeded anchor trusted for 2 steps left 3 of
+        10 solves 0.13-0.8 deg off; trusted for 1, all 10 converged and Itokawa's median perturbed renders
+        fell from 48 to 36).
     Counters: `base_calls`, `predictions`; `validation_errors` lists every validation.
     """
 
     def __init__(self, base: JacobianSource, hidden: int = 16, code_dim: int = 32, threshold: float = 0.2,
                  window: int = 1, check_every: int | None = 6, buffer_size: int = 16, ridge: float = 1e-6,
-                 seed: int = 0, optimistic: bool = True):
+                 seed: int = 0, optimistic: bool = True, anchor_predictions: int = 1):
         if not isinstance(base, JacobianSource):
             raise ValueError(f"base: expected a JacobianSource, got {type(base).__name__}")
         for name, v in (("hidden", hidden), ("code_dim", code_dim), ("window", window),
-                        ("buffer_size", buffer_size)):
+                        ("buffer_size", buffer_size), ("anchor_predictions", anchor_predictions)):
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
         if not threshold > 0:
@@ -81,6 +90,7 @@ class LearnedJacobian(JacobianSource):
         self.hidden, self.code_dim, self.threshold, self.window = hidden, code_dim, threshold, window
         self.check_every, self.buffer_size, self.ridge, self.seed = check_every, buffer_size, ridge, seed
         self.optimistic = bool(optimistic)
+        self.anchor_predictions = anchor_predictions
         self.base_calls = 0
         self.predictions = 0
         self.validation_errors: list[float] = []
@@ -105,6 +115,26 @@ class LearnedJacobian(JacobianSource):
 
     def step_result(self, accepted: bool) -> None:
         self._last_accepted = accepted
+
+    def add_anchor(self, f0: torch.Tensor, J: torch.Tensor) -> None:
+        """Add an anchor (f0 [M], J [M, P]) measured elsewhere, e.g. at a coarser pyramid level from renders that
+        finer features can reuse (tasks/pose.py); a buffer built for another shape is reset first. The next call
+        trusts it for `anchor_predictions` predictions, as an anchor whose step was accepted (a rejected step
+        measures J anew)."""
+        check_f0(f0)
+        if J.dim() != 2 or J.shape[0] != f0.numel():
+            raise ValueError(f"J: expected a Jacobian [{f0.numel()}, P], got {list(J.shape)}")
+        if self._shape != tuple(J.shape):
+            self._reset(tuple(J.shape))
+            self.validation_errors.clear()
+        J = J.to(torch.float64)
+        if self._S is None:
+            norms = J.norm(dim=0)
+            self._S = norms.clamp_min(1e-12 * float(norms.max().clamp_min(1e-300)))
+        self._buffer.append((self._Pi @ f0.to(torch.float64), J))
+        self._refit()
+        self._since_check = 0 if self.check_every is None else max(0, self.check_every - self.anchor_predictions)
+        self._last_accepted = True
 
     def predict(self, f0: torch.Tensor) -> torch.Tensor:
         """J_pred(f_0) [M, P] (float64) from the nearest buffered anchor; needs at least one base call."""
@@ -164,3 +194,36 @@ class LearnedJacobian(JacobianSource):
             mu = self.ridge * float(h.pow(2).sum(1).mean())
             L = torch.linalg.cholesky(h.T @ h + mu * torch.eye(self.hidden, dtype=h.dtype))
             self._G[2].weight.copy_(torch.cholesky_solve(h.T @ dJ, L).T)  # W₂ [M·P, hidden]
+
+
+class SeedsFinerLevels(JacobianSource):
+    """The learned Jacobian of one pyramid level, whose finite-difference batches also seed the learned
+    Jacobians of the finer levels: the base's perturbed renders (the problem's `last_batch`, a RenderedProblem)
+    featurised by a finer level's extractor give that level's J' = ΔF' ΔΘᵀ (ΔΘ ΔΘᵀ)⁻¹ by the same least squares,
+    with no render more, so a coarse-to-fine solve does not start every level with a finite-difference batch.
+
+    learned: this level's source; finer: (extractor, learned source) of each finer level.
+    """
+
+    def __init__(self, learned: LearnedJacobian, finer: list[tuple[Features, LearnedJacobian]]):
+        if not isinstance(learned, LearnedJacobian):
+            raise ValueError(f"learned: expected a LearnedJacobian, got {type(learned).__name__}")
+        self.learned, self.finer = learned, list(finer)
+
+    def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
+        est = self.learned(problem, x, f0)
+        batch = getattr(problem, "last_batch", None)
+        if est.renders and batch is not None and batch[0] is x:
+            _, deltas, images = batch
+            nominal = problem.nominal_image(x)
+            dTheta_T = deltas.to(torch.float64)
+            scale = dTheta_T.abs().amax(0)
+            for extractor, target in self.finer:
+                extractor.linearize(nominal[0])
+                f0_fine = extractor(nominal)[0]
+                dF_T = (extractor(images) - f0_fine).to(torch.float64)
+                target.add_anchor(f0_fine, least_squares_jacobian(dTheta_T, dF_T, scale).to(f0_fine.dtype))
+        return est
+
+    def step_result(self, accepted: bool) -> None:
+        self.learned.step_result(accepted)

@@ -120,8 +120,11 @@ class RenderedProblem(LeastSquaresProblem):
         (`set_reference`); `relinearize(x)` renders x and calls `features.linearize` on it once per iteration.
     Per-residual weights are the extractor's `weights` of the nominal render at x, when it gives them.
 
-    The image of the last single nominal view (δ = 0) is kept, so evaluating f(x), relinearising at x and
-    re-evaluating f(x) in the new linearisation render x once (`renders` counts real renders).
+    The images of the last two single nominal views (δ = 0) are kept (the estimate and a rejected trial point),
+    so evaluating f(x), relinearising at x and re-evaluating f(x) in the new linearisation render x once
+    (`renders` counts real renders); so is the last batch of perturbed views, `last_batch` = (x, δ [B, P],
+    images [B, H, W, C]), which other feature extractors can reuse (a learned Jacobian seeds the finer pyramid
+    levels from it).
     """
 
     def __init__(self, render: Callable[[Any], torch.Tensor], features: Features, manifold: Manifold, *,
@@ -132,20 +135,28 @@ class RenderedProblem(LeastSquaresProblem):
             raise ValueError(f"features: expected a features.Features extractor, got {type(features).__name__}")
         self.render = render
         self.extractor = features
-        self._nominal: tuple[Any, torch.Tensor] | None = None  # (x, image [1, H, W, C]) of the last f(x ⊕ 0)
+        self._nominal: list[tuple[Any, torch.Tensor]] = []  # (x, image [1, H, W, C]) of the last two f(x ⊕ 0)
+        self.last_batch: tuple[Any, torch.Tensor, torch.Tensor] | None = None
         self._nominal_weights: torch.Tensor | None = None
         super().__init__(self._features_of_batch, manifold, features.reference, relinearize=self._linearize,
                          weights=self._weights_at_nominal, error_fn=error_fn)
 
     def _features_of_batch(self, x_batch: Any) -> torch.Tensor:
-        return self.extractor(self.render(x_batch))
+        self._batch_images = self.render(x_batch)
+        return self.extractor(self._batch_images)
+
+    def nominal_image(self, x: Any) -> torch.Tensor:
+        """The render at x [1, H, W, C] (rendered once per x)."""
+        return self._nominal_image(x)
 
     def _nominal_image(self, x: Any) -> torch.Tensor:
-        if self._nominal is None or self._nominal[0] is not x:
-            zero = torch.zeros(1, self.num_params)
-            self.renders += 1
-            self._nominal = (x, self.render(self.retract(x, zero)))
-        return self._nominal[1]
+        for x_k, image in self._nominal:
+            if x_k is x:
+                return image
+        zero = torch.zeros(1, self.num_params)
+        self.renders += 1
+        self._nominal = [*self._nominal[-1:], (x, self.render(self.retract(x, zero)))]
+        return self._nominal[-1][1]
 
     def _evaluate(self, x: Any, deltas: torch.Tensor) -> torch.Tensor:
         if deltas.shape[0] == 1 and not bool(deltas.any()):
@@ -153,7 +164,9 @@ class RenderedProblem(LeastSquaresProblem):
             w = getattr(self.extractor, "weights", None)
             self._nominal_weights = None if w is None else w[0]
             return f
-        return super()._evaluate(x, deltas)
+        f = super()._evaluate(x, deltas)
+        self.last_batch = (x, deltas, self._batch_images)
+        return f
 
     def _linearize(self, x: Any) -> None:
         self.extractor.linearize(self._nominal_image(x)[0])

@@ -9,7 +9,8 @@ from one of four sources:
 - "lstsq":   J = ΔF ΔΘᵀ (ΔΘ ΔΘᵀ)⁻¹ over the perturbations of a design, rendered as one batch: "symmetric"
              (±h e_k, 12 renders, second-order accurate: the default) or "axes" (+h e_k, 6 renders) or "random";
 - "central": (f(x ⊕ h e_k) − f(x ⊕ −h e_k)) / 2h, one batch of 12 renders;
-- "learned": a regressor G_w trained online on the "lstsq" Jacobians, which answers with no render once trusted;
+- "learned": a regressor G_w trained online on the "lstsq" Jacobians, which answers with no render once trusted
+             (with dense features, a coarse level's batches also give the finer levels' Jacobians);
 - "autodiff": ∂F/∂I ∂I/∂δ from ir.render_derivatives (the invrender backend and differentiable features only).
 
 One-sided designs carry an O(h) bias that, on a spacecraft of thin parts, stalls the solve at a few tenths of a
@@ -36,6 +37,7 @@ from ..features import make_features
 from ..features.base import Features
 from ..jacobian import CentralDifferenceJacobian, LearnedJacobian, LeastSquaresJacobian, PerturbationDesign
 from ..jacobian.base import JacobianSource
+from ..jacobian.learned import SeedsFinerLevels
 from ..optim import RenderedProblem, pose_manifold, solve_coarse_to_fine
 from ..optim.lm import METHODS
 from ..optim.robust import ROBUST_KINDS
@@ -250,6 +252,9 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
     for lv, extractor in zip(levels, extractors):
         problems.append(RenderedProblem(backend.render, extractor, pose_manifold(), error_fn=error_fn))
         sources.append(_source(jacobian, steps * (step_px * 2 ** lv), backend, extractor, design))
+    if jacobian == "learned" and isinstance(features, str) and dense:  # coarse batches seed the finer levels
+        sources = [SeedsFinerLevels(source, list(zip(extractors[k + 1:], sources[k + 1:])))
+                   if k + 1 < len(sources) else source for k, source in enumerate(sources)]
     eps = float(eps_px * steps.min())
     start = time.perf_counter()
     res = solve_coarse_to_fine(problems, init_pose, sources, total_iters=total_iters, max_iters=max_iters, eps=eps,
