@@ -120,15 +120,18 @@ class EmbreeAccel:
         on, dn, sm = self._inputs(o, d, s_max)
         n = on.shape[0]
         s, prim, b12 = np.empty(n, np.float32), np.empty(n, np.int64), np.empty((n, 2), np.float32)
-        map_rows(lambda r: _intersect16(self.intersect16, self.handle, on[r], dn[r], sm[r], s[r], prim[r],
-                                        b12[r]), n)
+        none = np.empty(0, np.bool_)
+        map_rows(lambda r: _query16(self.intersect16, self.handle, on[r], dn[r], sm[r], True, s[r], prim[r], b12[r],
+                                    none), n)
         out = torch.from_numpy(s).to(o.device), torch.from_numpy(prim).to(o.device)
         return (*out, torch.from_numpy(b12).to(o.device)) if barycentrics else out
 
     def occluded(self, o, d, s_max=None):
         on, dn, sm = self._inputs(o, d, s_max)
         hit = np.empty(on.shape[0], np.bool_)
-        map_rows(lambda r: _occluded16(self.occluded16, self.handle, on[r], dn[r], sm[r], hit[r]), on.shape[0])
+        s, prim, b12 = np.empty(0, np.float32), np.empty(0, np.int64), np.empty((0, 2), np.float32)
+        map_rows(lambda r: _query16(self.occluded16, self.handle, on[r], dn[r], sm[r], False, s, prim, b12, hit[r]),
+                 on.shape[0])
         return torch.from_numpy(hit).to(o.device)
 
 
@@ -187,25 +190,19 @@ def _fill(packet, words, valid, o, d, s_max, start, m):  # pragma: no cover - co
 
 
 @compiled
-def _intersect16(fn, scene, o, d, s_max, s, prim, b12):  # pragma: no cover - compiled
+def _query16(fn, scene, o, d, s_max, nearest, s, prim, b12, hit):  # pragma: no cover - compiled
+    """The rays 16 at a time through the query at address fn: with `nearest` (rtcIntersect16) the hits into s,
+    prim, b12, else (rtcOccluded16) whether anything is hit into `hit`."""
     packet, words, valid = new_packet()
     for start in range(0, o.shape[0], 16):
         m = min(16, o.shape[0] - start)
         _fill(packet, words, valid, o, d, s_max, start, m)
         call_packet(fn, valid.ctypes.data, scene, packet.ctypes.data)
         for k in range(m):
-            hit = words[288 + k] != INVALID_ID
-            s[start + k] = packet[128 + k] if hit else np.inf
-            prim[start + k] = words[272 + k] if hit else -1
+            if not nearest:
+                hit[start + k] = packet[128 + k] < 0
+                continue
+            found = words[288 + k] != INVALID_ID
+            s[start + k] = packet[128 + k] if found else np.inf
+            prim[start + k] = words[272 + k] if found else -1
             b12[start + k, 0], b12[start + k, 1] = packet[240 + k], packet[256 + k]
-
-
-@compiled
-def _occluded16(fn, scene, o, d, s_max, hit):  # pragma: no cover - compiled
-    packet, words, valid = new_packet()
-    for start in range(0, o.shape[0], 16):
-        m = min(16, o.shape[0] - start)
-        _fill(packet, words, valid, o, d, s_max, start, m)
-        call_packet(fn, valid.ctypes.data, scene, packet.ctypes.data)
-        for k in range(m):
-            hit[start + k] = packet[128 + k] < 0
