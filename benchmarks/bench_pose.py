@@ -8,9 +8,10 @@ real camera file); the solver (invrender's renderer, intensity features, Levenbe
 scenario's translation error in a random direction. Variants: "nominal" (the solver's scene equals Mitsuba's),
 "sun20" (the solver's sun direction is 20° off) and "albedo30" (the solver's albedo is 30 % off).
 Success: final errors within the scenario's thresholds (ISS 0.12 m and 0.12°, Itokawa 2.38 m and 2.11°, the
-results of Bhaskara et al. 2022). Writes benchmarks/results/bench_pose.json and bench_pose.md.
+results of Bhaskara et al. 2022; Bennu as Itokawa, at the same range; the CubeSat at 3 m, where its 1.2 m fill
+about as much of the view as the ISS at 190 m, and the procedural satellite at 12 m: 0.02 m and 0.12°). Writes benchmarks/results/bench_pose.json and bench_pose.md.
 
-    python benchmarks/bench_pose.py --trials 3 --size 256 --scenarios iss,itokawa,satellite,asteroid
+    python benchmarks/bench_pose.py --trials 3 --size 256 --scenarios iss,itokawa,cubesat,bennu,satellite,asteroid
 """
 
 from __future__ import annotations
@@ -64,6 +65,10 @@ SETUPS = {
                  needs="spacecraft/iss.glb"),
     "itokawa": Setup("itokawa", lambda: ir.load_mesh(DATA / "asteroids" / "itokawa_32.obj", scale=1000.0), 1500.0,
                      30.0, 5.0, 2.38, 2.11, albedo=0.3, irradiance=8.0, needs="asteroids/itokawa_32.obj"),
+    "cubesat": Setup("cubesat", lambda: ir.load_mesh(DATA / "spacecraft" / "cubesat.glb"), 3.0, 30.0, 0.1, 0.02,
+                     0.12, needs="spacecraft/cubesat.glb"),
+    "bennu": Setup("bennu", lambda: ir.load_mesh(DATA / "asteroids" / "bennu.obj", scale=1000.0), 1500.0, 30.0, 5.0,
+                   2.38, 2.11, albedo=0.3, irradiance=8.0, needs="asteroids/bennu.obj"),
     "satellite": Setup("satellite", lambda: satellite(0), 12.0, 24.0, 0.25, 0.02, 0.12),
     "asteroid": Setup("asteroid", lambda: asteroid(seed=3), 1500.0, 24.0, 5.0, 2.38, 2.11, albedo=0.3,
                       irradiance=8.0),
@@ -189,7 +194,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--size", type=int, default=256)
-    p.add_argument("--scenarios", default="iss,itokawa,satellite,asteroid")
+    p.add_argument("--scenarios", default="iss,itokawa,cubesat,bennu,satellite,asteroid")
     p.add_argument("--methods", default="lstsq,learned,central")
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--spp", type=int, default=8, help="samples per pixel of the solver's renders")
