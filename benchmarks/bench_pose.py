@@ -9,9 +9,10 @@ scenario's translation error in a random direction. Variants: "nominal" (the sol
 "sun20" (the solver's sun direction is 20° off) and "albedo30" (the solver's albedo is 30 % off).
 Success: final errors within the scenario's thresholds (ISS 0.12 m and 0.12°, Itokawa 2.38 m and 2.11°, the
 results of Bhaskara et al. 2022; Bennu as Itokawa, at the same range; the CubeSat at 3 m, where its 1.2 m fill
-about as much of the view as the ISS at 190 m, and the procedural satellite at 12 m: 0.02 m and 0.12°). Writes benchmarks/results/bench_pose.json and bench_pose.md.
+about as much of the view as the ISS at 190 m, and the procedural satellite at 12 m: 0.02 m and 0.12°).
+Writes benchmarks/results/bench_pose.json and bench_pose.md.
 
-    python benchmarks/bench_pose.py --trials 3 --size 256 --scenarios iss,itokawa,cubesat,bennu,satellite,asteroid
+    python benchmarks/bench_pose.py --trials 3 --scenarios iss,itokawa,cubesat,bennu,satellite,asteroid
 """
 
 from __future__ import annotations
