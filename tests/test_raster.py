@@ -23,8 +23,9 @@ def _compare(scene: ir.Scene, i0: int = 0, i1: int | None = None) -> None:
     job = make_job(scene, "direct", SPP, 1, (), False, "auto", 1 << 20, None)
     world = job.world({k: v.detach() for k, v in scene.parameters().items()})
     i1 = world.B * SIZE * SIZE * SPP if i1 is None else i1
-    _, b, _, px = job.samples(world, i0, i1)
+    i, b, pix, px = job.samples(world, i0, i1)
     o, d = camera_rays(world, b, px)
+    _assert_same_samples(world, job.seed, i0, i1, SPP, (i, b, pix, px, o, d))
     s_t, obj_t, prim_t, b_t = trace(world, b, o, d, barycentrics=True)
     s_r, obj_r, prim_r, b_r = raster.primary_hits(world, i0, SPP, d)
     same = (obj_t == obj_r) & (prim_t == prim_r)
@@ -34,6 +35,26 @@ def _compare(scene: ir.Scene, i0: int = 0, i1: int | None = None) -> None:
     torch.testing.assert_close(s_r[hit], s_t[hit], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(b_r[hit], b_t[hit], rtol=0, atol=2e-3)
     assert bool(torch.isinf(s_r[obj_r < 0]).all())
+
+
+def _assert_same_samples(world, seed: int, i0: int, i1: int, spp: int, torch_samples) -> None:
+    """The compiled samples and camera rays of a forward pass are the torch ones: px, counters, views and pixels
+    to the bit (the replays regenerate them in torch), directions to float rounding."""
+    compiled = raster.camera_samples(world, seed, i0, i1, spp)
+    for name, a, t in zip(("i", "b", "pix", "px"), compiled[:4], torch_samples[:4]):
+        assert torch.equal(a, t), name
+    torch.testing.assert_close(compiled[4], torch_samples[4].expand_as(compiled[4]), rtol=0, atol=0)
+    torch.testing.assert_close(compiled[5], torch_samples[5], rtol=0, atol=3e-7)
+
+
+@pytest.mark.parametrize("spp", [1, 5, 16])
+def test_compiled_camera_samples_are_the_torch_samples(spp):
+    scene = ir.Scene([ir.Object(box(1.0), ir.Diffuse(0.5))], [ir.PointLight((0, 0, 5.0), 5.0)], _camera())
+    job = make_job(scene, "direct", spp, 7, (), False, "auto", 1 << 20, None)
+    world = job.world({k: v.detach() for k, v in scene.parameters().items()})
+    i0, i1 = 3 * spp + 1, SIZE * SIZE * spp - 2                            # a chunk that starts and ends mid-pixel
+    i, b, pix, px = job.samples(world, i0, i1)
+    _assert_same_samples(world, job.seed, i0, i1, spp, (i, b, pix, px, *camera_rays(world, b, px)))
 
 
 def _camera(eye=(0.3, -0.8, 6.0)):

@@ -24,6 +24,7 @@ import torch
 
 from ..parallel import map_rows
 from .jit import as_f32, compiled, njit
+from .sampling import pixel_shifts, radical_inverse2
 from .world import World
 
 
@@ -32,28 +33,53 @@ def available(world: World) -> bool:
     return njit is not None and world.objects[0].vertices.device.type == "cpu"
 
 
-def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """world.camera_rays in a compiled loop over the cores: rays through image points px [N, 2] of views b [N],
-    origins (the camera centres) and unit directions d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]."""
-    C = world.centers.detach()
+def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int) -> tuple[torch.Tensor, ...]:
+    """RenderJob.samples and world.camera_rays of the chunk i0 .. i1 - 1 in one compiled loop over the cores: the
+    counters i, views b, pixels pix [N], image points px [N, 2] (the same numbers, to the bit: the pixels' shifts
+    come from sampling.pixel_shifts, the rest is the same float32 arithmetic), and the rays' origins (the camera
+    centres) and unit directions d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]."""
+    HW, N = world.H * world.W, i1 - i0
+    p0, p1 = i0 // spp, -(-i1 // spp)
+    du, dv = pixel_shifts(seed, torch.arange(p0, p1) % HW)
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
-    R_c, pxn, bn = world.R_c.detach().double().numpy(), as_f32(px), b.numpy()
-    d = np.empty((px.shape[0], 3), np.float32)
-    map_rows(lambda r: _directions(pxn[r], bn[r], K, R_c, d[r]), px.shape[0])
-    o = C[0].expand(px.shape[0], 3) if world.B == 1 else C[b]
-    return o, torch.from_numpy(d)
+    R_c = world.R_c.detach().double().numpy()
+    i, b, pix = np.empty(N, np.int64), np.empty(N, np.int64), np.empty(N, np.int64)
+    px, d = np.empty((N, 2), np.float32), np.empty((N, 3), np.float32)
+    shifts, stations = as_f32(torch.stack([du, dv], -1)), as_f32(radical_inverse2(spp))
+    map_rows(lambda r: _samples_and_rays(i0 + r.start, spp, HW, world.W, p0, shifts, stations, np.float32(1.0 / spp),
+                                         K, R_c, i[r], b[r], pix[r], px[r], d[r]), N)
+    b_t = torch.from_numpy(b)
+    C = world.centers.detach()
+    o = C[0].expand(N, 3) if world.B == 1 else C[b_t]
+    return torch.from_numpy(i), b_t, torch.from_numpy(pix), torch.from_numpy(px), o, torch.from_numpy(d)
 
 
 @compiled
-def _directions(px, b, K, R_c, d):  # pragma: no cover - compiled
-    for k in range(px.shape[0]):
-        v = b[k]
-        x, y = (px[k, 0] - K[v, 2]) / K[v, 0], (px[k, 1] - K[v, 3]) / K[v, 1]
-        d0 = R_c[v, 0, 0] * x + R_c[v, 1, 0] * y + R_c[v, 2, 0]
-        d1 = R_c[v, 0, 1] * x + R_c[v, 1, 1] * y + R_c[v, 2, 1]
-        d2 = R_c[v, 0, 2] * x + R_c[v, 1, 2] * y + R_c[v, 2, 2]
-        inv = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        d[k, 0], d[k, 1], d[k, 2] = d0 * inv, d1 * inv, d2 * inv
+def _samples_and_rays(g0, spp, HW, W, p0, shifts, stations, step, K, R_c, i, b, pix, px, d
+                      ):  # pragma: no cover - compiled
+    """Samples g0 .. g0 + N - 1 (the chunk's order: view, pixel, sample), pixel by pixel (the divisions once per
+    pixel, not per sample)."""
+    N = i.shape[0]
+    for q in range(g0 // spp, (g0 + N - 1) // spp + 1):   # the pixel over all views
+        v, p = q // HW, q % HW
+        x0, y0 = np.float32(p % W), np.float32(p // W)
+        du, dv = shifts[q - p0, 0], shifts[q - p0, 1]
+        inv_fx, inv_fy, cx, cy = 1.0 / K[v, 0], 1.0 / K[v, 1], K[v, 2], K[v, 3]
+        for s in range(max(0, g0 - q * spp), min(spp, g0 + N - q * spp)):   # its samples in the part
+            k = q * spp + s - g0
+            u = np.float32(s) * step + du
+            w = stations[s] + dv
+            # u, w < 2, so u - floor(u) is u or u - 1, exactly (a call to floor per sample cost 40 % of the loop)
+            u = u - np.float32(1.0) if u >= np.float32(1.0) else u
+            w = w - np.float32(1.0) if w >= np.float32(1.0) else w
+            x, y = x0 + u, y0 + w
+            i[k], b[k], pix[k], px[k, 0], px[k, 1] = p * spp + s, v, q, x, y
+            xc, yc = (x - cx) * inv_fx, (y - cy) * inv_fy
+            d0 = R_c[v, 0, 0] * xc + R_c[v, 1, 0] * yc + R_c[v, 2, 0]
+            d1 = R_c[v, 0, 1] * xc + R_c[v, 1, 1] * yc + R_c[v, 2, 1]
+            d2 = R_c[v, 0, 2] * xc + R_c[v, 1, 2] * yc + R_c[v, 2, 2]
+            inv = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            d[k, 0], d[k, 1], d[k, 2] = d0 * inv, d1 * inv, d2 * inv
 
 
 BAND = 8  # pixel rows per band

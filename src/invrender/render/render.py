@@ -103,16 +103,27 @@ class RenderJob:
                 memo[(i0, i1, moved)] = i, b, pix, px, cached
             yield i, b, pix, px, cached
 
-    def radiance(self, world: World, i, b, px, cached=None, first: int | None = None):
+    def forward_samples(self, world: World, i0: int, i1: int):
+        """`samples` of a forward pass's chunk and its camera rays (i, b, pix, px, o, d): in one compiled loop where
+        raster.py applies (kept in sample_memo like `samples`), else `samples` and world.camera_rays."""
+        if not raster.available(world) or (self.sample_memo is not None and (i0, i1) in self.sample_memo):
+            i, b, pix, px = self.samples(world, i0, i1)
+            return (i, b, pix, px, *camera_rays(world, b, px))
+        i, b, pix, px, o, d = raster.camera_samples(world, self.seed, i0, i1, self.spp)
+        if self.sample_memo is not None:
+            self.sample_memo[(i0, i1)] = i, b, pix, px
+        return i, b, pix, px, o, d
+
+    def radiance(self, world: World, i, b, px, cached=None, first: int | None = None,
+                 rays: tuple[torch.Tensor, torch.Tensor] | None = None):
         """Radiance [N, 3] of camera rays through image points px [N, 2] of views b; queries visibility unless
         `cached` (obj, prim, vis) is given. Random numbers: counters i under this job's seed. `first`: the chunk's
-        first sample when px are the chunk's own samples, whose nearest hits raster.py then finds by binning."""
+        first sample when px are the chunk's own samples, whose nearest hits raster.py then finds by binning.
+        `rays`: the rays (o, d) through px, if known."""
+        o, d = camera_rays(world, b, px) if rays is None else rays
         hits = None
         if cached is None and first is not None and raster.available(world):
-            o, d = raster.camera_rays(world, b, px)
             hits = raster.primary_hits(world, first, self.spp, d)
-        else:
-            o, d = camera_rays(world, b, px)
         return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs), hits=hits)
 
     def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, surfaces: bool = False,
@@ -192,8 +203,8 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
     job.cache = []
     with torch.no_grad():
         for i0, i1 in job.chunks(world):
-            i, b, pix, px = job.samples(world, i0, i1)
-            L, cached, surfaces = job.radiance(world, i, b, px, first=i0)
+            i, b, pix, px, o, d = job.forward_samples(world, i0, i1)
+            L, cached, surfaces = job.radiance(world, i, b, px, first=i0, rays=(o, d))
             if i0 % job.spp == 0 and (i1 - i0) % job.spp == 0:  # whole pixels, in order: sum each one's samples
                 img[i0 // job.spp:i1 // job.spp] += L.view(-1, job.spp, 3).sum(1) / job.spp
             else:

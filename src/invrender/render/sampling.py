@@ -56,10 +56,15 @@ def pixel_samples(seed: int, pixel: torch.Tensor, spp: int) -> tuple[torch.Tenso
     offset per pixel (a Cranley-Patterson rotation). Each sample is uniform over the pixel (unbiased), and
     together the spp samples of a pixel cover it evenly: at an edge, coverage errors fall like 1/spp instead of
     1/sqrt(spp)."""
-    du, dv = uniform(seed, pixel, 0)[:, None], uniform(seed, pixel, 1)[:, None]
-    u = torch.arange(spp, dtype=torch.float32, device=pixel.device)[None] * (1.0 / spp) + du
-    v = radical_inverse2(spp).to(pixel.device)[None] + dv
+    du, dv = pixel_shifts(seed, pixel)
+    u = torch.arange(spp, dtype=torch.float32, device=pixel.device)[None] * (1.0 / spp) + du[:, None]
+    v = radical_inverse2(spp).to(pixel.device)[None] + dv[:, None]
     return u - torch.floor(u), v - torch.floor(v)
+
+
+def pixel_shifts(seed: int, pixel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The Cranley-Patterson shifts (du, dv) [P] of `pixel_samples` for pixels [P] (random dimensions 0, 1)."""
+    return uniform(seed, pixel, 0), uniform(seed, pixel, 1)
 
 
 def square_to_cosine_hemisphere(u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
