@@ -78,7 +78,8 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     and `out` is returned."""
     ow = world.objects[j]
     smooth = ow.vertex_normals is not None
-    vn = as_f32(ow.vertex_normals) if smooth else np.zeros((1, 3), np.float32)
+    # R n_c of every vertex and pose [Bp, V, 3]: the interpolation commutes with the rotation
+    vn = as_f32(ow.vertex_normals @ ow.R.detach().transpose(-1, -2)) if smooth else np.zeros((1, 1, 3), np.float32)
     kinds = np.array([POINT if kind == "point" else DIRECTIONAL for kind, _, _ in world.lights], np.int64)
     lvec = np.stack([as_f32(p["position"]) if kind == "point" else as_f32(-p["direction"] / p["direction"].norm())
                      for kind, p, _ in world.lights]).reshape(-1, 3)
@@ -101,9 +102,9 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     else:
         (L, vis), rows = out, idx_n
     L_n, vis_n = L.numpy(), vis.numpy()
-    faces, R = ow.faces.numpy(), as_f32(ow.R)
+    faces = ow.faces.numpy()
     n_g = as_f32(normalize(ow.object_face_normals @ ow.cofactor))  # [Bp, F, 3] world, as ObjectWorld.face_normals
-    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_g, R, vn, smooth,
+    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_g, vn, smooth,
                               kinds, lvec, lpow, world.ray_eps, kind, base, rough, metal, spec, material.two_sided,
                               query, handles, A, t, rows[r], L_n, vis_n), n)
     return L, vis
@@ -120,14 +121,14 @@ def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: t
 
 
 @compiled
-def _shade(idx, o, d, b, prim, s, b12, faces, n_g, R, vn, smooth, kinds, lvec, lpow, eps, kind, base,
+def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow, eps, kind, base,
            rough, metal, spec, two_sided, query, handles, A, t, rows, L, vis):  # pragma: no cover - compiled
     """The samples 16 at a time, as a structure of arrays over the 16 lanes: gathered (x, w_o, n_g, n_s), then
     every step a branch-free loop over the lanes that the compiler turns into vector instructions (normals
     flipped towards the ray; per light w_i, L_i and the shadow ray, one occlusion packet; the BRDF), and the
     radiance and bits scattered to L, vis [rows]."""
     nl = kinds.shape[0]
-    per_view = R.shape[0] > 1
+    per_view = n_g.shape[0] > 1
     packet, words, valid = new_packet()
     X, Wo, G, Ns, Lacc = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
                           np.zeros((3, 16)))
@@ -149,11 +150,8 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, R, vn, smooth, kinds, lvec, l
                 c1, c2 = b12[i, 0], b12[i, 1]
                 c0 = 1.0 - c1 - c2
                 fa, fb, fc = faces[f, 0], faces[f, 1], faces[f, 2]
-                q0 = c0 * vn[fa, 0] + c1 * vn[fb, 0] + c2 * vn[fc, 0]
-                q1 = c0 * vn[fa, 1] + c1 * vn[fb, 1] + c2 * vn[fc, 1]
-                q2 = c0 * vn[fa, 2] + c1 * vn[fb, 2] + c2 * vn[fc, 2]
                 for c in range(3):
-                    Ns[c, lane] = R[v, c, 0] * q0 + R[v, c, 1] * q1 + R[v, c, 2] * q2
+                    Ns[c, lane] = c0 * vn[v, fa, c] + c1 * vn[v, fb, c] + c2 * vn[v, fc, c]
         for lane in range(16):  # unit n_s; both normals flipped towards the ray (n_g . w_o >= 0)
             n0, n1, n2 = (Ns[0, lane], Ns[1, lane], Ns[2, lane]) if smooth else (G[0, lane], G[1, lane], G[2, lane])
             inv = 1.0 / max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-30) if smooth else 1.0
