@@ -15,7 +15,9 @@ except ImportError:  # pragma: no cover - numba is a dependency
 def compiled(fn):
     """fn compiled serially (a second OpenMP pool would fight torch's) and without the GIL (parallel.map_rows runs
     it over the cores from Python threads), with IEEE division (no zero-division checks inside the loops),
-    cached on disk."""
+    cached on disk. numba checks a cached loop against its own file only: a loop that calls compiled code of
+    another module (fused.py's shading loop calls accel/embree.py's packet helpers) keeps the callee it was
+    compiled with until its own file changes, so delete the `*.nbi` / `*.nbc` files after editing such a callee."""
     return fn if njit is None else njit(cache=True, nogil=True, error_model="numpy")(fn)
 
 
