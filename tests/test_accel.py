@@ -164,3 +164,15 @@ def test_embree_packets_do_not_pass_between_faces_that_share_an_edge():
         far_one_ray += int((s1 > dist * (1 + 1e-4)).sum())
     assert far <= far_one_ray + 2, (far, far_one_ray)
     assert far_one_ray < 100                          # of about 5700 rays: the rare float32 cracks of Embree itself
+
+
+def test_auto_backend_falls_back_to_torch_where_the_embree_library_does_not_load(monkeypatch):
+    from invrender.accel import embree
+    from invrender.accel.torch_brute import BruteForceAccel
+
+    def missing():
+        raise RuntimeError("embreex is installed but its libembree4 library was not found")
+
+    monkeypatch.setattr(embree, "_embree", missing)
+    mesh = box(1.0)
+    assert isinstance(make_accel(mesh.vertices, mesh.faces), BruteForceAccel)

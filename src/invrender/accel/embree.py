@@ -136,12 +136,15 @@ class EmbreeAccel:
 
 
 def available() -> bool:
-    """Whether this backend can run: embreex (which ships libembree4) and numba (the packet loops) import."""
-    try:
-        import embreex  # noqa: F401
-    except ImportError:
+    """Whether this backend can run: numba (the packet loops) imports, and embreex with the libembree4 it ships
+    loads (elsewhere the renderer falls back to the torch backend instead of failing)."""
+    if njit is None:
         return False
-    return njit is not None
+    try:
+        _embree()
+    except (ImportError, OSError, RuntimeError, AttributeError):
+        return False
+    return True
 
 
 if njit is not None:
