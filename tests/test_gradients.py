@@ -14,7 +14,7 @@ import torch
 import invrender as ir
 from invrender.diagnostics.gradcheck import gradcheck
 from invrender.models import backdrop, box, icosphere
-from invrender.models.primitives import box_part, merge, to_mesh
+from invrender.models.primitives import box_part, cylinder_part, merge, rotation, to_mesh, transform
 from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
 
 H = 32
@@ -279,6 +279,24 @@ def test_two_sheets_a_hair_apart(gap):
                       ir.Object(backdrop(8.0, -1.0), ir.Diffuse(0.5))],
                      [ir.DirectionalLight((-0.3, -0.2, -1.0), 3.0)], _camera(48))
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.02)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect: the ISS's thin smooth rods and wires (README, limitations)")
+def test_ten_crossing_thin_smooth_rods():
+    """The smallest scene found that reproduces the ISS's wrong x gradient: ten thin (3 cm) six-sided rods with
+    smooth normals crossing in two layers, one object, a directional light. One such rod alone passes (x +0.13
+    against FD +0.42, y +6.7 +- 4.9 against -0.2); the grid does not: x -263 +- 30 against FD -51 +- 9, y -150
+    against -0.7, where the interior term (-2467) and the shadow edges between the rods (+2050) nearly cancel.
+    Strict: when it starts to pass, make it a plain test."""
+    rods = [transform(cylinder_part(0.03, 2.0, 6), rotation("y", 1.5708), (0, 0.1 * k, 0.05 * k))
+            for k in range(-2, 3)]
+    rods += [transform(cylinder_part(0.03, 2.0, 6), rotation("x", 1.5708) @ rotation("y", 0.3 * k), (0.2 * k, 0, 0.1))
+             for k in range(-2, 3)]
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.4, 0.3, 0.2]))
+    scene = ir.Scene([ir.Object(to_mesh(merge(rods), "smooth"), ir.Diffuse(0.8), ir.Pose(rot, torch.tensor(
+        [0.05, 0.02, 1.0])))], [ir.DirectionalLight((-0.4, -0.3, -1.0), 3.0)], _camera(96))
+    _check(scene, "objects.0.pose.translation", seeds=12, step=0.01, visibility=False)
 
 
 def test_part_poking_4_mm_out_of_a_plate():
