@@ -282,19 +282,17 @@ def test_two_sheets_a_hair_apart(gap):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: the ISS's thin smooth rods and wires (README, limitations)")
-def test_ten_crossing_thin_smooth_rods():
-    """The smallest scene found that reproduces the ISS's wrong x gradient: ten thin (3 cm) six-sided rods with
-    smooth normals crossing in two layers, one object, a directional light. One such rod alone passes (x +0.13
-    against FD +0.42, y +6.7 +- 4.9 against -0.2); the grid does not: x -263 +- 30 against FD -51 +- 9, y -150
-    against -0.7, where the interior term (-2467) and the shadow edges between the rods (+2050) nearly cancel.
-    Strict: when it starts to pass, make it a plain test."""
-    rods = [transform(cylinder_part(0.03, 2.0, 6), rotation("y", 1.5708), (0, 0.1 * k, 0.05 * k))
-            for k in range(-2, 3)]
-    rods += [transform(cylinder_part(0.03, 2.0, 6), rotation("x", 1.5708) @ rotation("y", 0.3 * k), (0.2 * k, 0, 0.1))
-             for k in range(-2, 3)]
+                   reason="known defect: parts crossing at a shallow angle, as the ISS's rods and wires (README)")
+def test_two_prisms_crossing_at_a_shallow_angle():
+    """The smallest scene found that reproduces the ISS's wrong x gradient: two flat-shaded six-sided prisms
+    (radius 0.1, length 2) through a common point, 16 degrees apart, one object, a directional light. Flat
+    faces: the gradient is the boundary term alone, x -162 +- 0.3 against FD -25 +- 6 (z 24); y and z agree. At
+    90 degrees (offset by 0.1) the crossing passes; a grid of ten 3 cm smooth rods, two of them crossing like
+    this, gives x -263 against -51. Strict: when it starts to pass, make it a plain test."""
+    prism = cylinder_part(0.1, 2.0, 6)
+    parts = [transform(prism, rotation("x", 1.5708)), transform(prism, rotation("z", 0.28) @ rotation("x", 1.5708))]
     rot = ir.Rotation.from_axis_angle(torch.tensor([0.4, 0.3, 0.2]))
-    scene = ir.Scene([ir.Object(to_mesh(merge(rods), "smooth"), ir.Diffuse(0.8), ir.Pose(rot, torch.tensor(
+    scene = ir.Scene([ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.8), ir.Pose(rot, torch.tensor(
         [0.05, 0.02, 1.0])))], [ir.DirectionalLight((-0.4, -0.3, -1.0), 3.0)], _camera(96))
     _check(scene, "objects.0.pose.translation", seeds=12, step=0.01, visibility=False)
 
