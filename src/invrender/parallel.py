@@ -33,9 +33,12 @@ def split(n: int) -> list[slice]:
     return [slice(bounds[i], bounds[i + 1]) for i in range(k)]
 
 
-def map_rows(fn: Callable[[slice], object], n: int) -> list:
-    """[fn(rows) for rows in split(n)], the slices run on the pool's threads side by side."""
+def map_rows(fn: Callable[[slice], None], n: int) -> None:
+    """fn(rows) for every slice of split(n), run on the pool's threads side by side (fn writes its rows of
+    shared output arrays); an exception in any of them is raised here."""
     parts = split(n)
     if len(parts) == 1:
-        return [fn(parts[0])]
-    return list(_pool().map(fn, parts))
+        fn(parts[0])
+    else:
+        for _ in _pool().map(fn, parts):
+            pass

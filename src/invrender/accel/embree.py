@@ -169,11 +169,17 @@ else:  # pragma: no cover - numba is a dependency
 
 @compiled
 def new_packet():  # pragma: no cover - compiled
-    """A 64-byte aligned float32 packet buffer, its uint32 view, and the int32 valid mask of 16 lanes."""
+    """A 64-byte aligned float32 packet buffer, its uint32 view, and the int32 valid mask of 16 lanes. The ray
+    fields the queries only read and every caller leaves alone are set here, once: tnear = time = 0, all mask
+    bits, id = flags = 0; a caller fills org, dir, tfar and the valid mask per packet."""
     buf = np.empty(_PACKET_WORDS + 16, np.float32)
     shift = ((64 - buf.ctypes.data % 64) % 64) // 4
     packet = buf[shift:shift + _PACKET_WORDS]
-    return packet, packet.view(np.uint32), np.zeros(16, np.int32)
+    words = packet.view(np.uint32)
+    for k in range(16):
+        packet[48 + k], packet[112 + k] = 0.0, 0.0
+        words[144 + k], words[160 + k], words[176 + k] = 0xFFFFFFFF, 0, 0
+    return packet, words, np.zeros(16, np.int32)
 
 
 @compiled
@@ -181,12 +187,10 @@ def _fill(packet, words, valid, o, d, s_max, start, m):  # pragma: no cover - co
     for k in range(16):
         if k < m:
             i = start + k
-            packet[k], packet[16 + k], packet[32 + k], packet[48 + k] = o[i, 0], o[i, 1], o[i, 2], 0.0
-            packet[64 + k], packet[80 + k], packet[96 + k], packet[112 + k] = d[i, 0], d[i, 1], d[i, 2], 0.0
+            packet[k], packet[16 + k], packet[32 + k] = o[i, 0], o[i, 1], o[i, 2]
+            packet[64 + k], packet[80 + k], packet[96 + k] = d[i, 0], d[i, 1], d[i, 2]
             packet[128 + k] = s_max[i]
-            words[144 + k], words[160 + k], words[176 + k] = 0xFFFFFFFF, 0, 0
-            words[288 + k] = 0xFFFFFFFF
-            words[304 + k] = 0xFFFFFFFF
+            words[288 + k], words[304 + k] = INVALID_ID, INVALID_ID  # geomID, instID: no hit yet
             valid[k] = -1
         else:
             valid[k] = 0

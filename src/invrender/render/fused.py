@@ -129,7 +129,7 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
     radiance and bits scattered to L, vis [rows]."""
     nl = kinds.shape[0]
     per_view = n_g.shape[0] > 1
-    packet, words, valid = new_packet()
+    packet, _, valid = new_packet()
     X, Wo, G, Ns, Lacc = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
                           np.zeros((3, 16)))
     Wi, Li, Org = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
@@ -180,7 +180,7 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                 side = eps if cos_g >= 0 else -eps
                 for c in range(3):
                     Org[lt, c, lane] = X[c, lane] + G[c, lane] * side
-            _occlusion(query, handles, A, t, Org[lt], Wi[lt], s_max[lt], views, m, packet, words, valid, hit)
+            _occlusion(query, handles, A, t, Org[lt], Wi[lt], s_max[lt], views, m, packet, valid, hit)
             for lane in range(m):
                 lit[lt, lane] = 0.0 if hit[lane] else 1.0
                 vis[rows[start + lane], lt] = not hit[lane]
@@ -210,7 +210,7 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
 
 
 @compiled
-def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, words, valid, hit):  # pragma: no cover
+def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, valid, hit):  # pragma: no cover
     """hit[k] for the m lanes' segments org + s dirs (org, dirs [3, 16]), 0 < s < s_max, against every handle
     (in its frame)."""
     for k in range(16):
@@ -230,8 +230,7 @@ def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, words, 
                                                + A[h, v, c, 2] * dirs[2, k])
         any_lane = False
         for k in range(16):
-            packet[48 + k], packet[112 + k], packet[128 + k] = 0.0, 0.0, s_max[k]
-            words[144 + k], words[160 + k], words[176 + k] = 0xFFFFFFFF, 0, 0
+            packet[128 + k] = s_max[k]
             valid[k] = -1 if k < m and not hit[k] else 0
             any_lane = any_lane or valid[k] != 0
         if any_lane:
