@@ -228,6 +228,7 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
             q0, q1, q2, c = tri[t, 6], tri[t, 7], tri[t, 8], tri[t, 9]
             A0, B0, C0, A1, B1, C1 = tri[t, 10], tri[t, 11], tri[t, 12], tri[t, 13], tri[t, 14], tri[t, 15]
             A2, B2, C2 = tri[t, 16], tri[t, 17], tri[t, 18]
+            obj_t, prim_t = owner[face[t]], local[face[t]]
             for y in range(max(box[t, 2], y0), min(box[t, 3], y1) + 1):
                 for x in range(box[t, 0], box[t, 1] + 1):
                     base = (b * HW + y * W + x) * spp - i0
@@ -235,7 +236,6 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
                         continue
                     if not (_reaches(A0, B0, C0, x, y) and _reaches(A1, B1, C1, x, y) and _reaches(A2, B2, C2, x, y)):
                         continue  # the pixel lies outside the projected triangle
-                    obj_t, prim_t = owner[face[t]], local[face[t]]
                     for k in range(max(base, 0), min(base + spp, N)):
                         dd0, dd1, dd2 = d[k, 0], d[k, 1], d[k, 2]
                         den = dd0 * n0 + dd1 * n1 + dd2 * n2
