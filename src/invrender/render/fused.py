@@ -41,7 +41,7 @@ POINT, DIRECTIONAL = 0, 1
 def supported(world: World, j: int) -> bool:
     """Whether object j's forward shading can run fused: numba present, CPU tensors, Embree ray queries,
     constant material values, and only point and directional lights."""
-    if njit is None or world.objects[j].vertices.device.type != "cpu" or _occluders(world) is None:
+    if njit is None or world.objects[j].vertices.device.type != "cpu" or not _embree_queries(world):
         return False
     if not world.lights or any(kind not in ("point", "directional") for kind, _, _ in world.lights):
         return False
@@ -50,17 +50,20 @@ def supported(world: World, j: int) -> bool:
         v.dim() < 3 for v in world.material_params[j].values())
 
 
-def _occluders(world: World) -> tuple[np.ndarray, int, np.ndarray, np.ndarray] | None:
-    """What world.occluded queries, for the loop: Embree scene handles [n], their query function, and per
-    handle and pose the map to its frame x_o = A (x - t): A [n, Bp, 3, 3], t [n, Bp, 3] (the merged world-space
-    BVH: one handle, A and t empty: rays stay in the world frame). None where a query is not Embree's."""
+def _embree_queries(world: World) -> bool:
+    """Whether world.occluded asks Embree (the merged world-space BVH, or every object's own)."""
+    if world.merged is not None:
+        return isinstance(world.merged[0], EmbreeAccel)
+    return all(isinstance(ow.accel, EmbreeAccel) for ow in world.objects)
+
+
+def _occluders(world: World) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """What world.occluded queries (Embree's, see `_embree_queries`), for the loop: scene handles [n], their query
+    function, and per handle and pose the map to its frame x_o = A (x - t): A [n, Bp, 3, 3], t [n, Bp, 3] (the
+    merged world-space BVH: one handle, A and t empty: rays stay in the world frame)."""
     if world.merged is not None:
         accel = world.merged[0]
-        if not isinstance(accel, EmbreeAccel):
-            return None
         return np.array([accel.handle], np.int64), accel.occluded16, np.zeros((0, 1, 3, 3)), np.zeros((0, 1, 3))
-    if not all(isinstance(ow.accel, EmbreeAccel) for ow in world.objects):
-        return None
     Bp = max(ow.R.shape[0] for ow in world.objects)
     A = np.stack([np.broadcast_to(torch.linalg.inv(ow.R.detach().double()).numpy(), (Bp, 3, 3))
                   for ow in world.objects])
