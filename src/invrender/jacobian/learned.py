@@ -124,15 +124,8 @@ class LearnedJacobian(JacobianSource):
         check_f0(f0)
         if J.dim() != 2 or J.shape[0] != f0.numel():
             raise ValueError(f"J: expected a Jacobian [{f0.numel()}, P], got {list(J.shape)}")
-        if self._shape != tuple(J.shape):
-            self._reset(tuple(J.shape))
-            self.validation_errors.clear()
-        J = J.to(torch.float64)
-        if self._S is None:
-            norms = J.norm(dim=0)
-            self._S = norms.clamp_min(1e-12 * float(norms.max().clamp_min(1e-300)))
-        self._buffer.append((self._Pi @ f0.to(torch.float64), J))
-        self._refit()
+        self._use_shape(tuple(J.shape))
+        self._add_pair(f0, J.to(torch.float64))
         self._since_check = 0 if self.check_every is None else max(0, self.check_every - self.anchor_predictions)
         self._last_accepted = True
 
@@ -154,9 +147,7 @@ class LearnedJacobian(JacobianSource):
 
     def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
         check_f0(f0)
-        if self._shape != (f0.numel(), problem.num_params):
-            self._reset((f0.numel(), problem.num_params))
-            self.validation_errors.clear()
+        self._use_shape((f0.numel(), problem.num_params))
         J_pred = self.predict(f0) if self._buffer else None
         if J_pred is not None and self._trusted():
             self._since_check += 1
@@ -165,16 +156,26 @@ class LearnedJacobian(JacobianSource):
         est = self.base(problem, x, f0)
         self.base_calls += 1
         J_fd = est.J.to(torch.float64)
-        if self._S is None:
-            norms = J_fd.norm(dim=0)
-            self._S = norms.clamp_min(1e-12 * float(norms.max().clamp_min(1e-300)))
-        if J_pred is not None:
+        if J_pred is not None:  # a buffered pair exists, so S is set
             self.validation_errors.append(relative_error(J_pred, J_fd, self._S))
-        self._buffer.append((self._Pi @ f0.to(torch.float64), J_fd))
-        self._refit()
+        self._add_pair(f0, J_fd)
         self._since_check = 0
         self._last_accepted = None
         return est
+
+    def _use_shape(self, shape: tuple[int, int]) -> None:
+        """Keep the buffer and G_w for Jacobians of `shape` (M, P); another shape starts them afresh."""
+        if self._shape != shape:
+            self._reset(shape)
+            self.validation_errors.clear()
+
+    def _add_pair(self, f0: torch.Tensor, J: torch.Tensor) -> None:
+        """Buffer (Π f0, J [M, P] float64) and refit G_w; the first pair fixes the column scale S."""
+        if self._S is None:
+            norms = J.norm(dim=0)
+            self._S = norms.clamp_min(1e-12 * float(norms.max().clamp_min(1e-300)))
+        self._buffer.append((self._Pi @ f0.to(torch.float64), J))
+        self._refit()
 
     def _refit(self) -> None:
         """W₂ = argmin ½ Σ_ij ‖W₂ h_ij − ΔJ_ij / S‖² + ½ μ ‖W₂‖²_F over all ordered pairs i ≠ j of the buffer, with

@@ -146,10 +146,7 @@ class RenderedProblem(LeastSquaresProblem):
         return self.extractor(self._batch_images)
 
     def nominal_image(self, x: Any) -> torch.Tensor:
-        """The render at x [1, H, W, C] (rendered once per x)."""
-        return self._nominal_image(x)
-
-    def _nominal_image(self, x: Any) -> torch.Tensor:
+        """The render at x [1, H, W, C] (rendered once per x, of the last two)."""
         for x_k, image in self._nominal:
             if x_k is x:
                 return image
@@ -160,7 +157,7 @@ class RenderedProblem(LeastSquaresProblem):
 
     def _evaluate(self, x: Any, deltas: torch.Tensor) -> torch.Tensor:
         if deltas.shape[0] == 1 and not bool(deltas.any()):
-            f = self.extractor(self._nominal_image(x))
+            f = self.extractor(self.nominal_image(x))
             w = getattr(self.extractor, "weights", None)
             self._nominal_weights = None if w is None else w[0]
             return f
@@ -169,7 +166,7 @@ class RenderedProblem(LeastSquaresProblem):
         return f
 
     def _linearize(self, x: Any) -> None:
-        self.extractor.linearize(self._nominal_image(x)[0])
+        self.extractor.linearize(self.nominal_image(x)[0])
 
     def _weights_at_nominal(self, r: torch.Tensor) -> torch.Tensor:
         w = self._nominal_weights
