@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ..parallel import map_rows
-from ..render.jit import as_f32, compiled, njit
+from ..render.jit import as_f32, borrowed, compiled, njit
 
 INVALID_ID = 0xFFFFFFFF
 _GEOMETRY_TRIANGLE, _BUFFER_INDEX, _BUFFER_VERTEX = 0, 0, 1
@@ -201,9 +201,12 @@ def _query16(fn, scene, o, d, s_max, nearest, s, prim, b12, hit):  # pragma: no 
     """The rays 16 at a time through the query at address fn: with `nearest` (rtcIntersect16) the hits into s,
     prim, b12, else (rtcOccluded16) whether anything is hit into `hit`."""
     packet, words, valid = new_packet()
+    # _fill's arrays as borrowed views (no reference counting per packet)
+    packet_b, words_b, valid_b, o_b, d_b, s_max_b = (borrowed(packet), borrowed(words), borrowed(valid), borrowed(o),
+                                                     borrowed(d), borrowed(s_max))
     for start in range(0, o.shape[0], 16):
         m = min(16, o.shape[0] - start)
-        _fill(packet, words, valid, o, d, s_max, start, m)
+        _fill(packet_b, words_b, valid_b, o_b, d_b, s_max_b, start, m)
         call_packet(fn, valid.ctypes.data, scene, packet.ctypes.data)
         for k in range(m):
             if not nearest:

@@ -30,7 +30,7 @@ from ..scene.material import Diffuse, Microfacet
 from ..vecmath import normalize
 from .direct import shade
 from .interaction import ray_triangle
-from .jit import as_f32, compiled, njit
+from .jit import as_f32, borrowed, compiled, njit
 from .world import World
 
 DIFFUSE, MICROFACET = 0, 1
@@ -138,6 +138,10 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
     Wi, Li, Org = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
     s_max, lit = np.zeros((nl, 16)), np.zeros((nl, 16))
     back, views, hit = np.zeros(16, np.bool_), np.zeros(16, np.int64), np.zeros(16, np.bool_)
+    # what the helper takes per packet, as borrowed views (no reference counting per call)
+    handles_b, A_b, t_b, views_b = borrowed(handles), borrowed(A), borrowed(t), borrowed(views)
+    Org_b, Wi_b, s_max_b = borrowed(Org), borrowed(Wi), borrowed(s_max)
+    packet_b, valid_b, hit_b = borrowed(packet), borrowed(valid), borrowed(hit)
     for start in range(0, idx.shape[0], 16):
         m = min(16, idx.shape[0] - start)
         for lane in range(m):  # gather: x = o + s d, w_o = -d, n_g, and n_s = R sum_c b_c n_c (not yet unit)
@@ -183,7 +187,8 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                 side = eps if cos_g >= 0 else -eps
                 for c in range(3):
                     Org[lt, c, lane] = X[c, lane] + G[c, lane] * side
-            _occlusion(query, handles, A, t, Org[lt], Wi[lt], s_max[lt], views, m, packet, valid, hit)
+            _occlusion(query, handles_b, A_b, t_b, Org_b[lt], Wi_b[lt], s_max_b[lt], views_b, m, packet_b, valid_b,
+                       hit_b)
             for lane in range(m):
                 lit[lt, lane] = 0.0 if hit[lane] else 1.0
                 vis[rows[start + lane], lt] = not hit[lane]

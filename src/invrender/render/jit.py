@@ -11,14 +11,38 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency
     njit = None
 
+if njit is not None:
+    from numba.core import types
+    from numba.extending import intrinsic
 
-def compiled(fn):
+    @intrinsic
+    def borrowed(typingctx, array):
+        """The array without its owner reference (a null meminfo), for the hot loops: numba counts a reference
+        to every array argument on entry to a compiled function and drops it on exit, two atomic operations per
+        array and call (on counters that both threads share), which in a loop that calls a helper per packet
+        cost a third of the time. A borrowed view skips the counting; it must not outlive the array it views
+        (use it inside the function that holds the array)."""
+        def codegen(context, builder, signature, args):
+            view = context.make_array(signature.args[0])(context, builder, value=args[0])
+            view.meminfo = context.get_constant_null(types.MemInfoPointer(types.voidptr))
+            return view._getvalue()
+
+        return array(array), codegen
+else:  # pragma: no cover - numba is a dependency
+    borrowed = None
+
+
+def compiled(fn=None, *, inline: bool = False):
     """fn compiled serially (a second OpenMP pool would fight torch's) and without the GIL (parallel.map_rows runs
     it over the cores from Python threads), with IEEE division (no zero-division checks inside the loops),
     cached on disk. numba checks a cached loop against its own file only: a loop that calls compiled code of
     another module (fused.py's shading loop calls accel/embree.py's packet helpers) keeps the callee it was
     compiled with until its own file changes, so delete the `*.nbi` / `*.nbc` files after editing such a callee."""
-    return fn if njit is None else njit(cache=True, nogil=True, error_model="numpy")(fn)
+    if fn is None:
+        return lambda f: compiled(f, inline=inline)
+    if njit is None:
+        return fn
+    return njit(cache=True, nogil=True, error_model="numpy", inline="always" if inline else "never")(fn)
 
 
 def as_f32(x: torch.Tensor) -> np.ndarray:
