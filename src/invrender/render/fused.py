@@ -187,6 +187,8 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                 side = eps if cos_g >= 0 else -eps
                 for c in range(3):
                     Org[lt, c, lane] = X[c, lane] + G[c, lane] * side
+                # below the shading horizon (n_s . w_i < 0) f cos+ is 0 whatever V: no ray, V = 0
+                hit[lane] = Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane] + Ns[2, lane] * Wi[lt, 2, lane] < 0
             _occlusion(query, handles_b, A_b, t_b, Org_b[lt], Wi_b[lt], s_max_b[lt], views_b, m, packet_b, valid_b,
                        hit_b)
             for lane in range(m):
@@ -220,9 +222,7 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
 @compiled
 def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, valid, hit):  # pragma: no cover
     """hit[k] for the m lanes' segments org + s dirs (org, dirs [3, 16]), 0 < s < s_max, against every handle
-    (in its frame)."""
-    for k in range(16):
-        hit[k] = False
+    (in its frame); lanes that enter with hit[k] set cast no ray."""
     for h in range(handles.shape[0]):
         if A.shape[0] == 0:  # the world-space BVH: the lanes as they are
             for c in range(3):

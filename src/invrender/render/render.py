@@ -10,7 +10,7 @@ import torch
 
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
-from . import raster
+from . import grouping, raster
 from .direct import background, shade
 from .fused import shade_fused, supported
 from .interaction import surface
@@ -136,12 +136,17 @@ class RenderJob:
             s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True) if hits is None else hits
         else:
             obj, prim = cached[0].to(torch.int64), cached[1].to(torch.int64)
-        L = (torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
-             if world.environment() is not None else torch.zeros_like(d))
-        vis = torch.zeros(i.shape[0], len(world.lights), dtype=torch.bool)
+        groups = None
+        if cached is None and world.environment() is None and raster.available(world):  # compiled bookkeeping
+            L, vis = torch.empty(i.shape[0], 3), torch.empty(i.shape[0], len(world.lights), dtype=torch.bool)
+            groups = grouping.by_object(obj, len(world.objects), L, vis)
+        else:
+            L = (torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
+                 if world.environment() is not None else torch.zeros_like(d))
+            vis = torch.zeros(i.shape[0], len(world.lights), dtype=torch.bool)
         interactions = {}
         for j in range(len(world.objects)):
-            idx = (obj == j).nonzero()[:, 0]
+            idx = (obj == j).nonzero()[:, 0] if groups is None else groups[j]
             if idx.numel() == 0:
                 continue
             if cached is None and fused and supported(world, j):
@@ -206,7 +211,10 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
             i, b, pix, px, o, d = job.forward_samples(world, i0, i1)
             L, cached, surfaces = job.radiance(world, i, b, px, first=i0, rays=(o, d))
             if i0 % job.spp == 0 and (i1 - i0) % job.spp == 0:  # whole pixels, in order: sum each one's samples
-                img[i0 // job.spp:i1 // job.spp] += L.view(-1, job.spp, 3).sum(1) / job.spp
+                if raster.available(world) and L.dtype == torch.float32:
+                    grouping.add_pixel_means(img[i0 // job.spp:i1 // job.spp], L, job.spp)
+                else:
+                    img[i0 // job.spp:i1 // job.spp] += L.view(-1, job.spp, 3).sum(1) / job.spp
             else:
                 img.index_add_(0, pix, L / job.spp)
             job.cache.append(cached)
