@@ -93,3 +93,20 @@ def test_shade_crossings_matches_torch_shading():
     assert hit.numel() > 100 and float(L_t.max()) > 0.05
     torch.testing.assert_close(L_f, L_t, atol=2e-6, rtol=1e-4)
 
+
+
+def test_torch_runs_serially_inside_a_compiled_forward_pass_only():
+    """parallel.torch_serial: one torch thread while the compiled loops run, the caller's setting restored
+    after, also when the body raises; a render leaves the setting as it found it."""
+    from invrender.parallel import torch_serial
+
+    before = torch.get_num_threads()
+    seen = []
+    with pytest.raises(RuntimeError):
+        with torch_serial():
+            seen.append(torch.get_num_threads())
+            raise RuntimeError("inside")
+    assert seen == [1] and torch.get_num_threads() == before
+    scene = ir.Scene([ir.Object(box(1.0), ir.Diffuse(0.5))], [ir.PointLight((1.0, 2.0, 5.0), 25.0)], _camera())
+    ir.render(scene, spp=1)
+    assert torch.get_num_threads() == before

@@ -4,10 +4,12 @@ loops release the GIL, so one pool of Python threads runs them side by side with
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import numpy as np
+import torch
 
 MIN_SPLIT = 16384  # below this many rows one thread does it all (the hand-off costs more than it saves)
 
@@ -42,3 +44,16 @@ def map_rows(fn: Callable[[slice], None], n: int) -> None:
     else:
         for _ in _pool().map(fn, parts):
             pass
+
+
+@contextmanager
+def torch_serial() -> Iterator[None]:
+    """Torch's own operations on one thread for the duration: where the compiled loops split the work over the
+    cores themselves, the few tensor operations between them would wake torch's OpenMP pool, whose threads then
+    spin (waiting for more work) on the cores the next loop needs. The previous setting is restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -188,7 +188,8 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                 for c in range(3):
                     Org[lt, c, lane] = X[c, lane] + G[c, lane] * side
                 # below the shading horizon (n_s . w_i < 0) f cos+ is 0 whatever V: no ray, V = 0
-                hit[lane] = Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane] + Ns[2, lane] * Wi[lt, 2, lane] < 0
+                hit[lane] = (Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane]
+                             + Ns[2, lane] * Wi[lt, 2, lane]) < 0
             _occlusion(query, handles_b, A_b, t_b, Org_b[lt], Wi_b[lt], s_max_b[lt], views_b, m, packet_b, valid_b,
                        hit_b)
             for lane in range(m):

@@ -4,10 +4,12 @@ boundary terms: bounded memory, in the spirit of path replay backpropagation."""
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import torch
 
+from ..parallel import torch_serial
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from . import grouping, raster
@@ -206,7 +208,9 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
     img = torch.zeros(world.B * world.H * world.W, 3)
     acc: dict = {}
     job.cache = []
-    with torch.no_grad():
+    serial = raster.available(world) and world.environment() is None and not job.aovs and all(
+        supported(world, j) for j in range(len(world.objects)))  # compiled loops all the way: torch idle
+    with torch.no_grad(), (torch_serial() if serial else nullcontext()):
         for i0, i1 in job.chunks(world):
             i, b, pix, px, o, d = job.forward_samples(world, i0, i1)
             L, cached, surfaces = job.radiance(world, i, b, px, first=i0, rays=(o, d))
