@@ -176,3 +176,20 @@ def test_auto_backend_falls_back_to_torch_where_the_embree_library_does_not_load
     monkeypatch.setattr(embree, "_embree", missing)
     mesh = box(1.0)
     assert isinstance(make_accel(mesh.vertices, mesh.faces), BruteForceAccel)
+
+
+def test_the_bvh_is_rebuilt_only_when_the_geometry_changes():
+    """make_accel's cache: the same vertices (even a copy) reuse the BVH; a moved vertex, an in-place edit, or two
+    vertices swapped (the same plain sum) build a new one."""
+    mesh = icosphere(1, 1.0)
+    V, F = mesh.vertices.clone(), mesh.faces
+    first = make_accel(V, F)
+    assert make_accel(V.clone(), F) is first
+    moved = V.clone()
+    moved[3, 0] += 1e-3
+    assert make_accel(moved, F) is not first
+    swapped = V.clone()
+    swapped[[0, 5]] = swapped[[5, 0]]
+    assert make_accel(swapped, F) is not first
+    V[2, 1] -= 1e-3  # in place: the same tensor object, new data
+    assert make_accel(V, F) is not first

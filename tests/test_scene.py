@@ -676,6 +676,21 @@ def test_render_determinism():
     assert float((a - c).abs().max()) > 1e-3
 
 
+def test_compiled_random_numbers_are_the_tensor_ones_to_the_bit():
+    from invrender.render import sampling
+
+    if sampling.uniform_scalar is None or not hasattr(sampling.uniform_scalar, "py_func"):
+        pytest.skip("numba is not installed: only the tensor random numbers exist")
+    spread = torch.randint(0, (1 << 31) - 1, (2000,), generator=torch.Generator().manual_seed(0))
+    counters = torch.cat([torch.arange(2000), spread])
+    for seed in (0, 1, 12345, 2**40 + 7):
+        for dim in (0, 1, 5):
+            expected = sampling.uniform(seed, counters, dim)
+            got = torch.tensor([sampling.uniform_scalar(sampling.seed_key(seed), int(c), sampling.dim_key(dim))
+                                for c in counters])
+            assert torch.equal(got, expected), (seed, dim)
+
+
 def test_pixel_samples_are_stratified_and_uniform():
     from invrender.render.sampling import pixel_samples
 

@@ -12,6 +12,8 @@ from typing import Protocol
 
 import torch
 
+from ..render.jit import compiled, njit
+
 
 class RayAccel(Protocol):
     def intersect(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None,
@@ -56,8 +58,26 @@ def make_accel(vertices: torch.Tensor, faces: torch.Tensor, backend: str = "auto
 
 
 def fingerprint(x: torch.Tensor) -> tuple:
-    """Shape plus two weighted sums of the data: a changed (or reallocated) array never reuses a stale BVH."""
-    flat = x.detach().reshape(-1).double()
+    """Shape plus two sums of the data, plain and weighted by 1 .. 2 along it: a changed (or reallocated) array
+    never reuses a stale BVH. On the CPU one compiled pass (the tensor version's five operations cost a few
+    milliseconds per render, outside the parallel loops)."""
+    flat = x.detach().reshape(-1)
+    if flat.device.type == "cpu" and njit is not None:
+        return (tuple(x.shape), *_sums(flat.numpy()))
+    flat = flat.double()
     w = torch.linspace(1.0, 2.0, flat.numel(), dtype=torch.float64, device=flat.device)
     return tuple(x.shape), float(flat.sum()), float((flat * w).sum())
+
+
+@compiled
+def _sums(flat):  # pragma: no cover - compiled
+    """(sum x_k, sum x_k (1 + k / (n - 1))) in float64."""
+    n = flat.shape[0]
+    step = 1.0 / (n - 1) if n > 1 else 0.0
+    plain, weighted = 0.0, 0.0
+    for k in range(n):
+        v = float(flat[k])
+        plain += v
+        weighted += v * (1.0 + k * step)
+    return plain, weighted
 

@@ -26,7 +26,7 @@ import torch
 
 from ..parallel import map_rows
 from .jit import as_f32, compiled, njit
-from .sampling import pixel_shifts, radical_inverse2
+from .sampling import dim_key, radical_inverse2, seed_key, uniform_scalar
 from .world import World
 
 
@@ -38,17 +38,16 @@ def available(world: World) -> bool:
 def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int) -> tuple[torch.Tensor, ...]:
     """RenderJob.samples and world.camera_rays of the chunk i0 .. i1 - 1 in one compiled loop over the cores: the
     counters i, views b, pixels pix [N], image points px [N, 2] (the same numbers, to the bit: the pixels' shifts
-    come from sampling.pixel_shifts, the rest is the same float32 arithmetic), and the rays' origins (the camera
-    centres) and unit directions d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]."""
+    are sampling.pixel_shifts' through its compiled twin uniform_scalar, the rest is the same float32
+    arithmetic), and the rays' origins (the camera centres) and unit directions
+    d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]."""
     HW, N = world.H * world.W, i1 - i0
-    p0, p1 = i0 // spp, -(-i1 // spp)
-    du, dv = pixel_shifts(seed, torch.arange(p0, p1) % HW)
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
     R_c = world.R_c.detach().double().numpy()
     i, b, pix = np.empty(N, np.int64), np.empty(N, np.int64), np.empty(N, np.int64)
     px, d = np.empty((N, 2), np.float32), np.empty((N, 3), np.float32)
-    shifts, stations = as_f32(torch.stack([du, dv], -1)), as_f32(radical_inverse2(spp))
-    map_rows(lambda r: _samples_and_rays(i0 + r.start, spp, HW, world.W, p0, shifts, stations, np.float32(1.0 / spp),
+    keys, stations = np.array([seed_key(seed), dim_key(0), dim_key(1)], np.int64), as_f32(radical_inverse2(spp))
+    map_rows(lambda r: _samples_and_rays(i0 + r.start, spp, HW, world.W, keys, stations, np.float32(1.0 / spp),
                                          K, R_c, i[r], b[r], pix[r], px[r], d[r]), N)
     b_t = torch.from_numpy(b)
     C = world.centers.detach()
@@ -57,7 +56,7 @@ def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int) -> tuple
 
 
 @compiled
-def _samples_and_rays(g0, spp, HW, W, p0, shifts, stations, step, K, R_c, i, b, pix, px, d
+def _samples_and_rays(g0, spp, HW, W, keys, stations, step, K, R_c, i, b, pix, px, d
                       ):  # pragma: no cover - compiled
     """Samples g0 .. g0 + N - 1 (the chunk's order: view, pixel, sample), pixel by pixel (the divisions once per
     pixel, not per sample)."""
@@ -65,7 +64,7 @@ def _samples_and_rays(g0, spp, HW, W, p0, shifts, stations, step, K, R_c, i, b, 
     for q in range(g0 // spp, (g0 + N - 1) // spp + 1):   # the pixel over all views
         v, p = q // HW, q % HW
         x0, y0 = np.float32(p % W), np.float32(p // W)
-        du, dv = shifts[q - p0, 0], shifts[q - p0, 1]
+        du, dv = uniform_scalar(keys[0], p, keys[1]), uniform_scalar(keys[0], p, keys[2])  # pixel_shifts
         inv_fx, inv_fy, cx, cy = 1.0 / K[v, 0], 1.0 / K[v, 1], K[v, 2], K[v, 3]
         for s in range(max(0, g0 - q * spp), min(spp, g0 + N - q * spp)):   # its samples in the part
             k = q * spp + s - g0
@@ -111,7 +110,7 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     local = np.concatenate([np.arange(ow.faces.shape[0]) for ow in world.objects])
     tri, box, tri_view, tri_face = _setup(Vw, faces, views.start, C, R_c, t_c, K, world.H, world.W)
     bands = -(-world.H // BAND)
-    start, rows = _bin(box, tri_view - views.start, len(views), bands, np.argsort(tri[:, 19], kind="stable"))
+    start, rows = _bin(box, tri_view - views.start, len(views), bands, np.argsort(tri[:, 19]))
     dn = as_f32(d)
     map_rows(lambda r: _test_bands(tri, box, tri_face, start, rows, owner, local, views.start, bands, world.H,
                                    world.W, spp, i0 + r.start, dn[r], s[r], obj[r], prim[r], b12[r]), N)
@@ -223,7 +222,7 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
                 ):  # pragma: no cover - compiled
     """Moller-Trumbore through the per-triangle vectors for the samples i0 .. i0 + N - 1 under each binned
     triangle's pixel box, band by band, nearest first (the bins hold their triangles in the order of s_lo); the
-    nearest hit wins, on a tie the triangle tested first (lower s_lo, then (object, face)). A pixel whose
+    nearest hit wins, on a tie the triangle tested first (the lower s_lo; the same order every run). A pixel whose
     samples all hit nearer than a triangle's bound s_lo (far[q]: the farthest of them) skips that triangle: a
     closed mesh's back faces and what lies behind it are not tested sample by sample (on the 20,480-face
     sphere before a backdrop, 1.8 M sample tests instead of 4.5 M)."""

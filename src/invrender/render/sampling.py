@@ -10,7 +10,10 @@ from __future__ import annotations
 import functools
 import math
 
+import numpy as np
 import torch
+
+from .jit import compiled
 
 
 def _mix32(x: torch.Tensor) -> torch.Tensor:
@@ -28,19 +31,47 @@ def _to_int32(v: int) -> int:
     return v - (1 << 32) if v >= 1 << 31 else v
 
 
+def seed_key(seed: int) -> int:
+    """h(seed) as an unsigned 32-bit integer: the key every counter is mixed with."""
+    key = _to_int32(int(seed) * 0x9E3779B1 + 0x7F4A7C15)
+    return _mix32(torch.tensor([key], dtype=torch.int32)).item() & 0xFFFFFFFF
+
+
+def dim_key(dim: int) -> int:
+    """The unsigned 32-bit word that separates random dimension `dim`."""
+    return (dim * 0x85EBCA77 + 0x165667B1) & 0xFFFFFFFF
+
+
 def uniform(seed: int, counter: torch.Tensor, dim: int) -> torch.Tensor:
     """U[0, 1) float32 samples for integer counters [N] (int64 or int32) in dimension `dim`."""
-    key = _to_int32(int(seed) * 0x9E3779B1 + 0x7F4A7C15)
     if counter.dtype == torch.int64 and counter.numel() and int(counter.max()) >= 1 << 31:
         lo = (counter & 0xFFFFFFFF).to(torch.int32)
         hi = (counter >> 32).to(torch.int32)
     else:
         lo, hi = counter.to(torch.int32), None
-    h = _mix32(lo ^ _to_int32(_mix32(torch.tensor([key], dtype=torch.int32)).item()))
+    h = _mix32(lo ^ _to_int32(seed_key(seed)))
     if hi is not None:
         h = _mix32(h ^ hi)
-    h = _mix32(_mix32(h ^ _to_int32(dim * 0x85EBCA77 + 0x165667B1)))
+    h = _mix32(_mix32(h ^ _to_int32(dim_key(dim))))
     return ((h >> 8) & 0xFFFFFF).to(torch.float32) * (1.0 / (1 << 24))
+
+
+@compiled
+def uniform_scalar(key, counter, dim):  # pragma: no cover - compiled
+    """`uniform` for one counter below 2^31 in compiled code, to the bit: key = seed_key(seed), dim =
+    dim_key(dimension); the 32-bit words held in int64 (products of two of them stay below 2^63) -> float32."""
+    h = _mix32_scalar(_mix32_scalar(_mix32_scalar(counter ^ key) ^ dim))
+    return np.float32(h >> 8) * np.float32(1.0 / (1 << 24))
+
+
+@compiled
+def _mix32_scalar(x):  # pragma: no cover - compiled
+    """_mix32 of one unsigned 32-bit word held in an int64."""
+    x = x ^ (x >> 16)
+    x = (x * 0x21F0AAAD) & 0xFFFFFFFF
+    x = x ^ (x >> 15)
+    x = (x * 0x735A2D97) & 0xFFFFFFFF
+    return x ^ (x >> 15)
 
 
 @functools.lru_cache(maxsize=64)
