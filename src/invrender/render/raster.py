@@ -35,23 +35,31 @@ def available(world: World) -> bool:
     return njit is not None and world.objects[0].vertices.device.type == "cpu"
 
 
-def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int) -> tuple[torch.Tensor, ...]:
+def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int, ids: bool = True
+                   ) -> tuple[torch.Tensor | None, ...]:
     """RenderJob.samples and world.camera_rays of the chunk i0 .. i1 - 1 in one compiled loop over the cores: the
     counters i, views b, pixels pix [N], image points px [N, 2] (the same numbers, to the bit: the pixels' shifts
     are sampling.pixel_shifts' through its compiled twin uniform_scalar, the rest is the same float32
     arithmetic), and the rays' origins (the camera centres) and unit directions
-    d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]."""
+    d = R_c^T ((u - cx) / fx, (v - cy) / fy, 1) / |.| [N, 3]. Without `ids`, i, pix and px are None and b of a
+    single view is a broadcast zero: a forward pass that shades with the compiled loops and keeps no samples for
+    replays needs only the rays, and the loop is bound by the memory it writes (44 of its bytes per sample, 12
+    without the ids)."""
     HW, N = world.H * world.W, i1 - i0
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
     R_c = world.R_c.detach().double().numpy()
-    i, b, pix = np.empty(N, np.int64), np.empty(N, np.int64), np.empty(N, np.int64)
-    px, d = np.empty((N, 2), np.float32), np.empty((N, 3), np.float32)
+    n_ids, n_views = (N, N) if ids else (0, N if world.B > 1 else 0)  # rows written of (i, pix, px) and of b
+    i, b, pix = np.empty(n_ids, np.int64), np.empty(n_views, np.int64), np.empty(n_ids, np.int64)
+    px, d = np.empty((n_ids, 2), np.float32), np.empty((N, 3), np.float32)
     keys, stations = np.array([seed_key(seed), dim_key(0), dim_key(1)], np.int64), as_f32(radical_inverse2(spp))
     map_rows(lambda r: _samples_and_rays(i0 + r.start, spp, HW, world.W, keys, stations, np.float32(1.0 / spp),
-                                         K, R_c, i[r], b[r], pix[r], px[r], d[r]), N)
-    b_t = torch.from_numpy(b)
+                                         K, R_c, i[r] if ids else i, b[r] if n_views else b,
+                                         pix[r] if ids else pix, px[r] if ids else px, d[r]), N)
+    b_t = torch.from_numpy(b) if n_views else torch.zeros(1, dtype=torch.int64).expand(N)
     C = world.centers.detach()
     o = C[0].expand(N, 3) if world.B == 1 else C[b_t]
+    if not ids:
+        return None, b_t, None, None, o, torch.from_numpy(d)
     return torch.from_numpy(i), b_t, torch.from_numpy(pix), torch.from_numpy(px), o, torch.from_numpy(d)
 
 
@@ -59,8 +67,9 @@ def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int) -> tuple
 def _samples_and_rays(g0, spp, HW, W, keys, stations, step, K, R_c, i, b, pix, px, d
                       ):  # pragma: no cover - compiled
     """Samples g0 .. g0 + N - 1 (the chunk's order: view, pixel, sample), pixel by pixel (the divisions once per
-    pixel, not per sample)."""
-    N = i.shape[0]
+    pixel, not per sample); i, pix, px, and b are written only where they have rows (empty: not wanted)."""
+    N = d.shape[0]
+    ids, views = i.shape[0] > 0, b.shape[0] > 0
     for q in range(g0 // spp, (g0 + N - 1) // spp + 1):   # the pixel over all views
         v, p = q // HW, q % HW
         x0, y0 = np.float32(p % W), np.float32(p // W)
@@ -74,7 +83,10 @@ def _samples_and_rays(g0, spp, HW, W, keys, stations, step, K, R_c, i, b, pix, p
             u = u - np.float32(1.0) if u >= np.float32(1.0) else u
             w = w - np.float32(1.0) if w >= np.float32(1.0) else w
             x, y = x0 + u, y0 + w
-            i[k], b[k], pix[k], px[k, 0], px[k, 1] = p * spp + s, v, q, x, y
+            if ids:
+                i[k], pix[k], px[k, 0], px[k, 1] = p * spp + s, q, x, y
+            if views:
+                b[k] = v
             xc, yc = (x - cx) * inv_fx, (y - cy) * inv_fy
             d0 = R_c[v, 0, 0] * xc + R_c[v, 1, 0] * yc + R_c[v, 2, 0]
             d1 = R_c[v, 0, 1] * xc + R_c[v, 1, 1] * yc + R_c[v, 2, 1]

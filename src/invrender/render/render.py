@@ -105,13 +105,15 @@ class RenderJob:
                 memo[(i0, i1, moved)] = i, b, pix, px, cached
             yield i, b, pix, px, cached
 
-    def forward_samples(self, world: World, i0: int, i1: int):
+    def forward_samples(self, world: World, i0: int, i1: int, ids: bool = True):
         """`samples` of a forward pass's chunk and its camera rays (i, b, pix, px, o, d): in one compiled loop where
-        raster.py applies (kept in sample_memo like `samples`), else `samples` and world.camera_rays."""
+        raster.py applies (kept in sample_memo like `samples`), else `samples` and world.camera_rays. Without
+        `ids` (a pass that keeps no samples and shades with the compiled loops alone) i, pix, px may be None."""
         if not raster.available(world) or (self.sample_memo is not None and (i0, i1) in self.sample_memo):
             i, b, pix, px = self.samples(world, i0, i1)
             return (i, b, pix, px, *camera_rays(world, b, px))
-        i, b, pix, px, o, d = raster.camera_samples(world, self.seed, i0, i1, self.spp)
+        i, b, pix, px, o, d = raster.camera_samples(world, self.seed, i0, i1, self.spp,
+                                                    ids=ids or self.sample_memo is not None)
         if self.sample_memo is not None:
             self.sample_memo[(i0, i1)] = i, b, pix, px
         return i, b, pix, px, o, d
@@ -140,12 +142,12 @@ class RenderJob:
             obj, prim = cached[0].to(torch.int64), cached[1].to(torch.int64)
         groups = None
         if cached is None and world.environment() is None and raster.available(world):  # compiled bookkeeping
-            L, vis = torch.empty(i.shape[0], 3), torch.empty(i.shape[0], len(world.lights), dtype=torch.bool)
+            L, vis = torch.empty(d.shape[0], 3), torch.empty(d.shape[0], len(world.lights), dtype=torch.bool)
             groups = grouping.by_object(obj, len(world.objects), L, vis)
         else:
             L = (torch.where((obj < 0)[:, None], background(world, d), torch.zeros_like(d))
                  if world.environment() is not None else torch.zeros_like(d))
-            vis = torch.zeros(i.shape[0], len(world.lights), dtype=torch.bool)
+            vis = torch.zeros(d.shape[0], len(world.lights), dtype=torch.bool)
         interactions = {}
         for j in range(len(world.objects)):
             idx = (obj == j).nonzero()[:, 0] if groups is None else groups[j]
@@ -212,7 +214,7 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
         supported(world, j) for j in range(len(world.objects)))  # compiled loops all the way: torch idle
     with torch.no_grad(), (torch_serial() if serial else nullcontext()):
         for i0, i1 in job.chunks(world):
-            i, b, pix, px, o, d = job.forward_samples(world, i0, i1)
+            i, b, pix, px, o, d = job.forward_samples(world, i0, i1, ids=not serial)
             L, cached, surfaces = job.radiance(world, i, b, px, first=i0, rays=(o, d))
             if i0 % job.spp == 0 and (i1 - i0) % job.spp == 0:  # whole pixels, in order: sum each one's samples
                 if raster.available(world) and L.dtype == torch.float32:
@@ -220,6 +222,7 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
                 else:
                     img[i0 // job.spp:i1 // job.spp] += L.view(-1, job.spp, 3).sum(1) / job.spp
             else:
+                pix = torch.arange(i0, i1) // job.spp if pix is None else pix
                 img.index_add_(0, pix, L / job.spp)
             job.cache.append(cached)
             if job.aovs:
