@@ -46,8 +46,8 @@ def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int, ids: boo
     replays needs only the rays, and the loop is bound by the memory it writes (44 of its bytes per sample, 12
     without the ids)."""
     HW, N = world.H * world.W, i1 - i0
-    K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
-    R_c = world.R_c.detach().double().numpy()
+    K = as_f32(torch.stack([world.fx, world.fy, world.cx, world.cy], -1))  # float32, as camera_rays
+    R_c = as_f32(world.R_c)
     n_ids, n_views = (N, N) if ids else (0, N if world.B > 1 else 0)  # rows written of (i, pix, px) and of b
     i, b, pix = np.empty(n_ids, np.int64), np.empty(n_views, np.int64), np.empty(n_ids, np.int64)
     px, d = np.empty((n_ids, 2), np.float32), np.empty((N, 3), np.float32)
@@ -74,7 +74,7 @@ def _samples_and_rays(g0, spp, HW, W, keys, stations, step, K, R_c, i, b, pix, p
         v, p = q // HW, q % HW
         x0, y0 = np.float32(p % W), np.float32(p // W)
         du, dv = uniform_scalar(keys[0], p, keys[1]), uniform_scalar(keys[0], p, keys[2])  # pixel_shifts
-        inv_fx, inv_fy, cx, cy = 1.0 / K[v, 0], 1.0 / K[v, 1], K[v, 2], K[v, 3]
+        inv_fx, inv_fy, cx, cy = np.float32(1.0) / K[v, 0], np.float32(1.0) / K[v, 1], K[v, 2], K[v, 3]
         for s in range(max(0, g0 - q * spp), min(spp, g0 + N - q * spp)):   # its samples in the part
             k = q * spp + s - g0
             u = np.float32(s) * step + du
@@ -91,7 +91,7 @@ def _samples_and_rays(g0, spp, HW, W, keys, stations, step, K, R_c, i, b, pix, p
             d0 = R_c[v, 0, 0] * xc + R_c[v, 1, 0] * yc + R_c[v, 2, 0]
             d1 = R_c[v, 0, 1] * xc + R_c[v, 1, 1] * yc + R_c[v, 2, 1]
             d2 = R_c[v, 0, 2] * xc + R_c[v, 1, 2] * yc + R_c[v, 2, 2]
-            inv = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            inv = np.float32(1.0) / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             d[k, 0], d[k, 1], d[k, 2] = d0 * inv, d1 * inv, d2 * inv
 
 
