@@ -6,6 +6,11 @@ Scenes (the issue's): a 20,480-face smooth icosphere before a backdrop that catc
 flat-shaded procedural satellite before a backdrop; point light; 256x256, 16 spp. Mitsuba: `direct` for the
 forward, `direct_projective` for forward + backward.
 
+The two renderers are timed in alternation (invrender, Mitsuba, invrender, ...), so that both see the same
+load on the machine (a shared virtual machine's timings drift by tens of percent within a minute); the ratios are
+the medians of the per-pair ratios, the times the medians of each renderer's own. Peak memory is the process's
+(ru_maxrss): invrender's before Mitsuba is loaded, Mitsuba's with both.
+
     .venv/bin/python benchmarks/bench_direct.py [--size 256] [--spp 16] [--repeats 3] [--fd-seeds 4]
 
 Writes benchmarks/results/bench_direct.json and .md (a table with machine and date).
@@ -33,14 +38,20 @@ from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
 SCENES = {"sphere (20,480 faces, smooth)": sphere_on_backdrop, "satellite (flat)": satellite_on_backdrop}
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up (BVH builds, JIT compilation)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def _paired_times(fns: list, repeats: int) -> tuple[list[float], list[list[float]]]:
+    """Each of fns timed `repeats` times in alternation after one warm-up call each (BVH builds, JIT
+    compilation) -> (the median time of each, the per-round times [repeats][len(fns)])."""
+    for fn in fns:
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    rounds = []
+    for _ in range(repeats):
+        times = []
+        for fn in fns:
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        rounds.append(times)
+    return [statistics.median(r[k] for r in rounds) for k in range(len(fns))], rounds
 
 
 def _rel_err(ad: np.ndarray, fd: np.ndarray) -> float:
@@ -48,7 +59,8 @@ def _rel_err(ad: np.ndarray, fd: np.ndarray) -> float:
 
 
 # ---- invrender ----------------------------------------------------------------------------------------------
-def bench_invrender(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: float) -> dict:
+def invrender_runner(scene: ir.Scene, spp: int, fd_seeds: int, h: float):
+    """(forward, forward_backward, evaluate): the two timed calls, and the gradient check -> dict."""
     t = scene.objects[0].pose.translation
     w = smooth_weights((scene.cameras[0].height, scene.cameras[0].width, 3))
 
@@ -63,9 +75,13 @@ def bench_invrender(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: f
         t.requires_grad_(False)
         return t.grad.clone()
 
-    f = _median_time(forward, repeats)
-    fb = _median_time(forward_backward, repeats)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    def evaluate() -> dict:
+        return _invrender_gradients(scene, t, w, forward_backward, spp, fd_seeds, h)
+
+    return forward, forward_backward, evaluate
+
+
+def _invrender_gradients(scene, t, w, forward_backward, spp: int, fd_seeds: int, h: float) -> dict:
     ads = np.stack([forward_backward(s).numpy() for s in range(fd_seeds)])
     base = t.detach().clone()
     fds = np.zeros((fd_seeds, 3))
@@ -82,12 +98,13 @@ def bench_invrender(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: f
         t.copy_(base)
     ad, fd = ads.mean(0), fds.mean(0)
     se = (lambda x: (x.std(0, ddof=1) / np.sqrt(len(x))).tolist()) if fd_seeds > 1 else (lambda x: [0.0] * 3)
-    return {"forward_s": f, "forward_backward_s": fb, "peak_rss_mib": rss, "grad": ad.tolist(), "fd": fd.tolist(),
-            "grad_se": se(ads), "fd_se": se(fds), "grad_rel_err": _rel_err(ad, fd)}
+    return {"grad": ad.tolist(), "fd": fd.tolist(), "grad_se": se(ads), "fd_se": se(fds),
+            "grad_rel_err": _rel_err(ad, fd)}
 
 
 # ---- Mitsuba 3 --------------------------------------------------------------------------------------------
-def bench_mitsuba(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: float) -> dict:
+def mitsuba_runner(scene: ir.Scene, spp: int, fd_seeds: int, h: float):
+    """(forward, forward_backward, evaluate) as invrender_runner, for Mitsuba's direct / direct_projective."""
     from invrender.backends.mitsuba import load_mitsuba, scene_dict
 
     mi = load_mitsuba()
@@ -101,6 +118,7 @@ def bench_mitsuba(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: flo
     def forward():
         img = mi.render(fwd_scene, spp=spp, seed=0)
         dr.eval(img)
+        dr.sync_thread()  # the LLVM backend runs kernels asynchronously: wait for this one to finish
         return img
 
     params = mi.traverse(proj_scene)
@@ -117,12 +135,18 @@ def bench_mitsuba(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: flo
         loss = dr.sum(img * weights, axis=None)
         dr.backward(loss)
         g = dr.grad(tr)
+        dr.sync_thread()
         return np.array([g.x[0], g.y[0], g.z[0]])
 
-    f = _median_time(forward, repeats)
-    fb = _median_time(forward_backward, repeats)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    ad = np.stack([forward_backward(s) for s in range(fd_seeds)]).mean(0)
+    def evaluate() -> dict:
+        ad = np.stack([forward_backward(s) for s in range(fd_seeds)]).mean(0)
+        fd = _mitsuba_fd(mi, dr, fwd_scene, key, w_np, spp, fd_seeds, h)
+        return {"grad": ad.tolist(), "fd": fd.tolist(), "grad_rel_err": _rel_err(ad, fd)}
+
+    return forward, forward_backward, evaluate
+
+
+def _mitsuba_fd(mi, dr, fwd_scene, key: str, w_np: np.ndarray, spp: int, fd_seeds: int, h: float) -> np.ndarray:
     fparams = mi.traverse(fwd_scene)
     fv0 = dr.unravel(mi.Point3f, fparams[key])
     fv0 = mi.Point3f(np.array(fv0.x), np.array(fv0.y), np.array(fv0.z))
@@ -140,8 +164,29 @@ def bench_mitsuba(scene: ir.Scene, spp: int, repeats: int, fd_seeds: int, h: flo
             fd[k] += (vals[0] - vals[1]) / (2 * h) / fd_seeds
     fparams[key] = dr.ravel(fv0)
     fparams.update()
-    return {"forward_s": f, "forward_backward_s": fb, "peak_rss_mib": rss, "grad": ad.tolist(), "fd": fd.tolist(),
-            "grad_rel_err": _rel_err(ad, fd)}
+    return fd
+
+
+def bench_scene(name: str, make, args) -> dict:
+    """One scene's row: both renderers' times (in alternation), ratios, peak memory and gradient checks."""
+    runners = {"invrender": invrender_runner(make(args.size, args.size), args.spp, args.fd_seeds, args.step)}
+    runners["invrender"][1]()  # its peak memory before Mitsuba is loaded (ru_maxrss is the process's)
+    peak = {"invrender": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    row = {"scene": name}
+    try:
+        runners["mitsuba"] = mitsuba_runner(make(args.size, args.size), args.spp, args.fd_seeds, args.step)
+    except Exception as exc:  # Mitsuba missing or its LLVM backend unavailable: report, keep invrender's row
+        row["mitsuba"] = {"error": f"{type(exc).__name__}: {exc}"}
+    names = list(runners)
+    f, f_rounds = _paired_times([runners[k][0] for k in names], args.repeats)
+    fb, fb_rounds = _paired_times([runners[k][1] for k in names], args.repeats)
+    peak["mitsuba"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the process's, both loaded
+    for k, who in enumerate(names):
+        row[who] = {"forward_s": f[k], "forward_backward_s": fb[k], "peak_rss_mib": peak[who], **runners[who][2]()}
+    if len(names) == 2:
+        row["forward_ratio"] = statistics.median(r[0] / r[1] for r in f_rounds)
+        row["forward_backward_ratio"] = statistics.median(r[0] / r[1] for r in fb_rounds)
+    return row
 
 
 def main() -> None:
@@ -155,15 +200,8 @@ def main() -> None:
     args = ap.parse_args()
     rows = []
     for name, make in SCENES.items():
-        row = {"scene": name, "invrender": bench_invrender(make(args.size, args.size), args.spp, args.repeats,
-                                                            args.fd_seeds, args.step)}
-        try:
-            row["mitsuba"] = bench_mitsuba(make(args.size, args.size), args.spp, args.repeats, args.fd_seeds,
-                                           args.step)
-        except Exception as exc:  # Mitsuba missing or its LLVM backend unavailable: report, keep invrender's row
-            row["mitsuba"] = {"error": f"{type(exc).__name__}: {exc}"}
-        rows.append(row)
-        print(json.dumps(row, indent=1), flush=True)
+        rows.append(bench_scene(name, make, args))
+        print(json.dumps(rows[-1], indent=1), flush=True)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
     date = datetime.date.today().isoformat()
     lines = [f"Direct lighting, {args.size}x{args.size}, {args.spp} spp, point light; {machine}; {date}.", "",
@@ -178,10 +216,9 @@ def main() -> None:
             label = who if who == "invrender" else "Mitsuba 3 (direct / direct_projective)"
             lines.append(f"| {row['scene']} | {label} | {r['forward_s']:.3f} | {r['forward_backward_s']:.3f} | "
                          f"{r['peak_rss_mib']:.0f} | {100 * r['grad_rel_err']:.1f}% |")
-        if "error" not in row["mitsuba"]:
-            m, i = row["mitsuba"], row["invrender"]
-            lines.append(f"| {row['scene']} | ratio invrender / Mitsuba | {i['forward_s'] / m['forward_s']:.2f}x | "
-                         f"{i['forward_backward_s'] / m['forward_backward_s']:.2f}x | | |")
+        if "forward_ratio" in row:
+            lines.append(f"| {row['scene']} | ratio invrender / Mitsuba (median per pair) | "
+                         f"{row['forward_ratio']:.2f}x | {row['forward_backward_ratio']:.2f}x | | |")
     lines += ["", f"invrender's translation gradient per component, mean +- standard error over {args.fd_seeds} seeds "
               f"(finite differences: step {args.step}, common random numbers):", "",
               "| scene | component | autodiff | finite differences | relative difference |", "|---|---|---|---|---|"]
