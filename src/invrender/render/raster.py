@@ -242,6 +242,9 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
     HW = H * W
     p0 = i0 // spp
     far = np.full((i0 + N - 1) // spp - p0 + 1, np.inf)  # per pixel of the part: the farthest best hit
+    lanes = np.zeros((7, 16))  # d, the best s so far, b1 den, b2 den, den
+    X, Y, Z, S, P1, P2, DEN = lanes[0], lanes[1], lanes[2], lanes[3], lanes[4], lanes[5], lanes[6]
+    hit = np.zeros(16, np.bool_)
     for k in range(N):  # no hit yet (each thread sets its own part: the pages land where they are used)
         s_best[k], obj[k], prim[k], b12[k, 0], b12[k, 1] = np.inf, -1, -1, 0.0, 0.0
     for k_bin in range(start.shape[0] - 1):
@@ -267,20 +270,27 @@ def _test_bands(tri, box, face, start, rows, owner, local, view0, bands, H, W, s
                         continue  # the pixel lies outside the projected triangle
                     k0, k1 = max(base, 0), min(base + spp, N)
                     won = False
-                    for k in range(k0, k1):
-                        dd0, dd1, dd2 = d[k, 0], d[k, 1], d[k, 2]
-                        den = dd0 * n0 + dd1 * n1 + dd2 * n2
-                        # b1 = d.a / den, b2 = d.q / den, s = c / den: the tests multiplied through by |den|
-                        sign = 1.0 if den > 0 else -1.0
-                        w1 = (dd0 * a0 + dd1 * a1 + dd2 * a2) * sign
-                        w2 = (dd0 * q0 + dd1 * q1 + dd2 * q2) * sign
-                        aden, cs = den * sign, c * sign
-                        inside = (w1 >= 0.0) & (w2 >= 0.0) & (w1 + w2 <= aden) & (aden >= 1e-30)
-                        if inside & (cs > 0.0) & (cs < s_best[k] * aden):  # one branch per sample
-                            inv = 1.0 / den
-                            s_best[k], obj[k], prim[k] = c * inv, obj_t, prim_t
-                            b12[k, 0], b12[k, 1] = w1 * sign * inv, w2 * sign * inv
-                            won = True
+                    for k in range(k0, k1, 16):  # 16 samples at a time, as lanes the compiler vectorises
+                        m = min(16, k1 - k)
+                        for lane in range(16):  # gather (the lanes past m repeat the last sample)
+                            kk = k + min(lane, m - 1)
+                            X[lane], Y[lane], Z[lane], S[lane] = d[kk, 0], d[kk, 1], d[kk, 2], s_best[kk]
+                        for lane in range(16):
+                            den = X[lane] * n0 + Y[lane] * n1 + Z[lane] * n2
+                            # b1 = d.a / den, b2 = d.q / den, s = c / den: the tests multiplied through by |den|
+                            sign = 1.0 if den > 0 else -1.0
+                            w1 = (X[lane] * a0 + Y[lane] * a1 + Z[lane] * a2) * sign
+                            w2 = (X[lane] * q0 + Y[lane] * q1 + Z[lane] * q2) * sign
+                            aden, cs = den * sign, c * sign
+                            hit[lane] = (w1 >= 0.0 and w2 >= 0.0 and w1 + w2 <= aden and aden >= 1e-30 and cs > 0.0
+                                         and cs < S[lane] * aden)
+                            P1[lane], P2[lane], DEN[lane] = w1 * sign, w2 * sign, den
+                        for lane in range(m):
+                            if hit[lane]:
+                                inv = 1.0 / DEN[lane]
+                                s_best[k + lane], obj[k + lane], prim[k + lane] = c * inv, obj_t, prim_t
+                                b12[k + lane, 0], b12[k + lane, 1] = P1[lane] * inv, P2[lane] * inv
+                                won = True
                     if won:
                         deepest = 0.0
                         for k in range(k0, k1):
