@@ -58,17 +58,18 @@ def _embree_queries(world: World) -> bool:
 
 
 def _occluders(world: World) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
-    """What world.occluded queries (Embree's, see `_embree_queries`), for the loop: scene handles [n], their query
+    """What world.occluded queries (Embree's, see `_embree_queries`), for the loop: scene handles [n] (the BVHs'
+    scenes without the robust mode, EmbreeAccel.shading_handle: random shadow rays need no exact edges), their query
     function, and per handle and pose the map to its frame x_o = A (x - t): A [n, Bp, 3, 3], t [n, Bp, 3] (the
     merged world-space BVH: one handle, A and t empty: rays stay in the world frame)."""
     if world.merged is not None:
         accel = world.merged[0]
-        return np.array([accel.handle], np.int64), accel.occluded16, np.zeros((0, 1, 3, 3)), np.zeros((0, 1, 3))
+        return np.array([accel.shading_handle], np.int64), accel.occluded16, np.zeros((0, 1, 3, 3)), np.zeros((0, 1, 3))
     Bp = max(ow.R.shape[0] for ow in world.objects)
     A = np.stack([np.broadcast_to(torch.linalg.inv(ow.R.detach().double()).numpy(), (Bp, 3, 3))
                   for ow in world.objects])
     t = np.stack([np.broadcast_to(ow.t.detach().double().numpy(), (Bp, 3)) for ow in world.objects])
-    handles = np.array([ow.accel.handle for ow in world.objects], np.int64)
+    handles = np.array([ow.accel.shading_handle for ow in world.objects], np.int64)
     return handles, world.objects[0].accel.occluded16, A, t
 
 
