@@ -8,8 +8,9 @@ forward, `direct_projective` for forward + backward.
 
 The two renderers are timed in alternation (invrender, Mitsuba, invrender, ...), so that both see the same
 load on the machine (a shared virtual machine's timings drift by tens of percent within a minute); the ratios are
-the medians of the per-pair ratios, the times the medians of each renderer's own; each timed call starts after
-50 ms of idle time (Dr.Jit's worker threads keep spinning for a while after a render). Peak memory is the process's
+the medians of the per-pair ratios, the times the medians of each renderer's own; each timed call follows an
+untimed one of the same renderer (steady state: right after the other renderer, Dr.Jit's worker threads are still
+spinning, and after an idle pause the caches are cold). Peak memory is the process's
 (ru_maxrss): invrender's before Mitsuba is loaded, Mitsuba's with both.
 
     .venv/bin/python benchmarks/bench_direct.py [--size 256] [--spp 16] [--repeats 3] [--fd-seeds 4]
@@ -39,21 +40,19 @@ from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
 SCENES = {"sphere (20,480 faces, smooth)": sphere_on_backdrop, "satellite (flat)": satellite_on_backdrop}
 
 
-SETTLE_S = 0.05  # idle time before each timed call: Dr.Jit's worker threads spin for a while after a kernel
-
-
 def _paired_times(fns: list, repeats: int) -> tuple[list[float], list[list[float]]]:
     """Each of fns timed `repeats` times in alternation after one warm-up call each (BVH builds, JIT
-    compilation), each call after SETTLE_S of idle time (measured here: invrender right after a Mitsuba render
-    took 70 ms, 56 ms alone, the 20 ms of difference Dr.Jit's threads spinning on the two cores) -> (the median
-    time of each, the per-round times [repeats][len(fns)])."""
+    compilation); in each round every fn is called twice back to back and the second call timed: the first
+    absorbs the change of renderer (measured here: invrender right after a Mitsuba render took 70 ms, 56 ms alone,
+    Dr.Jit's threads still spinning on the two cores; after 200 ms idle 52-62 ms against 40-41 ms back to back,
+    caches and threads gone cold) -> (the median time of each, the per-round times [repeats][len(fns)])."""
     for fn in fns:
         fn()
     rounds = []
     for _ in range(repeats):
         times = []
         for fn in fns:
-            time.sleep(SETTLE_S)
+            fn()
             t0 = time.perf_counter()
             fn()
             times.append(time.perf_counter() - t0)
