@@ -814,3 +814,6 @@ def test_chunked_render_matches_one_chunk(chunk_size):
     (chunked * chunked).sum().backward()
     torch.testing.assert_close(chunked, one, atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(t.grad, g_one, atol=1e-4, rtol=1e-4)
+    with torch.no_grad():  # a pass that keeps no samples (the compiled loops draw only the rays)
+        lean = ir.render(scene, spp=3, seed=2, chunk_size=chunk_size)
+    torch.testing.assert_close(lean, one.detach(), atol=1e-6, rtol=1e-5)
