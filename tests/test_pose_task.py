@@ -255,3 +255,14 @@ def test_demo_quick_writes_the_report(tmp_path):
             assert (tmp_path / "satellite" / m / name).is_file()
         row = summary["rows"][0]
         assert row["rot_deg"] < row["initial_rot_deg"]
+    assert {r["stopped"] for r in summary["rows"]} <= {"step < eps", "noise floor", "max iters", "diverged"}
+
+
+def test_the_demo_table_says_why_each_solve_stopped():
+    from invrender.tasks.demo import stop_reason
+
+    assert stop_reason("converged: |Δθ| = 1.2e-06 < eps = 1.0e-05") == "step < eps"
+    assert stop_reason("converged at the noise floor: 2 steps in a row each predicted a decrease below 0.05 of "
+                       "the cost") == "noise floor"
+    assert stop_reason("reached max_iters = 10") == "max iters"
+    assert stop_reason("diverged: 8 rejected steps in a row") == "diverged"

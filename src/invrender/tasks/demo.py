@@ -96,6 +96,7 @@ def run_case(sc: Scenario, method: str, size: int, spp: int, max_iters: int, pyr
     e0, e = pose_errors(init, sc.truth), pose_errors(result.pose, sc.truth)
     row = {"scenario": sc.name, "method": method, "iterations": result.iterations, "renders": result.renders,
            "perturbed_renders": result.perturbed_renders, "converged": result.converged,
+           "stopped": stop_reason(result.message),
            "initial_rot_deg": e0["rot_deg"], "initial_trans_m": e0["trans_m"],
            "rot_deg": e["rot_deg"], "trans_m": e["trans_m"],
            "trans_percent": 100 * e["trans_m"] / float(sc.truth.translation.norm()), "seconds": seconds}
@@ -105,15 +106,28 @@ def run_case(sc: Scenario, method: str, size: int, spp: int, max_iters: int, pyr
     return row
 
 
+def stop_reason(message: str) -> str:
+    """The solver's stop message in a word or two: "step < eps" and "noise floor" (converged), "max iters" (the
+    budget ran out: a learned Jacobian's solve can end so at its noise floor, which only a measured Jacobian may
+    declare), "diverged"."""
+    if message.startswith("converged at the noise floor"):
+        return "noise floor"
+    if message.startswith("converged"):
+        return "step < eps"
+    if message.startswith("reached max_iters"):
+        return "max iters"
+    return "diverged" if message.startswith("diverged") else message[:20]
+
+
 def format_table(rows: list[dict]) -> str:
     """The summary rows as an aligned text table."""
     head = f"{'scenario':<10} {'method':<9} {'iters':>5} {'renders':>7} {'perturbed':>9} {'rot err °':>10} " \
-           f"{'trans err':>12} {'(% range)':>9} {'time s':>7}  converged"
+           f"{'trans err':>12} {'(% range)':>9} {'time s':>7}  stopped"
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r['scenario']:<10} {r['method']:<9} {r['iterations']:>5} {r['renders']:>7} "
                      f"{r['perturbed_renders']:>9} {r['rot_deg']:>10.3f} {r['trans_m']:>12.4f} "
-                     f"{r['trans_percent']:>9.3f} {r['seconds']:>7.1f}  {r['converged']}")
+                     f"{r['trans_percent']:>9.3f} {r['seconds']:>7.1f}  {r['stopped']}")
     return "\n".join(lines)
 
 
