@@ -4,6 +4,7 @@ scene against one query per object, and the BVH cache."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -135,6 +136,39 @@ def test_self_intersection_curve_of_a_sunk_boom_is_whole(backend):
     ends = torch.cat([Q0, Q1]).round(decimals=5)
     _, counts = torch.unique(ends, dim=0, return_counts=True)
     assert bool((counts == 2).all()), counts                        # a closed curve: each end point shared
+
+
+@pytest.mark.parametrize("backend", ["embree", "torch"])
+def test_side_faces_of_boxes_sharing_their_top_cross_up_to_the_top(backend):
+    """Two unit-high boxes with the same top and bottom planes, one turned 30 degrees: their side faces cross
+    along 8 vertical lines. Where a line meets the shared top, the corner lies on both boxes' top creases and is
+    found from both faces' edges, three end points for one face pair: such a pair is kept, spanning its extreme
+    ones (before, it was dropped, and each line lost its piece next to the top or bottom)."""
+    from invrender.models.primitives import box_part, merge, rotation, to_mesh, transform
+    from invrender.render.intersections import self_intersections
+
+    mesh = to_mesh(merge([box_part(1.0), transform(box_part(1.0), rotation("z", math.radians(30)))]), "flat")
+    cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
+    Q0, Q1 = cuts.endpoints(mesh.vertices.double(), mesh.faces)
+    # the 8 points where the two squares' outlines cross (the turned square's edge lines against x, y = +-0.5)
+    points = []
+    for k in range(4):  # edge k of the turned square: the points R (0.5 n_k + t tangent_k), n_k at 90 k deg
+        a = math.radians(90 * k + 30)
+        n, tangent = (math.cos(a), math.sin(a)), (-math.sin(a), math.cos(a))
+        for axis in (0, 1):
+            for side in (-0.5, 0.5):
+                t = (side - 0.5 * n[axis]) / tangent[axis]
+                p = (0.5 * n[0] + t * tangent[0], 0.5 * n[1] + t * tangent[1])
+                if abs(t) <= 0.5 and max(abs(p[0]), abs(p[1])) <= 0.5 + 1e-9:
+                    points.append(p)
+    assert len(points) == 8
+    for z in (0.45, 0.0, -0.45):  # next to the top, in the middle, next to the bottom of each line
+        for p in points:
+            X = torch.tensor([p[0], p[1], z], dtype=torch.float64)
+            u = Q1 - Q0
+            lam = (((X - Q0) * u).sum(-1) / (u * u).sum(-1).clamp_min(1e-30)).clamp(0, 1)
+            dist = (Q0 + lam[:, None] * u - X).norm(dim=-1)
+            assert float(dist.min()) < 1e-5, (p, z, float(dist.min()))
 
 
 def test_embree_packets_do_not_pass_between_faces_that_share_an_edge():

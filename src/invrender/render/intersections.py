@@ -5,7 +5,8 @@ a dish). Where part A's faces pierce part B's, the image shows a discontinuity (
 lies on no mesh edge. These segments are found once per mesh, in its own frame, with the ray queries: every
 edge (a, b) is traced from a to b; a hit on a triangle h that shares no vertex with the edge is a crossing
 point p = a + s (b - a), s = n_h . (v_h - a) / n_h . (b - a). Each crossing is an end point of the segment of
-(f, h) for both faces f of the edge; a face pair with exactly two end points is a segment.
+(f, h) for both faces f of the edge; a face pair with two end points is a segment, one with more (a corner found
+from both faces' edges) spans its two extreme ones.
 """
 
 from __future__ import annotations
@@ -84,8 +85,20 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     code, ea, eb, ph, lo, hi = code[order], ea[order], eb[order], ph[order], lo[order], hi[order]
     _, counts = torch.unique_consecutive(code, return_counts=True)
     first = torch.cumsum(counts, 0) - counts
-    pair = (counts == 2).nonzero()[:, 0]
+    pair = (counts >= 2).nonzero()[:, 0]
     i0, i1 = first[pair], first[pair] + 1
+    # more than two end points on a pair: some coincide (where two creases cross on a plane both parts share, the
+    # corner is found once from each face's edge); the segment spans the two extreme ones along the pair's line
+    for q in (counts[pair] > 2).nonzero()[:, 0].tolist():
+        k0, n = int(first[pair[q]]), int(counts[pair[q]])
+        a, b, h_ = V[ea[k0:k0 + n]], V[eb[k0:k0 + n]], ph[k0:k0 + n]
+        tri = V[faces[h_]]
+        P = a + ray_plane(a, b - a, tri[:, 0], torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))[
+            :, None] * (b - a)
+        both = V[faces[torch.stack([lo[k0], hi[k0]])]]
+        u = torch.linalg.cross(*torch.linalg.cross(both[:, 1] - both[:, 0], both[:, 2] - both[:, 0]))
+        t = P @ u
+        i0[q], i1[q] = k0 + int(t.argmin()), k0 + int(t.argmax())
     ends = torch.stack([torch.stack([ea[i0], eb[i0], ph[i0]], -1), torch.stack([ea[i1], eb[i1], ph[i1]], -1)], 1)
     out = Intersections(torch.stack([lo[i0], hi[i0]], -1), ends)
     if len(_CACHE) > 32:
