@@ -19,9 +19,10 @@ if njit is not None:
     def borrowed(typingctx, array):
         """The array without its owner reference (a null meminfo), for the hot loops: numba counts a reference
         to every array argument on entry to a compiled function and drops it on exit, two atomic operations per
-        array and call (on counters that both threads share), which in a loop that calls a helper per packet
-        cost a third of the time. A borrowed view skips the counting; it must not outlive the array it views
-        (use it inside the function that holds the array)."""
+        array and call (on counters that both threads share); the forward shading loop's occlusion helper, called
+        per packet with a dozen arrays, spent a tenth of the loop's time so (a third with one more helper). A
+        borrowed view skips the counting; it must not outlive the array it views (use it inside the function
+        that holds the array)."""
         def codegen(context, builder, signature, args):
             view = context.make_array(signature.args[0])(context, builder, value=args[0])
             view.meminfo = context.get_constant_null(types.MemInfoPointer(types.voidptr))
