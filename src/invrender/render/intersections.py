@@ -31,13 +31,16 @@ class Intersections:
 
     def endpoints(self, V: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """End points [S, 3] x 2 from vertex positions V [V, 3] (differentiable in V)."""
-        out = []
-        for k in range(2):
-            a, b, h = V[self.ends[:, k, 0]], V[self.ends[:, k, 1]], self.ends[:, k, 2]
-            tri = V[faces[h]]
-            n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            out.append(a + ray_plane(a, b - a, tri[:, 0], n)[:, None] * (b - a))
-        return out[0], out[1]
+        return tuple(_crossing(V, faces, self.ends[:, k, 0], self.ends[:, k, 1], self.ends[:, k, 2])
+                     for k in range(2))
+
+
+def _crossing(V: torch.Tensor, faces: torch.Tensor, a: torch.Tensor, b: torch.Tensor, h: torch.Tensor
+              ) -> torch.Tensor:
+    """Where the edges (a, b) [C] (vertex indices) cross the planes of faces h [C] -> points [C, 3]."""
+    A, B, tri = V[a], V[b], V[faces[h]]
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return A + ray_plane(A, B - A, tri[:, 0], n)[:, None] * (B - A)
 
 
 _CACHE: dict = {}
@@ -87,24 +90,38 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     first = torch.cumsum(counts, 0) - counts
     pair = (counts >= 2).nonzero()[:, 0]
     i0, i1 = first[pair], first[pair] + 1
-    # more than two end points on a pair: some coincide (where two creases cross on a plane both parts share, the
-    # corner is found once from each face's edge); the segment spans the two extreme ones along the pair's line
-    for q in (counts[pair] > 2).nonzero()[:, 0].tolist():
-        k0, n = int(first[pair[q]]), int(counts[pair[q]])
-        a, b, h_ = V[ea[k0:k0 + n]], V[eb[k0:k0 + n]], ph[k0:k0 + n]
-        tri = V[faces[h_]]
-        P = a + ray_plane(a, b - a, tri[:, 0], torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))[
-            :, None] * (b - a)
-        both = V[faces[torch.stack([lo[k0], hi[k0]])]]
-        u = torch.linalg.cross(*torch.linalg.cross(both[:, 1] - both[:, 0], both[:, 2] - both[:, 0]))
-        t = P @ u
-        i0[q], i1[q] = k0 + int(t.argmin()), k0 + int(t.argmax())
+    many = counts[pair] > 2
+    if bool(many.any()):
+        i0[many], i1[many] = _extremes(V, faces, ea, eb, ph, lo, hi, counts, pair[many])
     ends = torch.stack([torch.stack([ea[i0], eb[i0], ph[i0]], -1), torch.stack([ea[i1], eb[i1], ph[i1]], -1)], 1)
     out = Intersections(torch.stack([lo[i0], hi[i0]], -1), ends)
     if len(_CACHE) > 32:
         _CACHE.clear()
     _CACHE[key] = out
     return out
+
+
+def _extremes(V, faces, ea, eb, ph, lo, hi, counts, groups) -> tuple[torch.Tensor, torch.Tensor]:
+    """The records [G] x 2 of the two extreme end points, along the pair's line n_lo x n_hi, of the face pairs
+    `groups` [G] that have more than two (some coincide: where two creases cross on a plane both parts share,
+    the corner is found once from each face's edge); the segment spans them. Records (ea, eb, ph, lo, hi [R])
+    are sorted by pair, counts [pairs] of each."""
+    R = ea.shape[0]
+    pair_of = torch.repeat_interleave(torch.arange(counts.shape[0]), counts)        # [R]
+    slot = torch.full((counts.shape[0],), -1, dtype=torch.int64)
+    slot[groups] = torch.arange(groups.shape[0])
+    k = (slot[pair_of] >= 0).nonzero()[:, 0]                                     # the groups' records
+    g = slot[pair_of[k]]
+    tri_lo, tri_hi = V[faces[lo[k]]], V[faces[hi[k]]]
+    u = torch.linalg.cross(torch.linalg.cross(tri_lo[:, 1] - tri_lo[:, 0], tri_lo[:, 2] - tri_lo[:, 0]),
+                           torch.linalg.cross(tri_hi[:, 1] - tri_hi[:, 0], tri_hi[:, 2] - tri_hi[:, 0]))
+    t = (_crossing(V, faces, ea[k], eb[k], ph[k]) * u).sum(-1)
+    out = []
+    for reduce in ("amin", "amax"):
+        best = t.new_zeros(groups.shape[0]).scatter_reduce(0, g, t, reduce, include_self=False)
+        at = torch.where(t == best[g], k, R)                                      # the first record at it
+        out.append(torch.full_like(groups, R).scatter_reduce(0, g, at, "amin"))
+    return out[0], out[1]
 
 
 MAX_CROSSINGS = 16  # faces one edge may pass through (a box face's diagonal through a boom: two)
