@@ -218,13 +218,14 @@ def _query16(fn, scene, o, d, s_max, nearest, s, prim, b12, hit):  # pragma: no 
     """The rays 16 at a time through the query at address fn: with `nearest` (rtcIntersect16) the hits into s,
     prim, b12, else (rtcOccluded16) whether anything is hit into `hit`."""
     packet, words, valid = new_packet()
+    packet_at, valid_at = packet.ctypes.data, valid.ctypes.data  # addresses for the queries, taken once
     # _fill's arrays as borrowed views (no reference counting per packet)
     packet_b, words_b, valid_b, o_b, d_b, s_max_b = (borrowed(packet), borrowed(words), borrowed(valid), borrowed(o),
                                                      borrowed(d), borrowed(s_max))
     for start in range(0, o.shape[0], 16):
         m = min(16, o.shape[0] - start)
         _fill(packet_b, words_b, valid_b, o_b, d_b, s_max_b, start, m)
-        call_packet(fn, valid.ctypes.data, scene, packet.ctypes.data)
+        call_packet(fn, valid_at, scene, packet_at)
         for k in range(m):
             if not nearest:
                 hit[start + k] = packet[128 + k] < 0

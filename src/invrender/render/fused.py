@@ -139,10 +139,12 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
     Wi, Li, Org = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
     s_max, lit = np.zeros((nl, 16)), np.zeros((nl, 16))
     back, views, hit = np.zeros(16, np.bool_), np.zeros(16, np.int64), np.zeros(16, np.bool_)
-    # what the helper takes per packet, as borrowed views (no reference counting per call)
+    # what the helper takes per packet, as borrowed views (no reference counting per call), and the buffers'
+    # addresses for the queries, taken once
     handles_b, A_b, t_b, views_b = borrowed(handles), borrowed(A), borrowed(t), borrowed(views)
     Org_b, Wi_b, s_max_b = borrowed(Org), borrowed(Wi), borrowed(s_max)
     packet_b, valid_b, hit_b = borrowed(packet), borrowed(valid), borrowed(hit)
+    packet_at, valid_at = packet.ctypes.data, valid.ctypes.data
     for start in range(0, idx.shape[0], 16):
         m = min(16, idx.shape[0] - start)
         for lane in range(m):  # gather: x = o + s d, w_o = -d, n_g, and n_s = R sum_c b_c n_c (not yet unit)
@@ -191,8 +193,8 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                 # below the shading horizon (n_s . w_i < 0) f cos+ is 0 whatever V: no ray, V = 0
                 hit[lane] = (Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane]
                              + Ns[2, lane] * Wi[lt, 2, lane]) < 0
-            _occlusion(query, handles_b, A_b, t_b, Org_b[lt], Wi_b[lt], s_max_b[lt], views_b, m, packet_b, valid_b,
-                       hit_b)
+            _occlusion(query, handles_b, A_b, t_b, Org_b[lt], Wi_b[lt], s_max_b[lt], views_b, m, packet_b, packet_at,
+                       valid_b, valid_at, hit_b)
             for lane in range(m):
                 lit[lt, lane] = 0.0 if hit[lane] else 1.0
                 vis[rows[start + lane], lt] = not hit[lane]
@@ -222,9 +224,10 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
 
 
 @compiled
-def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, valid, hit):  # pragma: no cover
+def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, packet_at, valid, valid_at, hit
+               ):  # pragma: no cover - compiled
     """hit[k] for the m lanes' segments org + s dirs (org, dirs [3, 16]), 0 < s < s_max, against every handle
-    (in its frame); lanes that enter with hit[k] set cast no ray."""
+    (in its frame); lanes that enter with hit[k] set cast no ray. packet_at, valid_at: the buffers' addresses."""
     for h in range(handles.shape[0]):
         if A.shape[0] == 0:  # the world-space BVH: the lanes as they are
             for c in range(3):
@@ -244,7 +247,7 @@ def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, valid, 
             valid[k] = -1 if k < m and not hit[k] else 0
             any_lane = any_lane or valid[k] != 0
         if any_lane:
-            call_packet(query, valid.ctypes.data, handles[h], packet.ctypes.data)
+            call_packet(query, valid_at, handles[h], packet_at)
             for k in range(m):
                 if valid[k] and packet[128 + k] < 0:
                     hit[k] = True

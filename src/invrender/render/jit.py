@@ -33,17 +33,13 @@ else:  # pragma: no cover - numba is a dependency
     borrowed = None
 
 
-def compiled(fn=None, *, inline: bool = False):
+def compiled(fn):
     """fn compiled serially (a second OpenMP pool would fight torch's) and without the GIL (parallel.map_rows runs
     it over the cores from Python threads), with IEEE division (no zero-division checks inside the loops),
     cached on disk. numba checks a cached loop against its own file only: a loop that calls compiled code of
     another module (fused.py's shading loop calls accel/embree.py's packet helpers) keeps the callee it was
     compiled with until its own file changes, so delete the `*.nbi` / `*.nbc` files after editing such a callee."""
-    if fn is None:
-        return lambda f: compiled(f, inline=inline)
-    if njit is None:
-        return fn
-    return njit(cache=True, nogil=True, error_model="numpy", inline="always" if inline else "never")(fn)
+    return fn if njit is None else njit(cache=True, nogil=True, error_model="numpy")(fn)
 
 
 def as_f32(x: torch.Tensor) -> np.ndarray:
