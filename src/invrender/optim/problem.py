@@ -137,6 +137,7 @@ class RenderedProblem(LeastSquaresProblem):
         self.extractor = features
         self._nominal: list[tuple[Any, torch.Tensor]] = []  # (x, image [1, H, W, C]) of the last two f(x ⊕ 0)
         self.last_batch: tuple[Any, torch.Tensor, torch.Tensor] | None = None
+        self._batch_images: torch.Tensor | None = None  # the images behind the last _features_of_batch
         self._nominal_weights: torch.Tensor | None = None
         super().__init__(self._features_of_batch, manifold, features.reference, relinearize=self._linearize,
                          weights=self._weights_at_nominal, error_fn=error_fn)

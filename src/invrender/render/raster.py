@@ -52,9 +52,11 @@ def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int, ids: boo
     i, b, pix = np.empty(n_ids, np.int64), np.empty(n_views, np.int64), np.empty(n_ids, np.int64)
     px, d = np.empty((n_ids, 2), np.float32), np.empty((N, 3), np.float32)
     keys, stations = np.array([seed_key(seed), dim_key(0), dim_key(1)], np.int64), as_f32(radical_inverse2(spp))
+    def rows(a: np.ndarray, r: slice) -> np.ndarray:  # a part's rows of an output that is written at all
+        return a[r] if a.shape[0] else a
+
     map_rows(lambda r: _samples_and_rays(i0 + r.start, spp, HW, world.W, keys, stations, np.float32(1.0 / spp),
-                                         K, R_c, i[r] if ids else i, b[r] if n_views else b,
-                                         pix[r] if ids else pix, px[r] if ids else px, d[r]), N)
+                                         K, R_c, rows(i, r), rows(b, r), rows(pix, r), rows(px, r), d[r]), N)
     b_t = torch.from_numpy(b) if n_views else torch.zeros(1, dtype=torch.int64).expand(N)
     C = world.centers.detach()
     o = C[0].expand(N, 3) if world.B == 1 else C[b_t]
@@ -135,9 +137,8 @@ def _setup(Vw, faces, view0, C, R_c, t_c, K, H, W):  # pragma: no cover - compil
     the projection's three edge lines (A, B, C: A u + B v + C is the distance in pixels, >= 0 inside;
     0, 0, 1 where the projection is unbounded or flat) and a lower bound of the ray distance s of any of its
     points, s_lo = max(|c| / |n| (the plane's distance from the centre), min_i |v_i - o| - the longest edge, 0)
-    [T, 20], the pixel box (x0, x1, y0, y1) [T, 4] (the
-    whole view for a face reaching behind the camera), the view [T] and the face [T]; rows ordered by view,
-    then face."""
+    [T, 20], the pixel box (x0, x1, y0, y1) [T, 4] (the whole view for a face reaching behind the camera), the
+    view [T] and the face [T]; rows ordered by view, then face."""
     nv, F = Vw.shape[0], faces.shape[0]
     tri = np.empty((nv * F, 20))
     pu, pw = np.empty(3), np.empty(3)
