@@ -55,6 +55,10 @@ def test_compiled_camera_samples_are_the_torch_samples(spp):
     i0, i1 = 3 * spp + 1, SIZE * SIZE * spp - 2                            # a chunk that starts and ends mid-pixel
     i, b, pix, px = job.samples(world, i0, i1)
     _assert_same_samples(world, job.seed, i0, i1, spp, (i, b, pix, px, *camera_rays(world, b, px)))
+    lean = raster.camera_samples(world, job.seed, i0, i1, spp, ids=False)  # the rays alone: the same rays
+    full = raster.camera_samples(world, job.seed, i0, i1, spp)
+    assert lean[0] is None and lean[2] is None and lean[3] is None and torch.equal(lean[1], full[1])
+    assert torch.equal(lean[4], full[4]) and torch.equal(lean[5], full[5])
 
 
 def _camera(eye=(0.3, -0.8, 6.0)):
