@@ -248,30 +248,38 @@ def test_total_iteration_budget_spans_the_levels():
         solve_coarse_to_fine([coarse, fine], start_pose(), SOURCES["axes"](), total_iters=1)
 
 
-def noisy_blob_problem(amplitude: float = 2e-3) -> LeastSquaresProblem:
+def noisy_blob_problem(amplitude: float = 2e-3, realisation: int = 0) -> LeastSquaresProblem:
     """Blob features plus a fixed pseudo-random function of the pose (the common-random-number noise of a Monte
-    Carlo renderer: it changes whenever the pose does, by `amplitude`)."""
+    Carlo renderer: it changes whenever the pose does, by `amplitude`). The noise is a hash of the pose rounded
+    to 1e-7, so a last-bit difference in the float code (another CPU, another kernel path) gives another
+    realisation: a test over this problem must hold for every `realisation`."""
     def f(p: ir.Pose) -> torch.Tensor:
         clean = blob_images(p)
         key = (p.t.double() * 1e7).round().sum(-1, keepdim=True) + (p.R.double().sum((-1, -2)) * 1e7).round()[:, None]
-        phase = torch.arange(clean.shape[-1], dtype=torch.float64) * 12.9898 + key * 78.233
+        phase = torch.arange(clean.shape[-1], dtype=torch.float64) * 12.9898 + (key + 1.37 * realisation) * 78.233
         return clean + amplitude * (torch.sin(phase) * 43758.5453).frac().to(clean.dtype)
     return LeastSquaresProblem(f, pose_manifold(), blob_images(TRUTH)[0], error_fn=pose_errors)
 
 
-def test_lm_stops_at_the_noise_floor():
+@pytest.mark.parametrize("realisation", [0, 1, 2])
+def test_lm_stops_at_the_noise_floor(realisation):
     """At the noise floor the steps promise a tiny fraction of the cost and are accepted or rejected by the noise:
-    with stall_steps the solver stops there (converged); without it, it goes on until λ makes the step < eps."""
+    with stall_steps the solver stops there (converged) as accurate as the solver that goes on until λ makes the
+    step < eps. The finite-difference steps are 10x STEPS, so that the noise (2e-3 per pixel) moves the
+    Jacobian's columns by a few percent; at STEPS it swamps them, and the stop then comes early, 0.003-0.03 m from
+    the truth depending on the realisation. Over 200 realisations of the noise with these steps: the stalled
+    solve took 6-7 steps, the plain one 13-40; errors at most 5.3e-4 m and 0.031° (plain: 3.6e-4 m, 0.031°)."""
+    noisy = lambda: noisy_blob_problem(realisation=realisation)
+    source = lambda: LeastSquaresJacobian(PerturbationDesign(10 * STEPS, "symmetric"))
     kw = dict(max_iters=40, eps=1e-12, max_rejections=40)
-    plain = levenberg_marquardt(noisy_blob_problem(), start_pose(), SOURCES["symmetric"](), **kw)
-    stalled = levenberg_marquardt(noisy_blob_problem(), start_pose(), SOURCES["symmetric"](), stall_steps=2,
-                                  stall_fraction=0.2, **kw)
-    assert "noise floor" not in plain.message and plain.iterations >= stalled.iterations + 10
-    assert stalled.converged and "noise floor" in stalled.message and stalled.iterations < 20
+    plain = levenberg_marquardt(noisy(), start_pose(), source(), **kw)
+    stalled = levenberg_marquardt(noisy(), start_pose(), source(), stall_steps=2, stall_fraction=0.2, **kw)
+    assert "noise floor" not in plain.message and plain.iterations >= stalled.iterations + 5
+    assert stalled.converged and "noise floor" in stalled.message and stalled.iterations <= 10
     before = [r["cost"] for r in stalled.history[-3:-1]]                   # F at each of the last two steps
     assert all(r["predicted_decrease"] < 0.2 * F for r, F in zip(stalled.history[-2:], before))
     e = pose_errors(stalled.x)                                               # from 3° and 0.1 m
-    assert e["trans_m"] < 0.01 and e["rot_deg"] < 0.15
+    assert e["trans_m"] < 2e-3 and e["rot_deg"] < 0.1
 
 
 def test_vector_curve_fit_with_progress_bar(capsys):

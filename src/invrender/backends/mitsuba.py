@@ -38,8 +38,20 @@ INTEGRATORS = ("direct", "path", "direct_projective", "prb_projective")
 _CV_TO_MITSUBA = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
+_MIN_LLVM = 17  # the oldest libLLVM that Dr.Jit's LLVM backend runs on
+
+
 class MitsubaUnavailable(RuntimeError):
     """Mitsuba 3 cannot be imported, or the requested variant cannot be loaded."""
+
+
+def _llvm_version(path: str) -> int:
+    """The major version in a libLLVM file name (`libLLVM.so.19.1`, `libLLVM-15.so`, `llvm-18/lib/libLLVM.so`);
+    a link's target is read when the name has none; 99 for an unversioned file (a Homebrew dylib is recent)."""
+    names = (Path(path).name, Path(os.path.realpath(path)).name)
+    m = next((m for name in names if (m := re.search(r"(\d+)", name.replace("libLLVM", "", 1)))), None)
+    m = m or re.search(r"llvm-(\d+)", path)
+    return int(m.group(1)) if m else 99
 
 
 def _find_libllvm() -> str | None:
@@ -47,13 +59,8 @@ def _find_libllvm() -> str | None:
     patterns = ("/usr/lib/*/libLLVM.so.*", "/usr/lib/*/libLLVM-*.so*", "/usr/lib/llvm-*/lib/libLLVM.so*",
                 "/usr/lib/llvm-*/lib/libLLVM-*.so*", "/usr/lib64/libLLVM*.so*", "/usr/local/lib/libLLVM*.so*",
                 "/opt/homebrew/opt/llvm/lib/libLLVM.dylib", "/usr/local/opt/llvm/lib/libLLVM.dylib")
-    found = []
-    for pattern in patterns:
-        for path in glob.glob(pattern):
-            m = re.search(r"(\d+)", Path(path).name.replace("libLLVM", "", 1)) or re.search(r"llvm-(\d+)", path)
-            version = int(m.group(1)) if m else 99  # an unversioned Homebrew dylib is recent
-            if version >= 17:
-                found.append((version, path))
+    found = [(_llvm_version(path), path) for pattern in patterns for path in glob.glob(pattern)]
+    found = [(version, path) for version, path in found if version >= _MIN_LLVM]
     return max(found)[1] if found else None
 
 
@@ -61,13 +68,20 @@ def load_mitsuba(variant: str = "llvm_ad_rgb"):
     """Import Mitsuba 3 and select `variant`; return the `mitsuba` module.
 
     The LLVM variants need libLLVM >= 17 (Debian / Ubuntu: `apt install libllvm19`); when the environment
-    variable DRJIT_LIBLLVM_PATH is unset it is pointed at the newest libLLVM found on the system.
+    variable DRJIT_LIBLLVM_PATH is unset or empty it is pointed at the newest libLLVM >= 17 found on the system.
+    With none found the variant is refused here: left to its own search, Dr.Jit loads an older libLLVM
+    (Debian's 14 or 15) and aborts the process in the middle of a render.
     Raises MitsubaUnavailable with the reason when the import or the variant fails.
     """
-    if variant.startswith("llvm") and "DRJIT_LIBLLVM_PATH" not in os.environ:
-        path = _find_libllvm()
-        if path is not None:
-            os.environ["DRJIT_LIBLLVM_PATH"] = path
+    hint = ("The LLVM variants need libLLVM >= 17: install it (Debian/Ubuntu: `apt install libllvm19`) and set "
+            "DRJIT_LIBLLVM_PATH to the library (`dpkg -L libllvm19 | grep libLLVM.so`)")
+    if variant.startswith("llvm"):
+        path = os.environ.get("DRJIT_LIBLLVM_PATH") or _find_libllvm()
+        if path is None:
+            raise MitsubaUnavailable(f"no libLLVM >= {_MIN_LLVM} found for the Mitsuba variant {variant!r}. {hint}.")
+        if _llvm_version(path) < _MIN_LLVM:
+            raise MitsubaUnavailable(f"DRJIT_LIBLLVM_PATH={path!r} is libLLVM {_llvm_version(path)}. {hint}.")
+        os.environ["DRJIT_LIBLLVM_PATH"] = path
     try:
         import mitsuba as mi
     except Exception as exc:  # ImportError, or an OSError from a broken drjit install
@@ -76,10 +90,8 @@ def load_mitsuba(variant: str = "llvm_ad_rgb"):
         if mi.variant() != variant:
             mi.set_variant(variant)
     except Exception as exc:
-        hint = (" The LLVM variants need libLLVM >= 17: install it (Debian/Ubuntu: `apt install libllvm19`) and "
-                "set DRJIT_LIBLLVM_PATH to the library (`dpkg -L libllvm19 | grep libLLVM.so`), currently "
-                f"{os.environ.get('DRJIT_LIBLLVM_PATH')!r}." if variant.startswith("llvm") else "")
-        raise MitsubaUnavailable(f"cannot load the Mitsuba variant {variant!r} ({exc}).{hint}") from exc
+        tail = f" {hint}, currently {os.environ.get('DRJIT_LIBLLVM_PATH')!r}." if variant.startswith("llvm") else ""
+        raise MitsubaUnavailable(f"cannot load the Mitsuba variant {variant!r} ({exc}).{tail}") from exc
     return mi
 
 
