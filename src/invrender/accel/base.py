@@ -12,7 +12,7 @@ from typing import Protocol
 
 import torch
 
-from ..render.jit import compiled, njit
+from ..jit import compiled, njit
 
 
 class RayAccel(Protocol):

@@ -24,8 +24,8 @@ import os
 import numpy as np
 import torch
 
+from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
-from ..render.jit import as_f32, borrowed, compiled, njit
 
 INVALID_ID = 0xFFFFFFFF
 _GEOMETRY_TRIANGLE, _BUFFER_INDEX, _BUFFER_VERTEX = 0, 0, 1

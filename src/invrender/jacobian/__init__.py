@@ -1,7 +1,7 @@
 """Sources of the feature Jacobian J = ∂f/∂δ [M, P]: finite differences over perturbed renders and a learned
 regressor trained online on them, behind one interface."""
 
-from .base import JacobianEstimate, JacobianSource
+from ..optim.jacobian_source import JacobianEstimate, JacobianSource
 from .finite_diff import CentralDifferenceJacobian, LeastSquaresJacobian, PerturbationDesign, pose_steps
 from .learned import LearnedJacobian
 

@@ -23,11 +23,11 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from ..optim.jacobian_source import JacobianEstimate, JacobianSource, check_f0
 from ..render.derivatives import render_derivatives
 from ..render.render import ForwardRecord
 from ..scene.pose import Pose, Rotation, hat
 from ..scene.scene import Scene
-from .base import JacobianEstimate, JacobianSource, check_f0
 
 if TYPE_CHECKING:
     from ..features.base import Features

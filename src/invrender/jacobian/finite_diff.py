@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .base import JacobianEstimate, JacobianSource, check_f0
+from ..optim.jacobian_source import JacobianEstimate, JacobianSource, check_f0
 
 if TYPE_CHECKING:
     from ..optim.problem import LeastSquaresProblem

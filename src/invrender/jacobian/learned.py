@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .base import JacobianEstimate, JacobianSource, check_f0
+from ..optim.jacobian_source import JacobianEstimate, JacobianSource, check_f0
 from .finite_diff import least_squares_jacobian
 
 if TYPE_CHECKING:

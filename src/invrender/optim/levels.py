@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from ..jacobian.base import JacobianSource
+from .jacobian_source import JacobianSource
 from .lm import SolveResult, levenberg_marquardt
 from .problem import LeastSquaresProblem
 

@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from ..jacobian.base import JacobianEstimate, JacobianSource
+from .jacobian_source import JacobianEstimate, JacobianSource
 from .problem import LeastSquaresProblem
 from .robust import ROBUST_KINDS, mad_scale, robust_loss
 

@@ -25,12 +25,12 @@ import numpy as np
 import torch
 
 from ..accel.embree import EmbreeAccel, call_packet, new_packet
+from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
 from ..vecmath import normalize
 from .direct import shade
 from .interaction import ray_triangle
-from .jit import as_f32, borrowed, compiled, njit
 from .world import World
 
 DIFFUSE, MICROFACET = 0, 1

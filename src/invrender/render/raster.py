@@ -24,8 +24,8 @@ import math
 import numpy as np
 import torch
 
+from ..jit import as_f32, compiled, njit
 from ..parallel import map_rows
-from .jit import as_f32, compiled, njit
 from .sampling import dim_key, radical_inverse2, seed_key, uniform_scalar
 from .world import World
 

@@ -36,9 +36,8 @@ from ..backends.base import RendererBackend
 from ..features import make_features
 from ..features.base import Features
 from ..jacobian import CentralDifferenceJacobian, LearnedJacobian, LeastSquaresJacobian, PerturbationDesign
-from ..jacobian.base import JacobianSource
 from ..jacobian.learned import SeedsFinerLevels
-from ..optim import RenderedProblem, pose_manifold, solve_coarse_to_fine
+from ..optim import JacobianSource, RenderedProblem, pose_manifold, solve_coarse_to_fine
 from ..optim.lm import METHODS
 from ..optim.robust import ROBUST_KINDS
 from ..scene.camera import Camera

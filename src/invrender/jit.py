@@ -1,5 +1,6 @@
-"""The compiler of the forward pass's loops (numba, a dependency): `compiled` marks a loop for it, and where numba
-does not import the loops are not used (`njit` is None) and the torch code renders everything."""
+"""The compiler of the CPU loops (numba, a dependency): `compiled` marks a loop for it, and where numba does not
+import the loops are not used (`njit` is None) and the torch code does everything. A low-level module like
+parallel.py: the renderer's loops (render/) and the ray-query packets (accel/) both build on it."""
 
 from __future__ import annotations
 

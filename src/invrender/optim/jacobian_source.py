@@ -2,21 +2,21 @@
 
 A source is called once per solver iteration with the problem, the current point x and the features there,
 f_0 = f(x) [M], and returns the estimate with the number of images it had to render for it, so that solvers
-can compare sources by their rendering cost. Finite differences (finite_diff.py) render perturbed views; the
-learned regressor (learned.py) may answer with no render at all.
+can compare sources by their rendering cost. The interface lives beside the solver that calls it; the sources
+live above it, in jacobian/: finite differences (jacobian/finite_diff.py) render perturbed views, the learned
+regressor (jacobian/learned.py) may answer with no render at all, and jacobian/autodiff.py differentiates the
+renderer.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
-if TYPE_CHECKING:
-    from ..optim.problem import LeastSquaresProblem
-
+from .problem import LeastSquaresProblem
 
 
 @dataclass(frozen=True)
