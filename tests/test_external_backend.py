@@ -1,8 +1,6 @@
 """ExternalCommandBackend with a tiny renderer script, and the image I/O helpers it relies on."""
 
-import struct
 import sys
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -111,38 +109,3 @@ def test_png_npy_exr_roundtrip(tmp_path):
         write_png(tmp_path / "b.png", torch.zeros(4, 4))
     with pytest.raises(ValueError, match="path"):
         read_image(tmp_path / "missing.png")
-
-
-def _zip_exr(a: np.ndarray) -> bytes:
-    """A ZIP-compressed HALF OpenEXR file (16 scanlines per block), encoded independently of the reader."""
-    H, W, _ = a.shape
-
-    def attr(name, kind, data):
-        return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(data)) + data
-
-    ch = b"".join(c + b"\0" + struct.pack("<iBBBBii", 1, 0, 0, 0, 0, 1, 1) for c in (b"B", b"G", b"R"))
-    win = struct.pack("<iiii", 0, 0, W - 1, H - 1)
-    header = (struct.pack("<ii", 20000630, 2) + attr("channels", "chlist", ch + b"\0")
-              + attr("compression", "compression", b"\3") + attr("dataWindow", "box2i", win)
-              + attr("displayWindow", "box2i", win) + attr("lineOrder", "lineOrder", b"\0") + b"\0")
-    chunks = []
-    for y in range(0, H, 16):
-        raw = a[y:y + 16, :, ::-1].transpose(0, 2, 1).astype("<f2").tobytes()  # rows of B, G, R
-        b = np.frombuffer(raw, np.uint8)
-        inter = np.concatenate([b[0::2], b[1::2]]).astype(np.int64)
-        pred = np.concatenate([inter[:1], (inter[1:] - inter[:-1] + 128) % 256]).astype(np.uint8)
-        z = zlib.compress(pred.tobytes())
-        z = z if len(z) < len(raw) else raw  # the spec stores a block raw when compression does not help
-        chunks.append(struct.pack("<ii", y, len(z)) + z)
-    offsets, pos = [], len(header) + 8 * len(chunks)
-    for c in chunks:
-        offsets.append(pos)
-        pos += len(c)
-    return header + struct.pack(f"<{len(offsets)}q", *offsets) + b"".join(chunks)
-
-
-def test_read_zip_exr(tmp_path):
-    y, x = np.mgrid[0:21, 0:6]
-    a = np.stack([x / 6, y / 21, np.full_like(x, 2.5)], -1).astype(np.float16).astype(np.float32)
-    (tmp_path / "z.exr").write_bytes(_zip_exr(a))
-    assert np.array_equal(read_image(tmp_path / "z.exr").numpy(), a)

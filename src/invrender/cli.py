@@ -9,8 +9,9 @@ from pathlib import Path
 
 import torch
 
+from . import __version__
 from .diagnostics.gradcheck import gradcheck
-from .imageio_utils import write_json, write_npy, write_png
+from .imageio_utils import check_out_dir, write_json, write_npy, write_png
 from .models.scenes import satellite_on_backdrop, sphere_on_backdrop
 from .render.render import AOVS, render
 from .scene.camera import Camera
@@ -109,6 +110,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="invrender", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"invrender {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("demo", help="the main job on built-in procedural scenes (what `make demo` runs)")
     add_demo_arguments(p)
@@ -132,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "out", None) is not None:  # refuse an unwritable or full output folder before the work
+            check_out_dir(args.out, "--out")
         return int(args.func(args))
     except ValueError as exc:  # bad input: one clear line, no traceback
         print(f"invrender {args.command}: error: {exc}", file=sys.stderr)

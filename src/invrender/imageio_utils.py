@@ -1,23 +1,30 @@
-"""Image files <-> linear radiance tensors [H, W, 3] float32.
+"""Image files <-> linear radiance tensors [H, W, 3] float32, and the writers every output file goes through.
 
-8-bit (or 16-bit) PNG / JPEG files hold sRGB-encoded values and are converted to linear on read; `.npy`
-holds linear values as they are; `.exr` is OpenEXR (read: uncompressed, ZIP or ZIPS scanline files with
-HALF or FLOAT channels, other compressions such as PIZ through Mitsuba 3 when it is installed; write:
-uncompressed FLOAT RGB). Writes are atomic (temporary file + os.replace).
+8-bit (or 16-bit) PNG / JPEG files hold sRGB-encoded values and are converted to linear on read; `.npy` holds
+linear values as they are (never pickled objects); `.exr` is OpenEXR, read and written by the `openexr` package
+(read: every compression, HALF or FLOAT channels; write: ZIP-compressed FLOAT). A damaged or truncated file ends
+in a one-line ValueError naming the path and what is wrong with it.
+
+Every writer is atomic: the file is written under a temporary name in the destination folder, flushed to disk,
+then renamed over the destination (`atomic_write`), so a reader never sees a half-written file and a failed
+write leaves the previous file as it was. `check_out_dir` refuses an output folder that cannot be written or
+whose disk is full, before a command starts its work.
 """
 
 from __future__ import annotations
 
 import os
-import struct
-import tempfile
-import zlib
+import secrets
+import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
 _LDR = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+MAX_PIXELS = 1 << 28  # the largest image a loader accepts: 268 M pixels, 3.2 GB as float32 RGB
+MIN_FREE_BYTES = 16 << 20  # the free disk space an output folder must have before a command starts
 
 
 def srgb_to_linear(x: torch.Tensor) -> torch.Tensor:
@@ -32,6 +39,20 @@ def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x <= 0.0031308, x * 12.92, 1.055 * x.clamp_min(0.0031308) ** (1 / 2.4) - 0.055)
 
 
+# ---- reading ----------------------------------------------------------------------------------------------------
+
+def _reason(exc: BaseException) -> str:
+    """The first line of a library's error message (some span several lines)."""
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+def _check_size(shape: tuple[int, ...], path: Path) -> None:
+    if len(shape) >= 2 and shape[0] * shape[1] > MAX_PIXELS:
+        raise ValueError(f"path: {str(path)!r} is a {shape[1]}x{shape[0]} image, more than the {MAX_PIXELS} "
+                         "pixels a loader accepts")
+
+
 def _as_rgb(a: np.ndarray, path: Path) -> torch.Tensor:
     if a.ndim == 2:
         a = a[..., None]
@@ -42,32 +63,117 @@ def _as_rgb(a: np.ndarray, path: Path) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a[..., :3], dtype=np.float32))
 
 
+def _read_npy(path: Path) -> np.ndarray:
+    """A .npy array of numbers, never unpickled; its header is checked before its data are read."""
+    with open(path, "rb") as f:
+        is_npy = f.read(len(np.lib.format.MAGIC_PREFIX)) == np.lib.format.MAGIC_PREFIX
+    if not is_npy:
+        raise ValueError(f"path: {str(path)!r} is not a .npy file (no NumPy header)")
+    try:
+        a = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"path: {str(path)!r} is not a readable .npy array ({_reason(exc)})") from None
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"path: {str(path)!r} holds {a.dtype} values, expected numbers")
+    _check_size(a.shape, path)
+    return np.array(a, dtype=np.float32)
+
+
+def _is_16bit_colour_png(path: Path) -> bool:
+    """Whether the PNG header says 16 bits per sample and colour (grey + alpha, RGB or RGBA): bit depth and
+    colour type are bytes 24 and 25 of every PNG file (its IHDR chunk comes first)."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+    return len(head) == 26 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[24] == 16 and head[25] in (4, 2, 6)
+
+
+def _read_ldr(path: Path) -> np.ndarray:
+    """An 8- or 16-bit PNG / JPEG / BMP / TIFF -> [H, W, C] sRGB-encoded values in [0, 1]."""
+    import imageio.v3 as iio
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        Image.open(path).close()  # reads the header only
+    except (UnidentifiedImageError, OSError):
+        raise ValueError(f"path: {str(path)!r} has no complete PNG, JPEG, BMP or TIFF header (not an image, or "
+                         "truncated)") from None
+    try:
+        a = iio.imread(path)  # Pillow: it checks the data stream (truncation, checksums) as it decodes
+    except Exception as exc:  # Pillow and imageio raise OSError, SyntaxError, ValueError ... for a damaged file
+        raise ValueError(f"path: {str(path)!r} is not a readable image ({_reason(exc)})") from None
+    if a.dtype == np.uint8 and _is_16bit_colour_png(path):
+        # Pillow decodes 16-bit colour PNGs to 8 bits; OpenCV keeps the 16 (the stream was checked above)
+        import cv2
+
+        bgr = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
+        if bgr is None:
+            raise ValueError(f"path: {str(path)!r} is not a readable 16-bit PNG image")
+        a = bgr[..., [2, 1, 0, 3][:bgr.shape[-1]]] if bgr.ndim == 3 and bgr.shape[-1] >= 3 else bgr
+    if a.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"path: {str(path)!r}: expected an 8- or 16-bit image, got {a.dtype}")
+    _check_size(a.shape, path)
+    return a.astype(np.float32) / np.iinfo(a.dtype).max
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    """Part 0 of an OpenEXR file -> [H, W, C] float32: channels R, G, B (and A), or Y, or its only channel."""
+    import OpenEXR
+
+    name = str(path)
+    if not OpenEXR.isOpenExrFile(name):
+        raise ValueError(f"path: {name!r} is not an OpenEXR file (no OpenEXR magic number)")
+    try:
+        header = OpenEXR.File(name, header_only=True).header()
+    except Exception:  # the bindings raise RuntimeError or ValueError for a header they cannot parse
+        raise ValueError(f"path: {name!r}: the OpenEXR file's header is truncated or corrupt") from None
+    if header.get("type") in (OpenEXR.deepscanline, OpenEXR.deeptile):
+        raise ValueError(f"path: {name!r} is a deep OpenEXR image (several samples per pixel); expected a flat one")
+    (x0, y0), (x1, y1) = header["dataWindow"]
+    _check_size((int(y1) - int(y0) + 1, int(x1) - int(x0) + 1), path)
+    try:
+        with OpenEXR.File(name, separate_channels=True) as f:
+            channels = {c: ch.pixels for c, ch in f.channels().items()}
+    except Exception:  # the library reports the cause on the console; a bare "0 parts" error follows it
+        raise ValueError(f"path: {name!r}: the OpenEXR file's pixel data are truncated or corrupt") from None
+    names = sorted(channels)
+    order = next((o for o in (("R", "G", "B", "A"), ("R", "G", "B"), ("Y",)) if set(o) <= set(names)),
+                 tuple(names) if len(names) == 1 else None)
+    if order is None:
+        raise ValueError(f"path: {name!r} has the OpenEXR channels {names}; expected R, G, B (and A), Y or one")
+    planes = [channels[c] for c in order]
+    if any(p.dtype not in (np.float16, np.float32) for p in planes):
+        raise ValueError(f"path: {name!r}: OpenEXR channels {list(order)} must hold HALF or FLOAT values")
+    if len({p.shape for p in planes}) > 1:
+        raise ValueError(f"path: {name!r}: OpenEXR channels {list(order)} are sampled at different resolutions")
+    return np.stack(planes, -1).astype(np.float32)
+
+
 def read_image(path: str | Path) -> torch.Tensor:
-    """Read an image file as linear radiance [H, W, 3] float32 (alpha dropped, grey expanded to RGB)."""
+    """Read an image file as linear radiance [H, W, 3] float32 (alpha dropped, grey expanded to RGB).
+
+    path: a .png / .jpg / .bmp / .tif (8- or 16-bit sRGB, converted to linear), .npy (linear) or .exr (linear)
+    file. A missing, damaged, truncated or oversized file, or one with NaN or infinite values, raises ValueError
+    naming the path and the fault."""
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"path: no such image file: {str(p)!r}")
+    if p.stat().st_size == 0:
+        raise ValueError(f"path: {str(p)!r} is an empty file")
     ext = p.suffix.lower()
     if ext == ".npy":
-        img = _as_rgb(np.load(p, allow_pickle=False).astype(np.float32), p)
+        img = _as_rgb(_read_npy(p), p)
     elif ext == ".exr":
-        try:
-            img = _as_rgb(_read_exr(p), p)
-        except _Unsupported:
-            img = _as_rgb(_read_exr_mitsuba(p), p)
+        img = _as_rgb(_read_exr(p), p)
     elif ext in _LDR:
-        import imageio.v3 as iio
-
-        a = iio.imread(p)
-        if a.dtype not in (np.uint8, np.uint16):
-            raise ValueError(f"path: {str(p)!r}: expected an 8- or 16-bit image, got {a.dtype}")
-        img = srgb_to_linear(_as_rgb(a.astype(np.float32) / np.iinfo(a.dtype).max, p))
+        img = srgb_to_linear(_as_rgb(_read_ldr(p), p))
     else:
         raise ValueError(f"path: unsupported image type {ext!r} ({str(p)!r}); expected .png, .jpg, .npy or .exr")
     if not bool(torch.isfinite(img).all()):
         raise ValueError(f"path: {str(p)!r} contains NaN or infinite values")
     return img
 
+
+# ---- writing ----------------------------------------------------------------------------------------------------
 
 def _check_image(img, name: str = "img") -> np.ndarray:
     a = img.detach().to("cpu", torch.float32).numpy() if isinstance(img, torch.Tensor) else np.asarray(img, np.float32)
@@ -78,17 +184,45 @@ def _check_image(img, name: str = "img") -> np.ndarray:
     return a
 
 
-def atomic_write(path: str | Path, write) -> Path:
-    """Call write(tmp_path) on a temporary file next to `path`, then move it into place."""
+def check_out_dir(path: str | Path, name: str = "--out", need_bytes: int = MIN_FREE_BYTES) -> Path:
+    """The output folder `path`, created if missing, once it is known to take files: a file in its place, a
+    folder that cannot be created or written into, or less than `need_bytes` free on its disk raises ValueError
+    naming `name`. Call it before the work whose results go there."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"{name}: {str(p)!r} is a file, expected a folder for the outputs")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".invrender-write-test.{secrets.token_hex(4)}"
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"{name}: cannot write into the folder {str(p)!r} ({exc.strerror or exc})") from None
+    free = shutil.disk_usage(p).free
+    if free < need_bytes:
+        raise ValueError(f"{name}: the disk of {str(p)!r} has {free / 2**20:.1f} MiB free; the outputs need "
+                         f"{need_bytes / 2**20:.0f} MiB")
+    return p
+
+
+def atomic_write(path: str | Path, write: Callable[[str], object]) -> Path:
+    """Call write(tmp) on a temporary file next to `path` (same folder and suffix), flush it to disk, then rename
+    it to `path`. On any failure the temporary file is removed and `path` keeps its previous content."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
-    os.close(fd)
+    tmp = p.parent / f".{p.stem}.{secrets.token_hex(4)}.tmp{p.suffix}"
     try:
-        write(tmp)
+        # created here (exclusively, with the usual permissions) before the writer opens it by name
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        write(str(tmp))
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, p)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return p
 
@@ -107,122 +241,23 @@ def write_npy(path: str | Path, img: torch.Tensor) -> Path:
     """Write linear radiance [H, W, C] float32 as .npy, atomically."""
     a = _check_image(img)
 
-    def write(tmp):
+    def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
-            np.save(f, a)
+            np.save(f, a, allow_pickle=False)
 
     return atomic_write(path, write)
-
-
-# ---- OpenEXR (scanline) -----------------------------------------------------------------------------------
-_EXR_MAGIC = 20000630
-_PIXEL_TYPES = {1: np.float16, 2: np.float32}  # HALF, FLOAT (UINT = 0 not supported)
-_LINES_PER_BLOCK = {0: 1, 2: 1, 3: 16}  # NONE, ZIPS, ZIP
-
-
-class _Unsupported(ValueError):
-    """A valid OpenEXR file in a compression or layout the built-in reader does not decode."""
-
-
-def _read_exr_mitsuba(path: Path) -> np.ndarray:
-    """Decode an EXR the built-in reader cannot (e.g. PIZ, Mitsuba's default) with mitsuba.Bitmap."""
-    try:
-        import mitsuba as mi
-
-        if mi.variant() is None:
-            mi.set_variant("scalar_rgb")
-        return np.array(mi.Bitmap(str(path)), dtype=np.float32)
-    except Exception as exc:
-        raise ValueError(f"path: {str(path)!r} uses an OpenEXR compression the built-in reader does not decode "
-                         "(it reads uncompressed / ZIP / ZIPS) and Mitsuba 3 could not read it either "
-                         f"({exc}); convert it to .npy") from None
 
 
 def write_exr(path: str | Path, img: torch.Tensor) -> Path:
-    """Write linear radiance [H, W, C] as an uncompressed FLOAT OpenEXR file (channels R, G, B[, A]), atomically."""
+    """Write linear radiance [H, W, C] as a ZIP-compressed FLOAT OpenEXR file (channels Y, or R, G, B[, A]),
+    atomically."""
+    import OpenEXR
+
     a = _check_image(img)
-    H, W, C = a.shape
-    names = {1: ["Y"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}[C]
-    order = sorted(range(C), key=lambda i: names[i])  # EXR stores channels in alphabetical order
-    chlist = b"".join(names[i].encode() + b"\0" + struct.pack("<iBBBBii", 2, 0, 0, 0, 0, 1, 1) for i in order)
-
-    def attr(name: str, kind: str, data: bytes) -> bytes:
-        return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(data)) + data
-
-    window = struct.pack("<iiii", 0, 0, W - 1, H - 1)
-    header = (struct.pack("<ii", _EXR_MAGIC, 2) + attr("channels", "chlist", chlist + b"\0")
-              + attr("compression", "compression", b"\0") + attr("dataWindow", "box2i", window)
-              + attr("displayWindow", "box2i", window) + attr("lineOrder", "lineOrder", b"\0")
-              + attr("pixelAspectRatio", "float", struct.pack("<f", 1.0))
-              + attr("screenWindowCenter", "v2f", struct.pack("<ff", 0, 0))
-              + attr("screenWindowWidth", "float", struct.pack("<f", 1.0)) + b"\0")
-    line = 8 + W * C * 4
-    offsets = len(header) + 8 * H + line * np.arange(H, dtype=np.int64)
-    rows = np.ascontiguousarray(a[..., order].transpose(0, 2, 1).astype("<f4")).reshape(H, -1).view(np.uint8)
-    prefix = np.zeros((H, 8), np.uint8)
-    prefix[:, :4] = np.arange(H, dtype="<i4")[:, None].view(np.uint8)
-    prefix[:, 4:] = np.full((H, 1), W * C * 4, dtype="<i4").view(np.uint8)
-
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            f.write(header + offsets.astype("<i8").tobytes() + np.concatenate([prefix, rows], 1).tobytes())
-
-    return atomic_write(path, write)
-
-
-def _read_exr(path: Path) -> np.ndarray:
-    """Scanline OpenEXR -> [H, W, C] float32, channels in file (alphabetical) order rearranged to R, G, B, A."""
-    data = path.read_bytes()
-    if len(data) < 8 or struct.unpack_from("<i", data)[0] != _EXR_MAGIC:
-        raise ValueError(f"path: {str(path)!r} is not an OpenEXR file")
-    bad = _Unsupported(f"path: {str(path)!r} is not a scanline OpenEXR file this reader supports "
-                       "(uncompressed / ZIP / ZIPS, HALF / FLOAT)")
-    if data[5] & 0x02:
-        raise bad
-    pos, attrs = 8, {}
-    while data[pos] != 0:
-        name_end = data.index(b"\0", pos)
-        kind_end = data.index(b"\0", name_end + 1)
-        size = struct.unpack_from("<i", data, kind_end + 1)[0]
-        attrs[data[pos:name_end].decode()] = data[kind_end + 5:kind_end + 5 + size]
-        pos = kind_end + 5 + size
-    pos += 1
-    channels, c = [], 0
-    raw = attrs["channels"]
-    while raw[c] != 0:
-        end = raw.index(b"\0", c)
-        ptype = struct.unpack_from("<i", raw, end + 1)[0]
-        if ptype not in _PIXEL_TYPES:
-            raise bad
-        channels.append((raw[c:end].decode(), _PIXEL_TYPES[ptype]))
-        c = end + 17
-    comp = attrs["compression"][0]
-    if comp not in _LINES_PER_BLOCK:
-        raise bad
-    x0, y0, x1, y1 = struct.unpack("<iiii", attrs["dataWindow"])
-    W, H = x1 - x0 + 1, y1 - y0 + 1
-    per_block = _LINES_PER_BLOCK[comp]
-    blocks = -(-H // per_block)
-    offsets = np.frombuffer(data, "<i8", blocks, pos)
-    widths = [W * np.dtype(t).itemsize for _, t in channels]
-    starts = np.cumsum([0] + widths)
-    out = {name: np.empty((H, W), np.float32) for name, _ in channels}
-    for off in offsets:  # one step per block of 1 or 16 scanlines
-        y, size = struct.unpack_from("<ii", data, int(off))
-        n = min(per_block, y1 - y + 1)
-        chunk = np.frombuffer(data, np.uint8, size, int(off) + 8)
-        if comp != 0 and size < n * starts[-1]:  # ZIP: zlib of a byte-delta predictor over two interleaved halves
-            t = np.frombuffer(zlib.decompress(chunk.tobytes()), np.uint8).astype(np.int64)
-            d = ((np.cumsum(t) - 128 * np.arange(len(t))) % 256).astype(np.uint8)
-            chunk = np.empty_like(d)
-            half = (len(d) + 1) // 2
-            chunk[0::2], chunk[1::2] = d[:half], d[half:]
-        rows = chunk.reshape(n, starts[-1])
-        for (name, t), a, b in zip(channels, starts[:-1], starts[1:]):
-            out[name][y - y0:y - y0 + n] = np.ascontiguousarray(rows[:, a:b]).view(np.dtype(t).newbyteorder("<"))
-    names = [n for n, _ in channels]
-    order = [n for n in ("R", "G", "B", "A") if n in names] or names[:1]
-    return np.stack([out[n] for n in order], -1)
+    names = {1: "Y", 3: "RGB", 4: "RGBA"}[a.shape[-1]]
+    channels = {c: np.ascontiguousarray(a[..., i]) for i, c in enumerate(names)}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    return atomic_write(path, lambda tmp: OpenEXR.File(header, channels).write(tmp))
 
 
 def write_json(path: str | Path, data) -> Path:
@@ -237,6 +272,7 @@ def save_figure(path: str | Path, fig, dpi: int = 90) -> Path:
     """Save a matplotlib figure as PNG atomically and close it."""
     import matplotlib.pyplot as plt
 
-    out = atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
-    plt.close(fig)
-    return out
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+    finally:
+        plt.close(fig)

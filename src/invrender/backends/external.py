@@ -9,7 +9,6 @@ one image per pose in `outdir`: `0000.png`, `0001.png`, ... (8-bit sRGB, convert
 
 from __future__ import annotations
 
-import json
 import shlex
 import subprocess
 import tempfile
@@ -18,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from ..imageio_utils import read_image
+from ..imageio_utils import read_image, write_json
 from ..scene.pose import Pose
 from .base import split_poses
 
@@ -32,8 +31,9 @@ class ExternalCommandError(RuntimeError):
 class ExternalCommandBackend:
     """A RendererBackend that runs an external command.
 
-    command: an argument list, or a string split like a shell would (no shell features: pipes, variables);
-    `{poses}` and `{outdir}` are replaced in every argument. workdir: the command's working folder
+    command: an argument list, or a string split into one like a shell would; it is run without a shell, so
+    pipes, redirections, `;`, `$VARIABLES` and `$(...)` reach the program as literal arguments. `{poses}` and
+    `{outdir}` are replaced in every argument. workdir: the command's working folder
     (default: the current one). timeout_s: the limit on one run, in seconds. width, height: the expected
     image size in pixels; when None they are taken from the first batch of images and enforced after.
     """
@@ -71,7 +71,7 @@ class ExternalCommandBackend:
         with tempfile.TemporaryDirectory(prefix="invrender_ext_") as tmp:
             pose_file, outdir = Path(tmp) / "poses.json", Path(tmp) / "out"
             outdir.mkdir()
-            pose_file.write_text(json.dumps([{"R": R.tolist(), "t": t.tolist()} for R, t in views]))
+            write_json(pose_file, [{"R": R.tolist(), "t": t.tolist()} for R, t in views])
             args = [a.replace("{poses}", str(pose_file)).replace("{outdir}", str(outdir)) for a in self.command]
             self._run(args)
             images = [self._read(outdir, i) for i in range(len(views))]
@@ -86,7 +86,8 @@ class ExternalCommandBackend:
 
     def _run(self, args: list[str]) -> None:
         try:
-            proc = subprocess.run(args, cwd=self.workdir, capture_output=True, text=True, timeout=self.timeout_s)
+            proc = subprocess.run(args, shell=False, cwd=self.workdir, capture_output=True, text=True,
+                                  timeout=self.timeout_s)
         except subprocess.TimeoutExpired:
             raise ExternalCommandError(f"the command {shlex.join(args)} timed out after {self.timeout_s:g} s") from None
         except OSError as exc:

@@ -21,7 +21,7 @@ import torch
 
 from ..backends.invrender_backend import InvrenderBackend
 from ..features import NAMES as FEATURE_NAMES
-from ..imageio_utils import read_image, save_figure, srgb_to_linear, write_json, write_png
+from ..imageio_utils import check_out_dir, read_image, save_figure, srgb_to_linear, write_json, write_png
 from ..scene.camera import Camera
 from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
 from ..scene.material import Diffuse
@@ -242,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = add_pose_arguments(argparse.ArgumentParser(prog="invrender pose", description=__doc__.split("\n")[0]))
     args = parser.parse_args(argv)
     try:
+        check_out_dir(args.out, "--out")
         return run_pose(args)
     except ValueError as exc:
         print(f"invrender pose: error: {exc}", file=sys.stderr)
