@@ -281,20 +281,18 @@ def test_two_sheets_a_hair_apart(gap):
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.02)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: parts crossing at a shallow angle, as the ISS's rods and wires (README)")
 def test_two_prisms_crossing_at_a_shallow_angle():
-    """The smallest scene found that reproduces the ISS's wrong x gradient: two flat-shaded six-sided prisms
-    (radius 0.1, length 2) through a common point, 16 degrees apart, one object, a directional light. Flat
-    faces: the gradient is the boundary term alone, x -162 +- 0.3 against FD -25 +- 6 (z 24); y and z agree. At
-    90 degrees (offset by 0.1) the crossing passes; a grid of ten 3 cm smooth rods, two of them crossing like
-    this, gives x -263 against -51. Strict: when it starts to pass, make it a plain test."""
+    """Two flat-shaded six-sided prisms (radius 0.1, length 2) through a common point, 16 degrees apart, one
+    object, a directional light: their top and bottom flats share planes and their side faces cross at a shallow
+    angle, as the ISS's rods and wires do. Rendered as given, the boundary term came out x -162 against FD -25;
+    the cleaned surface (the prisms united, scene/cleaning.py) has ordinary creases where they cross."""
     prism = cylinder_part(0.1, 2.0, 6)
     parts = [transform(prism, rotation("x", 1.5708)), transform(prism, rotation("z", 0.28) @ rotation("x", 1.5708))]
     rot = ir.Rotation.from_axis_angle(torch.tensor([0.4, 0.3, 0.2]))
     scene = ir.Scene([ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.8), ir.Pose(rot, torch.tensor(
         [0.05, 0.02, 1.0])))], [ir.DirectionalLight((-0.4, -0.3, -1.0), 3.0)], _camera(96))
     _check(scene, "objects.0.pose.translation", seeds=12, step=0.01, visibility=False)
+    _check(scene, "objects.0.pose.rotation", seeds=12, step=0.01, visibility=False)
 
 
 def test_part_poking_4_mm_out_of_a_plate():

@@ -19,8 +19,8 @@ from .render import ForwardRecord, forward_pass, make_job, moved_objects
 
 def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], spp: int = 16, seed: int = 0,
                        boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
-                       boundary_samples: int | None = None, forward: ForwardRecord | None = None
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+                       boundary_samples: int | None = None, forward: ForwardRecord | None = None,
+                       clean: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """The image I(theta) and its directional derivatives dI/dtheta . v_k.
 
     directions: K dicts {parameter name (see Scene.parameters()) -> tangent tensor of that parameter's shape};
@@ -28,11 +28,11 @@ def render_derivatives(scene: Scene, directions: list[dict[str, torch.Tensor]], 
     the leading view dim present as in ir.render. Interior and (with `boundary`) boundary terms are included;
     same samples as ir.render(scene, spp=spp, seed=seed). forward: a `forward_record` of this same scene at the
     same parameter values, spp, seed and chunk_size (e.g. the solver's last trial render), replayed instead of
-    rendering the image again.
+    rendering the image again. clean: as in ir.render.
     """
     if not isinstance(directions, (list, tuple)) or not all(isinstance(d, dict) for d in directions):
         raise ValueError("directions: expected a list of {parameter name: tangent tensor} dicts")
-    job = make_job(scene, "direct", spp, seed, (), boundary, backend, chunk_size, boundary_samples)
+    job = make_job(scene, "direct", spp, seed, (), boundary, backend, chunk_size, boundary_samples, clean)
     P = {k: v.detach() for k, v in scene.parameters().items()}
     for k, d in enumerate(directions):
         for name, v in d.items():

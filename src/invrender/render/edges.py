@@ -90,7 +90,7 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
     normals are shared); with their adjacent faces [E', K] (-1: none). Edges of more than two faces (parts
     meeting along them) are always kept."""
     ow = world.objects[j]
-    mesh = ow.source.mesh
+    mesh = ow.mesh
     edges, adj = mesh.edges()
     with torch.no_grad():
         V = view_vertices(world, j, b).detach()

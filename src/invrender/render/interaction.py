@@ -59,7 +59,7 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     back = dot(ng, d) > 0
     flip = torch.where(back, -1.0, 1.0)[:, None]
     uv = None
-    mesh = ow.source.mesh
+    mesh = ow.mesh
     if mesh.uv is not None:
         uv = (mesh.uv[ow.faces[prim]] * bary[..., None]).sum(1)
     return Surface(x, ng * flip, ns * flip, uv, back, bary)

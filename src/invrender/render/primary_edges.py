@@ -35,7 +35,7 @@ def _primary_candidates(world: World, j: int, b: int, eye: torch.Tensor):
     ow = world.objects[j]
     E, F = candidate_edges(world, j, b, eye=eye, creases=True)
     V = view_vertices(world, j, b)
-    cuts = self_intersections(ow.source.mesh, ow.vertices, ow.accel)
+    cuts = self_intersections(ow.mesh, ow.vertices, ow.accel)
     Q0, Q1 = cuts.endpoints(V, ow.faces)
     P0, P1 = torch.cat([V[E[:, 0]], Q0]), torch.cat([V[E[:, 1]], Q1])
     implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(Q0.shape[0], dtype=torch.bool)])

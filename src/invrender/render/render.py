@@ -44,6 +44,7 @@ class RenderJob:
     chunk: int
     aovs: tuple[str, ...]
     boundary_samples: int | None
+    clean: bool = True  # render rigid objects' cleaned visible surfaces (scene/cleaning.py)
     cache: list = field(default_factory=list)
     aov_out: dict = field(default_factory=dict)
     sample_memo: dict | None = None  # (i0, i1[, subset]) -> samples, kept while a caller replays the chunks many times
@@ -55,7 +56,7 @@ class RenderJob:
             self.sample_memo = {}
 
     def world(self, P: dict[str, torch.Tensor]) -> World:
-        return build_world(self.scene, P, self.backend)
+        return build_world(self.scene, P, self.backend, self.clean)
 
     def chunks(self, world: World):
         total = world.B * world.H * world.W * self.spp
@@ -307,7 +308,7 @@ class _Render(torch.autograd.Function):
 
 
 def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str, ...], boundary: bool,
-             backend: str, chunk_size: int, boundary_samples: int | None) -> RenderJob:
+             backend: str, chunk_size: int, boundary_samples: int | None, clean: bool = True) -> RenderJob:
     """Validate the arguments of a render and bundle them."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
@@ -328,12 +329,12 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
     if chunk_size < 1024:
         raise ValueError(f"chunk_size: expected at least 1024 samples, got {chunk_size}")
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
-                     boundary_samples)
+                     boundary_samples, bool(clean))
 
 
 def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),
            boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
-           boundary_samples: int | None = None) -> torch.Tensor | RenderOutput:
+           boundary_samples: int | None = None, clean: bool = True) -> torch.Tensor | RenderOutput:
     """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
 
     Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
@@ -343,9 +344,12 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     estimator (default: 4 spp (H + W), and for the camera's edges at least 2 per pixel of their projected
     length: a spacecraft of many parts has tens of thousands of pixels of candidate edges). With `aovs`
     (any of depth, mask, normal, albedo, triangle_id) returns
-    a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV.
+    a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV. `clean`: render each rigid object's
+    visible surface, resolved once per mesh (scene/cleaning.py: repeated faces dropped, touching and crossing
+    closed parts united), so that its edges are the image's real silhouettes and creases; False renders the
+    meshes as given.
     """
-    job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples)
+    job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean)
     P = scene.parameters()
     if torch.is_grad_enabled() and any(t.requires_grad for t in P.values()):
         job.keep_samples()  # the backward pass replays the forward's samples

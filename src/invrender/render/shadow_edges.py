@@ -68,7 +68,7 @@ def _light_silhouettes(world: World, j: int, b: int, eye, direction):
     ow = world.objects[j]
     E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
     V = view_vertices(world, j, b)
-    cuts = self_intersections(ow.source.mesh, ow.vertices, ow.accel)
+    cuts = self_intersections(ow.mesh, ow.vertices, ow.accel)
     Q0, Q1 = cuts.endpoints(V, ow.faces)
     with torch.no_grad():
         _, lit = facing(V.detach(), ow.faces, eye, direction)

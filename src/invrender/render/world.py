@@ -13,7 +13,9 @@ import torch
 
 from ..accel import RayAccel, make_accel
 from ..scene.camera import Camera
+from ..scene.cleaning import clean_mesh, warn_uncleaned
 from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
+from ..scene.mesh import Mesh
 from ..scene.pose import Rotation
 from ..scene.scene import Object, Scene
 from ..vecmath import normalize
@@ -24,6 +26,7 @@ class ObjectWorld:
     """One object in every view: R [Bp, 3, 3], t [Bp, 3] (object to world), Bp in {1, B}."""
 
     source: Object
+    mesh: Mesh  # the mesh rendered: the source's, or its cleaned visible surface (scene/cleaning.py)
     R: torch.Tensor
     t: torch.Tensor
     vertices: torch.Tensor  # [V, 3] object frame
@@ -105,8 +108,11 @@ class World:
         return envs[0] if envs else None
 
 
-def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto") -> World:
-    """World from the scene structure and parameter tensors P (see Scene.parameters())."""
+def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto", clean: bool = True) -> World:
+    """World from the scene structure and parameter tensors P (see Scene.parameters()). clean: render each
+    rigid object's cleaned visible surface (scene/cleaning.py: repeated faces dropped, closed parts united);
+    an object whose vertices require gradients is rendered as given, with a warning when cleaning would have
+    changed it."""
     B = scene.batch_size
     cams: list[Camera] = scene.cameras
     prefix = ["camera"] if len(cams) == 1 and isinstance(scene.camera, Camera) else [f"cameras.{i}" for i in
@@ -128,6 +134,11 @@ def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto")
         R, t = R.expand(Bp, 3, 3), t.expand(Bp, 3)
         V = P[f"objects.{i}.mesh.vertices"]
         mesh = o.mesh
+        if clean and not V.requires_grad:
+            mesh = clean_mesh(mesh).mesh
+            V = mesh.vertices
+        elif clean:
+            warn_uncleaned(mesh, f"objects[{i}]")
         if mesh.shading == "flat":
             vn = None
         elif mesh.normals is not None:
@@ -136,7 +147,7 @@ def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto")
             vn = mesh.vertex_normals(V)
         accel = make_accel(V, mesh.faces, backend)
         Vw = V[None] @ R.transpose(-1, -2) + t[:, None, :]
-        objects.append(ObjectWorld(o, R, t, V, vn, mesh.faces, accel, Vw))
+        objects.append(ObjectWorld(o, mesh, R, t, V, vn, mesh.faces, accel, Vw))
         lo.append(Vw.detach().amin((0, 1)))
         hi.append(Vw.detach().amax((0, 1)))
     extent = float((torch.stack(hi).amax(0) - torch.stack(lo).amin(0)).norm()) or 1.0

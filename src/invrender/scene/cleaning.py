@@ -1,0 +1,308 @@
+"""The visible surface of a CAD assembly, resolved once per mesh in its own frame.
+
+Edge sampling is exact on a surface whose every edge is a real silhouette, crease or open boundary. An
+assembly exported from CAD is not one: parts repeat their faces with the opposite winding, caps lie flush on
+the faces they are mounted on, booms sink into the bus, neighbouring parts share planes. There the image shows
+one surface while the mesh holds several, and an edge of one part that another part covers (inside the other's
+coplanar face, or sunk in its volume) carries a jump no image has.
+
+`clean_mesh` rebuilds such a mesh as the surface the camera can see:
+
+1. weld the vertices (within WELD_TOL of the model size, as `Mesh.edges` does) and drop repeated faces (the
+   same three welded vertices): a double-sided shell is one surface;
+2. split the faces into parts (connected through shared edges) and find the closed ones: every edge shared by
+   exactly two faces, wound consistently (re-wound otherwise) and turned outward (positive signed volume);
+3. replace the closed parts by their union, computed by manifold3d's exact booleans: a cap flush on a face,
+   a rod through a plate, two boxes sharing a plane become one solid whose edges are ordinary creases, and the
+   faces and edges inside it are gone;
+4. keep the open parts (sheets, panels, wires modelled as strips) as they are: their crossings with the rest
+   are found at render time as self-intersection curves (render/intersections.py).
+
+The forward pass and the boundary terms both render the cleaned mesh, so the image and its gradient describe
+the same surface. Shading attributes ride along as vertex properties: smooth normals (the input's, or the
+area-weighted normals of the original mesh, so that shading is unchanged away from the new curves) and UVs,
+interpolated where the union cuts a face. Cleaning moves no vertex: every vertex of the result lies on the
+input surface, so it is for rigid objects (pose, camera, light gradients). A mesh whose vertices require
+gradients is rendered as given (see `needs_cleaning`).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .mesh import WELD_TOL, Mesh
+
+
+@dataclass
+class CleaningReport:
+    """What `clean_mesh` found and changed: parts (connected through shared edges, after welding), closed parts,
+    the closed parts united into one surface (`united`; the others failed manifold3d's checks and are kept as
+    given, `rejected`), repeated faces (dropped from the united parts, kept in the others), faces collapsed by
+    the welding (dropped), re-wound closed parts, and the face counts before and after."""
+
+    parts: int = 0
+    closed: int = 0
+    united: int = 0
+    rejected: int = 0
+    repeated_faces: int = 0
+    collapsed_faces: int = 0
+    needles: int = 0
+    rewound: int = 0
+    faces_before: int = 0
+    faces_after: int = 0
+
+    def __str__(self) -> str:
+        return (f"{self.parts} parts, {self.closed} closed ({self.united} united, {self.rejected} kept as given), "
+                f"{self.repeated_faces} repeated and {self.collapsed_faces} collapsed faces, {self.rewound} closed "
+                f"parts re-wound, {self.needles} needles flipped; "
+                f"faces {self.faces_before} -> {self.faces_after}")
+
+
+@dataclass
+class CleanedMesh:
+    mesh: Mesh
+    report: CleaningReport
+
+
+def face_parts(welded_faces: torch.Tensor) -> torch.Tensor:
+    """Part label [F] of each face: faces joined through shared (welded) edges, transitively."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = welded_faces.shape[0]
+    e = torch.cat([welded_faces[:, [0, 1]], welded_faces[:, [1, 2]], welded_faces[:, [2, 0]]]).sort(1).values
+    face_of = torch.arange(F).repeat(3)
+    _, edge_id = torch.unique(e, dim=0, return_inverse=True)
+    # faces and edges as the two node sets of one graph: a face's part is its connected component
+    n = F + int(edge_id.max()) + 1
+    g = coo_matrix((np.ones(3 * F), (face_of.numpy(), (F + edge_id).numpy())), shape=(n, n))
+    return torch.from_numpy(connected_components(g, directed=False)[1][:F]).long()
+
+
+def closed_parts(welded_faces: torch.Tensor, part: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For faces [F, 3] (welded vertex indices) with part labels [F]: (closed [P] bool: every edge of the part
+    is shared by exactly two of its faces; consistent [P] bool: each such edge is traversed once in each
+    direction, i.e. the part's winding is consistent)."""
+    P = int(part.max()) + 1
+    directed = torch.cat([welded_faces[:, [0, 1]], welded_faces[:, [1, 2]], welded_faces[:, [2, 0]]])
+    face_part = part.repeat(3)
+    undirected = directed.sort(1).values
+    _, uid, ucount = torch.unique(undirected, dim=0, return_inverse=True, return_counts=True)
+    _, did, dcount = torch.unique(directed, dim=0, return_inverse=True, return_counts=True)
+    open_edge = ucount[uid] != 2
+    twisted = dcount[did] != 1
+    closed = torch.ones(P, dtype=torch.bool).index_put((face_part[open_edge],), torch.tensor(False))
+    consistent = closed & torch.ones(P, dtype=torch.bool).index_put((face_part[twisted],), torch.tensor(False))
+    return closed, consistent
+
+
+def signed_volumes(V: torch.Tensor, faces: torch.Tensor, part: torch.Tensor, num_parts: int) -> torch.Tensor:
+    """Signed volume [P] of each part: sum over its faces of det(v0, v1, v2) / 6 (> 0 when wound outward)."""
+    tri = V.double()[faces]
+    det = (tri[:, 0] * torch.linalg.cross(tri[:, 1], tri[:, 2])).sum(-1) / 6
+    return torch.zeros(num_parts, dtype=torch.float64).index_add(0, part, det)
+
+
+def mesh_parts(mesh: Mesh) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The mesh's faces as parts: (kept [F'] the indices of the faces that are neither repeats of an earlier face
+    nor collapsed by the welding, part [F'] the part label of each, closed [P], consistently wound [P])."""
+    kept = (~mesh.repeated_faces() & ~mesh.collapsed_faces()).nonzero()[:, 0]
+    faces_w = mesh.welded_faces()[kept]
+    part = face_parts(faces_w)
+    return (kept, part, *closed_parts(faces_w, part))
+
+
+def needs_cleaning(mesh: Mesh) -> bool:
+    """Whether `clean_mesh` would change the surface: more than one closed part, or a closed part whose faces are
+    repeated (cheap: topology only, no boolean)."""
+    _, _, closed, _ = mesh_parts(mesh)
+    return int(closed.sum()) > 1 or (int(closed.sum()) == 1 and bool(mesh.repeated_faces().any()))
+
+
+def warn_uncleaned(mesh: Mesh, name: str) -> None:
+    """Warn (once per mesh) that a mesh whose vertices require gradients is rendered uncleaned although
+    cleaning would change it: its boundary gradients may then be wrong where its parts meet."""
+    if getattr(mesh, "_warned_uncleaned", False):
+        return
+    mesh._warned_uncleaned = True
+    if needs_cleaning(mesh):
+        _, _, closed, _ = mesh_parts(mesh)
+        warnings.warn(f"{name}: the mesh's vertices require gradients, so it is rendered as given, not cleaned; "
+                      f"it has {int(closed.sum())} closed parts and {int(mesh.repeated_faces().sum())} repeated "
+                      "faces: edge gradients may be wrong where parts touch or cross (ir.inspect_mesh reports them)",
+                      stacklevel=3)
+
+
+def _vertex_properties(mesh: Mesh) -> torch.Tensor:
+    """[V, 3 + k] float64: positions, then smooth normals (3) and UVs (2) where the mesh shades with them."""
+    cols = [mesh.vertices.detach()]
+    if mesh.shading == "smooth":
+        cols.append(mesh.normals if mesh.normals is not None else mesh.vertex_normals().detach())
+    if mesh.uv is not None:
+        cols.append(mesh.uv)
+    return torch.cat([c.detach().double() for c in cols], 1)
+
+
+def _manifold(props: torch.Tensor, faces: torch.Tensor, welded: torch.Tensor):
+    """A manifold3d solid from the faces [f, 3] (original vertex indices) of one part, with properties
+    [V, 3 + k] and welded vertex ids [V]: split copies of a point are merged through merge vectors, keeping
+    their own properties. None when manifold3d does not accept it."""
+    import manifold3d
+
+    used, local = torch.unique(faces, return_inverse=True)
+    w = welded[used]
+    first = torch.full((int(w.max()) + 1,), used.shape[0], dtype=torch.int64)
+    first = first.scatter_reduce(0, w, torch.arange(used.shape[0]), reduce="amin")[w]
+    split = first != torch.arange(used.shape[0])
+    mesh = manifold3d.Mesh64(vert_properties=np.ascontiguousarray(props[used].numpy()),
+                             tri_verts=np.ascontiguousarray(local.reshape(-1, 3).numpy().astype(np.uint64)),
+                             merge_from_vert=np.nonzero(split.numpy())[0].astype(np.uint64),
+                             merge_to_vert=first[split].numpy().astype(np.uint64))
+    solid = manifold3d.Manifold(mesh)
+    return solid if solid.status() == manifold3d.Error.NoError and not solid.is_empty() else None
+
+
+def clean_mesh(mesh: Mesh) -> CleanedMesh:
+    """The visible surface of `mesh` (see the module docstring), with a report of what changed. Cached on the
+    mesh for its current vertex positions."""
+    from ..accel.base import fingerprint
+
+    key = fingerprint(mesh.vertices.detach())
+    cached = getattr(mesh, "_cleaned", None)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    out = _clean(mesh)
+    mesh._cleaned = (key, out)
+    return out
+
+
+@torch.no_grad()
+def _clean(mesh: Mesh) -> CleanedMesh:
+    import manifold3d
+
+    report = CleaningReport(faces_before=mesh.num_faces)
+    repeated, collapsed = mesh.repeated_faces(), mesh.collapsed_faces()
+    report.repeated_faces, report.collapsed_faces = int(repeated.sum()), int(collapsed.sum())
+    kept, part, closed, consistent = mesh_parts(mesh)
+    faces, faces_w = mesh.faces[kept], mesh.welded_faces()[kept]
+    P = int(closed.shape[0])
+    report.parts, report.closed = P, int(closed.sum())
+    if report.closed < 2 and not (report.closed == 1 and report.repeated_faces):
+        report.faces_after = mesh.num_faces
+        return CleanedMesh(mesh, report)
+    welded_id = torch.zeros(mesh.vertices.shape[0], dtype=torch.int64)
+    welded_id[mesh.faces.reshape(-1)] = mesh.welded_faces().reshape(-1)
+    faces, faces_w = _wind_outward(mesh.vertices.detach(), faces, faces_w, part, closed, consistent, report)
+    props = _vertex_properties(mesh)
+    solids, united = [], torch.zeros(P, dtype=torch.bool)
+    for p in closed.nonzero()[:, 0].tolist():  # one solid per closed part (parts, not triangles)
+        solid = _manifold(props, faces[part == p], welded_id)
+        if solid is None:
+            report.rejected += 1
+            continue
+        solids.append(solid)
+        united[p] = True
+    report.united = len(solids)
+    if not solids:
+        report.faces_after = mesh.num_faces
+        return CleanedMesh(mesh, report)
+    # slivers of the exact booleans (where faces of two parts share a plane) removed, coplanar edges collapsed
+    lo, hi = mesh.vertices.detach().amin(0), mesh.vertices.detach().amax(0)
+    tolerance = WELD_TOL * float((hi - lo).norm())
+    union = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).simplify(tolerance).to_mesh64()
+    U = np.array(union.vert_properties, dtype=np.float64)
+    position = np.arange(U.shape[0])                      # the union's vertex ids by position (split properties)
+    position[np.asarray(union.merge_from_vert, dtype=np.int64)] = np.asarray(union.merge_to_vert, dtype=np.int64)
+    UF, report.needles = flip_needles(U[:, :3], np.array(union.tri_verts, dtype=np.int64), position, tolerance)
+    U, UF = torch.from_numpy(U), torch.from_numpy(UF)
+    as_given = ~united[part]                                                        # [len(kept)]
+    # the faces kept as given: the open parts, with their repeats (a two-sided sheet modelled twice stays so)
+    part_of = torch.full((mesh.num_faces,), -1, dtype=torch.int64)
+    part_of[kept] = part
+    first = mesh.first_copies()
+    repeat_kept = repeated & ~collapsed & (part_of[first] >= 0) & ~united[part_of[first].clamp_min(0)]
+    given = torch.cat([mesh.faces[repeat_kept], faces[as_given]])
+    used, local = torch.unique(given, return_inverse=True)
+    props_out = torch.cat([props[used], U]).float()
+    faces_out = torch.cat([local.reshape(-1, 3), UF + used.shape[0]])
+    vertices = props_out[:, :3].contiguous()
+    k = 3
+    normals = uv = None
+    if mesh.shading == "smooth":
+        normals = props_out[:, k:k + 3]
+        normals = (normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)).contiguous()
+        k += 3
+    if mesh.uv is not None:
+        uv = props_out[:, k:k + 2].contiguous()
+    cleaned = Mesh(vertices, faces_out, uv, normals, shading=mesh.shading)
+    report.faces_after = cleaned.num_faces
+    return CleanedMesh(cleaned, report)
+
+
+def flip_needles(X: np.ndarray, faces: np.ndarray, position: np.ndarray, tolerance: float,
+                 passes: int = 8) -> tuple[np.ndarray, int]:
+    """Faces [F, 3] without needles, and how many were removed. A needle (a, b, c) is a triangle whose corner b
+    lies within `tolerance` of its longest edge a c (points X [V, 3], vertex ids by position [V]): exact booleans
+    leave them along creases where faces of two parts nearly share a plane. Its normal is noise, so its edges would
+    count as creases with a jump no image has. Flipping the long edge to b d (d: the third corner of the face
+    across a c) replaces the needle and that face by (b, c, d) and (a, b, d), which cover the same surface, since
+    b lies on a c; the shading attributes are those of the face across."""
+    faces = faces.copy()
+    removed = 0
+    for _ in range(passes):
+        tri = X[faces]
+        e = np.stack([tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2], tri[:, 1] - tri[:, 0]], 1)  # opposite corner k
+        length = np.linalg.norm(e, axis=-1)
+        k = length.argmax(1)
+        area2 = np.linalg.norm(np.cross(e[:, 0], e[:, 1]), axis=-1)
+        needles = np.nonzero(area2 < tolerance * length.max(1))[0]                  # height 2A / L < tolerance
+        if needles.size == 0:
+            break
+        pos = position[faces]
+        owner = {(int(pos[f, i]), int(pos[f, (i + 1) % 3])): (f, i) for f in range(len(faces)) for i in range(3)}
+        busy = set()
+        for f in needles.tolist():
+            rb = int(k[f])                                              # b = corner rb, long edge a c after it
+            b, c, a = (faces[f, (rb + i) % 3] for i in range(3))
+            across = owner.get((int(position[a]), int(position[c])))
+            if across is None or f in busy or across[0] in busy:
+                continue
+            g, i = across                                                 # face g holds the edge a -> c at corner i
+            a_g, c_g, d = faces[g, i], faces[g, (i + 1) % 3], faces[g, (i + 2) % 3]
+            faces[f] = (b, c_g, d)
+            faces[g] = (a_g, b, d)
+            busy.update((f, g))
+            removed += 1
+    return faces, removed
+
+
+def _normals(V: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    tri = V.double()[faces]
+    return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def _wind_outward(V: torch.Tensor, faces: torch.Tensor, faces_w: torch.Tensor, part: torch.Tensor,
+                  closed: torch.Tensor, consistent: torch.Tensor, report: CleaningReport):
+    """Closed parts re-wound consistently where needed (trimesh's winding repair, one part at a time) and
+    turned outward (a negative signed volume flips every face of the part)."""
+    import trimesh
+
+    faces, faces_w = faces.clone(), faces_w.clone()
+    for p in (closed & ~consistent).nonzero()[:, 0].tolist():
+        idx = (part == p).nonzero()[:, 0]
+        tm = trimesh.Trimesh(V.double().numpy(), faces_w[idx].numpy(), process=False)
+        trimesh.repair.fix_winding(tm)
+        new = torch.from_numpy(np.asarray(tm.faces, dtype=np.int64))
+        flipped = (_normals(V, new) * _normals(V, faces_w[idx])).sum(-1) < 0
+        report.rewound += 1
+        faces_w[idx[flipped]] = faces_w[idx[flipped]][:, [0, 2, 1]]
+        faces[idx[flipped]] = faces[idx[flipped]][:, [0, 2, 1]]
+    vol = signed_volumes(V, faces_w, part, int(closed.shape[0]))
+    inward = (closed & (vol < 0))[part]
+    faces_w[inward] = faces_w[inward][:, [0, 2, 1]]
+    faces[inward] = faces[inward][:, [0, 2, 1]]
+    return faces, faces_w
