@@ -34,7 +34,9 @@ def srgb_to_linear(x: torch.Tensor) -> torch.Tensor:
 
 
 def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
-    """Linear values -> sRGB encoding, clamped to [0, 1] first, any shape."""
+    """Linear values -> sRGB encoding (IEC 61966-2-1), clamped to [0, 1] first, any shape: V = 12.92 L for
+    L ≤ 0.0031308, V = 1.055 L^(1/2.4) − 0.055 above. Differentiable: the power is taken of max(L, 0.0031308), so
+    its derivative stays finite on the linear segment."""
     x = torch.as_tensor(x).clamp(0, 1)
     return torch.where(x <= 0.0031308, x * 12.92, 1.055 * x.clamp_min(0.0031308) ** (1 / 2.4) - 0.055)
 

@@ -12,6 +12,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+# the sRGB transfer function of linear values clamped to [0, 1] (one copy, shared with the image writers)
+from ..imageio_utils import linear_to_srgb as srgb_encode
+
 # Rec. 709 / sRGB primaries: Y = 0.2126 R + 0.7152 G + 0.0722 B on linear RGB.
 REC709_LUMA = (0.2126, 0.7152, 0.0722)
 
@@ -75,17 +78,6 @@ def luminance(image: torch.Tensor) -> torch.Tensor:
         return image[..., 0]
     w = torch.tensor(REC709_LUMA, dtype=image.dtype, device=image.device)
     return image @ w
-
-
-def srgb_encode(linear: torch.Tensor) -> torch.Tensor:
-    """sRGB transfer function (IEC 61966-2-1) of linear values clamped to [0, 1]; returns values in [0, 1].
-
-    V = 12.92 L for L ≤ 0.0031308, V = 1.055 L^(1/2.4) − 0.055 above. Differentiable: the power is taken of
-    max(L, 0.0031308), so its derivative stays finite on the linear segment.
-    """
-    L = linear.clamp(0.0, 1.0)
-    power = 1.055 * L.clamp_min(0.0031308).pow(1.0 / 2.4) - 0.055
-    return torch.where(L <= 0.0031308, 12.92 * L, power)
 
 
 def to_gray8(image: torch.Tensor) -> np.ndarray:
