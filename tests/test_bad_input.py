@@ -407,3 +407,298 @@ def test_render_does_not_modify_inputs():
         assert leaf.grad is not None and torch.isfinite(leaf.grad).all()
     # a second render of the unchanged scene gives the same image: nothing hidden was mutated either
     assert torch.equal(ir.render(s, spp=2, seed=0, aovs=("depth", "mask")).image.detach(), out.image.detach())
+
+
+# ---- degenerate meshes: what is refused and what is legal --------------------------------------------------
+
+@pytest.mark.parametrize("vertices, faces", [
+    ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], [[0, 1, 2]]),                       # one point
+    ([[0, 0, 0], [1, 1, 1], [2, 2, 2]], [[0, 1, 2], [2, 1, 0]]),            # one line
+    ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 2, 2]]),            # repeated corners
+], ids=["coincident", "collinear", "repeated-corners"])
+def test_mesh_with_only_zero_area_faces_is_refused(vertices, faces):
+    with pytest.raises(ValueError, match="^faces: all 2? ?.*zero area"):
+        ir.Mesh(vertices, faces)
+
+
+def test_legal_degenerate_and_non_manifold_meshes_render():
+    """Some zero-area faces, a non-manifold edge (three faces on it, as where CAD parts meet), an open boundary
+    and unreferenced vertices are legal: the mesh renders."""
+    v = torch.tensor([[-1.0, -1, 0], [1, -1, 0], [0, 1, 0], [0, 0, 1], [0, 0, -1], [5, 5, 5], [2, 2, 2]])
+    faces = [[0, 1, 2], [0, 1, 3], [0, 1, 4], [0, 0, 2], [1, 2, 2]]
+    mesh = ir.Mesh(v, faces)
+    img = ir.render(ir.Scene([ir.Object(mesh)], [ir.PointLight((0, 0, 3), 5.0)], camera()), spp=2)
+    assert bool(torch.isfinite(img).all()) and float(img.max()) > 0
+
+
+def test_load_mesh_wraps_what_mesh_refuses_with_the_path(tmp_path):
+    flat = tmp_path / "line.obj"
+    flat.write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n")
+    with pytest.raises(ValueError, match=r"^path: '.*line\.obj': faces: all 1 faces have zero area"):
+        ir.load_mesh(flat)
+    far = tmp_path / "far.obj"
+    far.write_text("v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(ValueError, match=r"^path: '.*far\.obj': vertices: non-finite"):
+        ir.load_mesh(far)
+    good = tmp_path / "tri.obj"
+    good.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    for scale in (0.0, math.nan, math.inf, "2"):
+        with pytest.raises(ValueError, match="^scale"):
+            ir.load_mesh(good, scale=scale)
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply", "stl", "glb"])
+def test_load_mesh_truncated_file_names_the_path(tmp_path, fmt):
+    import trimesh
+
+    data = trimesh.creation.icosphere(2).export(file_type=fmt)
+    data = data.encode() if isinstance(data, str) else data
+    path = tmp_path / f"half.{fmt}"
+    path.write_bytes(data[:len(data) // 2])
+    try:
+        mesh = ir.load_mesh(path)  # a text format cut between lines is a smaller, valid mesh
+    except ValueError as exc:
+        assert str(exc).startswith("path: ") and str(path) in str(exc) and "\n" not in str(exc)
+    else:
+        assert 0 < mesh.num_faces < 320
+
+
+# ---- JSON edge cases ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, match", [
+    ('{"fx": 10, "fy": 10, "cx": 8, "cy": 8, "width": NaN, "height": 16}', r"^camera\.width"),
+    ('{"fx": 10, "fy": 10, "cx": 8, "cy": 8, "width": Infinity, "height": 16}', r"^camera\.width"),
+    ('{"fx": 1e39, "fy": 10, "cx": 8, "cy": 8, "width": 16, "height": 16}', r"^camera\.fx"),
+    ('{"fx": 10, "fy": 10, "cx": 8, "cy": 8, "width": 16, "height": 16, "extrinsics": "eye"}',
+     r"^camera\.extrinsics"),
+    ('[]', r"^camera: .*empty list"),
+    ('[' * 50000 + ']' * 50000, r"^camera: .*nested too deeply"),
+], ids=["width-nan", "width-inf", "fx-overflow", "extrinsics-string", "empty-list", "deep"])
+def test_camera_json_edge_cases(tmp_path, text, match):
+    path = tmp_path / "camera.json"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        ir.Camera.load(path)
+
+
+def test_json_unknown_keys_warn_and_are_ignored():
+    with pytest.warns(UserWarning, match=r"^camera: ignoring unknown keys \['distortion'\]"):
+        ir.Camera.from_json({**GOOD_CAMERA, "distortion": [0.1, 0.0]})
+    with pytest.warns(UserWarning, match=r"^init: ignoring unknown keys \['q'\]"):
+        ir.Pose.from_json({"R": EYE3, "t": [0, 0, 1], "q": 1}, "init")
+    from invrender.tasks.pose_cli import parse_light
+
+    with pytest.warns(UserWarning, match=r"^light: ignoring unknown keys \['intensty'\]"):
+        parse_light({"type": "point", "position": [0, 0, 1], "intensty": 3})
+
+
+def test_pose_json_must_be_one_pose():
+    with pytest.raises(ValueError, match=r"^pose\.R: expected one 3x3"):
+        ir.Pose.from_json({"R": [EYE3, EYE3], "t": [0, 0, 1]})
+    with pytest.raises(ValueError, match=r"^pose\.t: expected one vector"):
+        ir.Pose.from_json({"R": EYE3, "t": [[0, 0, 1]]})
+    with pytest.raises(ValueError, match=r"^pose\.t: holds numbers beyond float32"):
+        ir.Pose.from_json({"R": EYE3, "t": [0, 0, 10**400]})
+
+
+@pytest.mark.parametrize("data, match", [
+    ({"type": ["point"], "position": [0, 0, 1]}, r"^light\.type"),
+    ([[{"type": "point", "position": [0, 0, 1]}]], r"^light: .*list inside the list"),
+    ([{"type": "point", "position": [0, 0, 1]}, {"type": "point"}], r"^light\[1\]: a point light needs"),
+    ({"type": "point", "position": [0, 0, 1], "intensity": [[[1.0, 1.0, 1.0]]]}, r"^light\.intensity"),
+    ({"type": "directional", "direction": [1e-20, 0, 0]}, r"^light\.direction: .*non-zero"),
+    ({"type": "environment", "radiance": -1}, r"^light\.radiance: must be >= 0"),
+], ids=["type-list", "nested-list", "second-light", "intensity-texture", "direction-tiny", "radiance-negative"])
+def test_light_json_rejects(data, match):
+    from invrender.tasks.pose_cli import parse_light
+
+    with pytest.raises(ValueError, match=match):
+        parse_light(data)
+
+
+# ---- materials, objects, scenes, rotations -----------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"roughness": [0.5, 0.5]}, "^roughness"),
+    ({"roughness": 0.0}, "^roughness"),
+    ({"roughness": torch.rand(4, 4, 3)}, "^roughness"),
+    ({"metallic": 1.5}, "^metallic"),
+    ({"specular": 13.0}, "^specular"),
+    ({"base_color": 1.5}, "^base_color"),
+], ids=["roughness-2", "roughness-0", "roughness-rgb-texture", "metallic", "specular", "base-color"])
+def test_microfacet_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ir.Microfacet(**kwargs)
+
+
+def test_texture_needs_uv():
+    with pytest.raises(ValueError, match="^material: its albedo texture needs a mesh with uv"):
+        ir.Object(quad(), ir.Diffuse(torch.rand(4, 4, 3)))
+    with pytest.raises(ValueError, match="^material: its roughness texture"):
+        ir.Object(quad(), ir.Microfacet(0.5, roughness=torch.rand(4, 4, 1) * 0.5 + 0.5))
+
+
+def test_point_and_sun_light_take_no_texture():
+    with pytest.raises(ValueError, match="^intensity"):
+        ir.PointLight((0, 0, 1), torch.rand(2, 2, 3))
+    with pytest.raises(ValueError, match="^irradiance"):
+        ir.DirectionalLight((0, 0, -1), torch.rand(2, 2, 3))
+
+
+@pytest.mark.parametrize("args, match", [
+    ((None, [], camera()), "^objects"),
+    (([ir.Object(quad())], None, camera()), "^lights"),
+    (([ir.Object(quad())], [], ir.Object(quad())), "^camera"),
+    (([ir.Object(quad())], [], None), "^camera"),
+], ids=["objects-none", "lights-none", "camera-object", "camera-none"])
+def test_scene_rejects_non_lists(args, match):
+    with pytest.raises(ValueError, match=match):
+        ir.Scene(*args)
+
+
+def test_rotation_param_shape():
+    with pytest.raises(ValueError, match="^param"):
+        ir.Rotation("axis_angle", torch.zeros(4))
+    with pytest.raises(ValueError, match="^param"):
+        ir.Rotation("matrix", [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+
+
+def test_look_at_overflow():
+    with pytest.raises(ValueError, match="^fov_y_deg: .*too narrow"):
+        ir.Camera.look_at((0, 0, 3), (0, 0, 0), fov_y_deg=1e-300)
+    with pytest.raises(ValueError, match="^eye: too far"):
+        ir.Camera.look_at((3e38, 3e38, 3e38), (0, 0, 0), up=(0, 0, 1))
+    with pytest.raises(ValueError, match="^width"):
+        ir.Camera.look_at((0, 0, 3), (0, 0, 0), width="256")
+    with pytest.raises(ValueError, match="^fov_y_deg"):
+        ir.Camera.look_at((0, 0, 3), (0, 0, 0), fov_y_deg="40")
+    with pytest.raises(ValueError, match="^near"):
+        ir.Camera(10.0, 10.0, 4.0, 4.0, 8, 8, near=math.inf)
+
+
+def test_gradcheck_rejects_bad_steps():
+    for step in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="^step"):
+            ir.gradcheck(scene(), "objects.0.pose.translation", spp=1, step=step)
+    with pytest.raises(ValueError, match="^seeds"):
+        ir.gradcheck(scene(), "objects.0.pose.translation", spp=1, seeds=2.5)
+
+
+# ---- memory: absurd sizes are refused with the figure, before any allocation --------------------------------
+
+def test_render_memory_refused_with_the_figure():
+    from invrender.scene.checks import check_render_memory
+
+    big = ir.Scene([ir.Object(quad())], [ir.PointLight((0, 0, 3), 5.0)], camera(100000, 100000))
+    with pytest.raises(ValueError, match=r"^camera: 100000x100000 pixels at 16 spp needs ~[\d,]+ GiB, more than "
+                                         r"the 8 GiB available"):
+        check_render_memory(big, 16, available=8 << 30)
+    with pytest.raises(ValueError, match=r"^spp: 8x8 pixels at 10000000000 spp needs ~[\d.,]+ GiB"):
+        check_render_memory(scene(), 10**10, available=8 << 30)
+    assert check_render_memory(scene(), 16, available=8 << 30) < 1 << 30   # a small render passes
+
+
+def test_render_memory_model_grows_with_what_is_kept():
+    from invrender.scene.checks import render_memory_bytes
+
+    base = render_memory_bytes(1, 512, 512, 16)
+    assert render_memory_bytes(1, 512, 512, 64) > base                      # the replay record per sample
+    assert render_memory_bytes(2, 512, 512, 16) > base                      # views
+    assert render_memory_bytes(1, 512, 512, 16, lights=8) > base            # a visibility flag per light
+    assert render_memory_bytes(1, 512, 512, 16, aovs=("normal",)) > base
+    assert render_memory_bytes(1, 512, 512, 16, grad=True) > 10 * base      # a backward chunk's graph
+    # the model against the peak resident size measured (forward, 1024^2 at 16 spp, one light: 177 MiB)
+    assert 150 << 20 < render_memory_bytes(1, 1024, 1024, 16) < 210 << 20
+
+
+def test_memory_check_can_be_switched_off(monkeypatch):
+    from invrender.scene.checks import check_render_memory
+
+    monkeypatch.setenv("INVRENDER_MEMORY_CHECK", "0")
+    big = ir.Scene([ir.Object(quad())], [ir.PointLight((0, 0, 3), 5.0)], camera(100000, 100000))
+    assert check_render_memory(big, 16, available=1) > 1 << 39
+
+
+def test_available_memory_from_meminfo_cgroup_and_sysconf(tmp_path):
+    from invrender.scene.checks import available_memory_bytes
+
+    meminfo = tmp_path / "meminfo"
+    meminfo.write_text("MemTotal:       32000000 kB\nMemFree:  1000 kB\nMemAvailable:   2000000 kB\n")
+    none = tmp_path / "no-cgroup"
+    assert available_memory_bytes(meminfo, none) == 2000000 * 1024
+    cgroup = tmp_path / "cgroup"
+    cgroup.mkdir()
+    (cgroup / "memory.max").write_text("1073741824\n")
+    (cgroup / "memory.current").write_text("536870912\n")
+    assert available_memory_bytes(meminfo, cgroup) == 536870912             # the cgroup leaves less
+    (cgroup / "memory.max").write_text("max\n")
+    assert available_memory_bytes(meminfo, cgroup) == 2000000 * 1024
+    fallback = available_memory_bytes(tmp_path / "missing", none)          # os.sysconf's free pages
+    assert fallback is None or fallback > 0
+    assert (available_memory_bytes() or 1) > 0
+
+
+# ---- legal but suspicious scenes: a warning, not a silent black image ---------------------------------------
+
+def sphere_scene(eye=(0, 0, 4), light=(0, 2, 4), target=(0, 0, 0), **kw):
+    from invrender.models.primitives import icosphere
+
+    cam = ir.Camera.look_at(eye, target, (0, 1, 0), 50.0, 8, 8)
+    return ir.Scene([ir.Object(icosphere(2, 1.0), **kw)], [ir.PointLight(light, 5.0)], cam)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"eye": (0, 0, 0.3), "target": (0, 0, -1)}, r"^camera: the camera centre lies inside object 0"),
+    ({"light": (0.2, 0, 0)}, r"^lights\[0\]: the point light lies inside object 0"),
+    ({"target": (0, 0, 8)}, r"^camera: sees no object"),
+    ({"eye": (0, 0, 4), "target": (40, 0, 4)}, r"^camera: sees no object"),
+], ids=["camera-inside", "light-inside", "looking-away", "looking-aside"])
+def test_suspicious_scenes_warn(kwargs, match):
+    with pytest.warns(UserWarning, match=match):
+        s = sphere_scene(**kwargs)
+    assert bool(torch.isfinite(ir.render(s, spp=1)).all())                  # legal: it renders
+
+
+def test_no_light_and_blind_views_warn():
+    with pytest.warns(UserWarning, match="^lights: the scene has no light"):
+        ir.Scene([ir.Object(quad())], [], camera())
+    t = torch.tensor([[0.0, 0, 0], [0, 0, 10], [0, 0, 0]])                # view 1 puts the quad behind the camera
+    with pytest.warns(UserWarning, match=r"^camera: views \[1\] of 3 see no object"):
+        ir.Scene([ir.Object(quad(), pose=ir.Pose(translation=t))], [ir.PointLight((0, 0, 3), 5.0)], camera())
+
+
+def test_ordinary_scenes_do_not_warn():
+    import warnings
+
+    from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = sphere_scene()
+        s.with_pose(0, ir.Pose(translation=[0.0, 0.0, 100.0]))             # with_pose does not check
+        for make in (satellite_on_backdrop, sphere_on_backdrop):
+            assert make(16, 16).warnings() == []
+        # an open surface never counts as enclosing: a camera right above the quad
+        ir.Scene([ir.Object(quad())], [ir.PointLight((0, 0, 0.01), 1.0)], camera())
+
+
+def test_cli_prints_warnings_on_one_line(tmp_path, capsys):
+    import warnings
+
+    from invrender.cli import main
+
+    (tmp_path / "tri.obj").write_text("v -1 -1 0\nv 1 -1 0\nv 0 1 0\nf 1 2 3\n")
+    (tmp_path / "camera.json").write_text(json.dumps({**GOOD_CAMERA, "lens": "fisheye"}))
+    (tmp_path / "light.json").write_text(json.dumps({"type": "point", "position": [0, 0, 0.5]}))
+    (tmp_path / "pose.json").write_text(json.dumps({"R": EYE3, "t": [0, 0, -3]}))  # behind the camera
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        code = main(["render", "--mesh", str(tmp_path / "tri.obj"), "--camera", str(tmp_path / "camera.json"),
+                     "--light", str(tmp_path / "light.json"), "--pose", str(tmp_path / "pose.json"),
+                     "--spp", "1", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 0
+    assert err == ["invrender render: warning: camera: ignoring unknown keys ['lens'] (expected fx, fy, cx, cy, "
+                   "width, height, extrinsics)",
+                   "invrender render: warning: camera: sees no object (every object's bounding box lies behind the "
+                   "camera or beside the image); the image will show only the background"], err

@@ -15,12 +15,13 @@ from .imageio_utils import check_out_dir, write_json, write_npy, write_png
 from .models.scenes import satellite_on_backdrop, sphere_on_backdrop
 from .render.render import AOVS, render
 from .scene.camera import Camera
+from .scene.checks import check_render_memory, one_line
 from .scene.material import Diffuse
 from .scene.mesh import load_mesh
 from .scene.pose import Pose
 from .scene.scene import Object, Scene
 from .tasks.demo import add_demo_arguments, run_demo
-from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, parse_light, run_pose
+from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, parse_light, run_pose, warnings_on_one_line
 
 BUILTIN = {"sphere": sphere_on_backdrop, "satellite": satellite_on_backdrop}
 
@@ -40,22 +41,35 @@ def _scene_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def scene_from_args(args: argparse.Namespace) -> Scene:
-    """A built-in scene, or the one the --mesh/--camera/--light/--pose/--albedo files describe."""
+    """A built-in scene, or the one the --mesh/--camera/--light/--pose/--albedo files describe; bad input raises
+    ValueError naming the option."""
+    if args.spp < 1:
+        raise ValueError(f"spp: expected a positive integer, got {args.spp}")
+    if args.seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {args.seed}")
     if args.mesh is None:
         if args.scene not in BUILTIN:
             raise ValueError(f"scene: expected one of {sorted(BUILTIN)}, got {args.scene!r}")
+        if args.size < 1:
+            raise ValueError(f"size: expected a positive number of pixels, got {args.size}")
         return BUILTIN[args.scene](args.size, args.size)
     if args.camera is None or args.light is None:
         raise ValueError("camera, light: --mesh needs --camera and --light JSON files")
+    albedo = parse_albedo(args.albedo)
     camera = Camera.load(args.camera)
     lights = parse_light(_read_json(args.light, "light"))
     pose = Pose.from_json(_read_json(args.pose, "pose")) if args.pose else Pose()
-    return Scene([Object(load_mesh(args.mesh), Diffuse(parse_albedo(args.albedo)), pose)], lights, camera)
+    try:
+        mesh = load_mesh(args.mesh)
+    except ValueError as exc:
+        raise ValueError(f"mesh: {exc}") from None
+    return Scene([Object(mesh, Diffuse(albedo), pose)], lights, camera)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     scene = scene_from_args(args)
     aovs = tuple(a for a in str(args.aovs).split(",") if a)
+    check_render_memory(scene, args.spp, aovs or ("mask",))
     t0 = time.perf_counter()
     out = render(scene, spp=args.spp, seed=args.seed, aovs=aovs or ("mask",))
     seconds = time.perf_counter() - t0
@@ -83,6 +97,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def cmd_gradcheck(args: argparse.Namespace) -> int:
     scene = scene_from_args(args)
+    check_render_memory(scene, args.spp, grad=True)
     result = gradcheck(scene, args.parameter, spp=args.spp, seeds=args.seeds, step=args.step, out=args.out)
     print(result)
     print(f"report: {args.out}/gradcheck.json, {args.out}/gradcheck.png")
@@ -133,13 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        if getattr(args, "out", None) is not None:  # refuse an unwritable or full output folder before the work
-            check_out_dir(args.out, "--out")
-        return int(args.func(args))
-    except ValueError as exc:  # bad input: one clear line, no traceback
-        print(f"invrender {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    with warnings_on_one_line(f"invrender {args.command}"):
+        try:
+            if getattr(args, "out", None) is not None:  # refuse an unwritable or full output folder before the work
+                check_out_dir(args.out, "--out")
+            return int(args.func(args))
+        except ValueError as exc:  # bad input: one clear line, no traceback
+            print(f"invrender {args.command}: error: {one_line(exc, 2000)}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

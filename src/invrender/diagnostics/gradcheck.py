@@ -16,6 +16,7 @@ import torch
 
 from ..render.derivatives import render_derivatives
 from ..render.render import render
+from ..scene.checks import as_real
 from ..scene.scene import Scene
 
 
@@ -81,8 +82,10 @@ def gradcheck(scene: Scene, parameter: str, integrator: str = "direct", spp: int
     params = scene.parameters()
     if parameter not in params:
         raise ValueError(f"parameter: {parameter!r} is not a scene parameter; expected one of {sorted(params)}")
-    if seeds < 2:
-        raise ValueError(f"seeds: expected at least 2 (the standard error needs them), got {seeds}")
+    if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 2:
+        raise ValueError(f"seeds: expected an integer >= 2 (the standard error needs them), got {seeds!r}")
+    if step is not None and not as_real(step, "step") > 0:
+        raise ValueError(f"step: expected a finite step > 0, got {step!r}")
     theta = params[parameter]
     if theta.numel() > 64:
         raise ValueError(f"parameter: {parameter!r} has {theta.numel()} entries; gradcheck checks at most 64 "

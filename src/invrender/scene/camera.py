@@ -5,7 +5,6 @@ Intrinsics K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels; extrinsics [4, 4
 
 from __future__ import annotations
 
-import json
 import math
 import numbers
 from collections.abc import Sequence
@@ -13,7 +12,9 @@ from pathlib import Path
 
 import torch
 
-from .checks import TensorLike, as_tensor
+from .checks import FLOAT32_MAX, TensorLike, as_real, as_tensor, read_json, warn_unknown_keys
+
+JSON_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 
 
 class Camera:
@@ -25,10 +26,7 @@ class Camera:
 
     def __init__(self, fx: TensorLike, fy: TensorLike, cx: TensorLike, cy: TensorLike, width: int, height: int,
                  extrinsics: TensorLike | None = None, near: float = 1e-4):
-        for name, v in (("width", width), ("height", height)):
-            if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v <= 0:
-                raise ValueError(f"{name}: expected a positive integer number of pixels, got {v!r}")
-        width, height = int(width), int(height)
+        width, height = _pixels(width, "width"), _pixels(height, "height")
         self.fx = as_tensor(fx, "fx", positive=True)
         self.fy = as_tensor(fy, "fy", positive=True)
         self.cx = as_tensor(cx, "cx")
@@ -50,9 +48,10 @@ class Camera:
                                                                                dtype=torch.float64)).abs().max() > 1e-6:
                 raise ValueError("extrinsics: expected a rigid world-to-camera transform [[R, t], [0, 0, 0, 1]] "
                                  f"with orthonormal R (|R^T R - I| = {float(err):.2e})")
+        near = as_real(near, "near")
         if not near > 0:
             raise ValueError(f"near: expected > 0, got {near}")
-        self.near = float(near)
+        self.near = near
 
     # ---- construction -------------------------------------------------------------------------------------
     @staticmethod
@@ -60,10 +59,11 @@ class Camera:
                 fov_y_deg: float = 40.0, width: int = 256, height: int = 256) -> Camera:
         """Camera at `eye` looking at `target`; `up` is the world direction seen as up in the image.
         fov_y_deg: vertical field of view in degrees; the principal point is the image centre."""
+        width, height = _pixels(width, "width"), _pixels(height, "height")
         e = as_tensor(eye, "eye", (3,)).double()
         g = as_tensor(target, "target", (3,)).double()
         u = as_tensor(up, "up", (3,)).double()
-        if not 0 < fov_y_deg < 180:
+        if not 0 < as_real(fov_y_deg, "fov_y_deg") < 180:
             raise ValueError(f"fov_y_deg: expected a field of view in (0, 180) degrees, got {fov_y_deg}")
         z = g - e
         if z.norm() < 1e-12:
@@ -78,7 +78,11 @@ class Camera:
         E = torch.eye(4, dtype=torch.float64)
         E[:3, :3] = R
         E[:3, 3] = -R @ e
-        fy = 0.5 * height / math.tan(math.radians(fov_y_deg) / 2)
+        if not bool(torch.isfinite(E.float()).all()):
+            raise ValueError(f"eye: too far from the origin for float32 extrinsics, got {e.tolist()}")
+        fy = 0.5 * height / math.tan(math.radians(fov_y_deg) / 2)  # f = (H / 2) / tan(fov / 2)
+        if not fy < FLOAT32_MAX:
+            raise ValueError(f"fov_y_deg: {fov_y_deg} degrees is too narrow (the focal length overflows float32)")
         return Camera(fy, fy, width / 2, height / 2, width, height, E.float())
 
     # ---- geometry -----------------------------------------------------------------------------------------
@@ -137,15 +141,20 @@ class Camera:
 
     @staticmethod
     def from_json(data: dict, name: str = "camera") -> Camera:
+        """Camera JSON (DESIGN): {"fx", "fy", "cx", "cy", "width", "height"} plus an optional "extrinsics"
+        (4x4, world-to-camera). Bad values raise ValueError naming the field ("camera.fx: ..."); unknown keys
+        are ignored with a warning."""
         if not isinstance(data, dict):
             raise ValueError(f"{name}: expected a JSON object with fx, fy, cx, cy, width, height")
-        missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
+        missing = [k for k in JSON_KEYS if k not in data]
         if missing:
             raise ValueError(f"{name}: missing keys {missing}")
+        warn_unknown_keys(data, (*JSON_KEYS, "extrinsics"), name)
         size = {}
         for k in ("width", "height"):
             v = data[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or float(v) != int(v):
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or float(v) != int(v)):
                 raise ValueError(f"{name}.{k}: expected a positive integer number of pixels, got {v!r}")
             size[k] = int(v)
         try:
@@ -156,15 +165,22 @@ class Camera:
 
     @staticmethod
     def load(path: str | Path) -> Camera | list[Camera]:
-        """Read a camera JSON file (one object, or a list of them)."""
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"camera: cannot read camera JSON {str(path)!r}: {exc}") from None
+        """Read a camera JSON file (one object, or a list of them); problems raise ValueError naming the
+        camera ("camera: ...", "camera[2].fx: ...")."""
+        data = read_json(path, "camera")
         if isinstance(data, list):
+            if not data:
+                raise ValueError(f"camera: the file {str(path)!r} holds an empty list")
             return [Camera.from_json(d, f"camera[{i}]") for i, d in enumerate(data)]
         return Camera.from_json(data)
 
     def __repr__(self) -> str:
         return (f"Camera(fx={float(self.fx):.3f}, fy={float(self.fy):.3f}, cx={float(self.cx):.2f}, "
                 f"cy={float(self.cy):.2f}, {self.width}x{self.height})")
+
+
+def _pixels(value, name: str) -> int:
+    """An image size: a positive integer (bools refused), else ValueError(name: ...)."""
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value <= 0:
+        raise ValueError(f"{name}: expected a positive integer number of pixels, got {value!r:.60}")
+    return int(value)

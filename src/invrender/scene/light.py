@@ -16,7 +16,7 @@ class PointLight:
         self.position = as_tensor(position, "position", (3,))
         if self.position.dim() != 1:
             raise ValueError(f"position: expected [3], got {list(self.position.shape)}")
-        self.intensity = as_rgb(intensity, "intensity")
+        self.intensity = as_rgb(intensity, "intensity", texture=False)
 
     def parameters(self) -> dict[str, torch.Tensor]:
         return {"position": self.position, "intensity": self.intensity}
@@ -28,9 +28,12 @@ class DirectionalLight:
 
     def __init__(self, direction: TensorLike, irradiance: TensorLike = 1.0):
         self.direction = as_tensor(direction, "direction", (3,))
-        if self.direction.dim() != 1 or float(self.direction.detach().norm()) < 1e-12:
-            raise ValueError(f"direction: expected a non-zero vector [3], got {self.direction.detach().tolist()}")
-        self.irradiance = as_rgb(irradiance, "irradiance")
+        if self.direction.dim() != 1:
+            raise ValueError(f"direction: expected one vector [3], got shape {list(self.direction.shape)}")
+        if float(self.direction.detach().double().norm()) < 1e-12:
+            raise ValueError(f"direction: expected a non-zero vector [3] (norm >= 1e-12), "
+                             f"got {self.direction.detach().tolist()}")
+        self.irradiance = as_rgb(irradiance, "irradiance", texture=False)
 
     @property
     def unit_direction(self) -> torch.Tensor:

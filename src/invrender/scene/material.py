@@ -11,7 +11,9 @@ import math
 import torch
 
 from ..vecmath import dot, normalize
-from .checks import TensorLike, as_rgb, as_tensor
+from .checks import TensorLike, as_channel, as_rgb
+
+F0_PER_SPECULAR = 0.08  # dielectric F0 = 0.08 specular
 
 
 def sample_texture(tex: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
@@ -69,19 +71,20 @@ class Diffuse:
 class Microfacet:
     """GGX microfacet BRDF with a Lambertian base (a metallic-roughness model).
 
-    base_color [3] or texture, roughness alpha = roughness^2 in (0, 1], metallic in [0, 1],
-    specular: F0 = 0.08 * specular for dielectrics. f = (1 - metallic)(1 - F) base/pi + D G F / (4 cos_i cos_o),
+    base_color [3] or texture [H, W, 1|3] in [0, 1]; roughness (alpha = roughness^2) in (0, 1], metallic in [0, 1]
+    and specular in [0, 12.5] (F0 = 0.08 * specular <= 1 for dielectrics), each a number or a texture [H, W, 1].
+    f = (1 - metallic)(1 - F) base/pi + D G F / (4 cos_i cos_o),
     D the GGX normal distribution, G the separable Smith term, F Schlick's approximation.
     """
 
     def __init__(self, base_color: TensorLike = 0.5, roughness: TensorLike = 0.5, metallic: TensorLike = 0.0,
                  specular: TensorLike = 0.5, two_sided: bool = True):
         self.base_color = as_rgb(base_color, "base_color")
-        self.roughness = as_tensor(roughness, "roughness", positive=True)
-        self.metallic = as_tensor(metallic, "metallic", nonnegative=True)
-        self.specular = as_tensor(specular, "specular", nonnegative=True)
-        if bool((self.roughness.detach() > 1).any()) or bool((self.metallic.detach() > 1).any()):
-            raise ValueError("roughness and metallic: expected values in (0, 1] and [0, 1]")
+        if bool((self.base_color.detach() > 1).any()):
+            raise ValueError("base_color: expected reflectances in [0, 1], got values above 1")
+        self.roughness = as_channel(roughness, "roughness", 0.0, 1.0, low_open=True)
+        self.metallic = as_channel(metallic, "metallic", 0.0, 1.0)
+        self.specular = as_channel(specular, "specular", 0.0, 1.0 / F0_PER_SPECULAR)  # F0 <= 1
         self.two_sided = bool(two_sided)
 
     def parameters(self) -> dict[str, torch.Tensor]:
@@ -114,7 +117,7 @@ class Microfacet:
         def g1(c):
             return 2 * c / (c + torch.sqrt(a2 + (1 - a2) * c * c))
 
-        F0 = (0.08 * spec) * (1 - metal) + base * metal
+        F0 = (F0_PER_SPECULAR * spec) * (1 - metal) + base * metal
         F = F0 + (1 - F0) * (1 - dot(wo, h)[:, None].clamp(0, 1)) ** 5
         specular = D * g1(ci) * g1(co) * F / (4 * ci * co)
         diffuse = (1 - metal) * (1 - F) * base / math.pi

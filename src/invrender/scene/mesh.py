@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checks import as_tensor
+from .checks import as_real, as_tensor, one_line
 
 _NORMAL_MODES = ("file", "smooth", "flat")
 MAX_EDGE_FACES = 4  # faces kept per edge (a non-manifold edge of more drops the rest)
@@ -22,6 +22,11 @@ class Mesh:
     normals [V, 3] or None (vertex shading normals; None or shading="flat" shades with face normals).
     shading: "smooth" interpolates vertex normals (computed from the faces when `normals` is None),
     "flat" uses face normals.
+
+    Legal: non-manifold edges (parts of a CAD assembly meeting along an edge), open boundaries, inconsistent
+    winding, unreferenced vertices and some zero-area faces (they render as nothing). Refused with a ValueError
+    naming the argument: NaN / infinite coordinates, face indices out of range, no faces, and a mesh whose every
+    face has zero area (repeated or collinear corners): it has no surface to render.
     """
 
     def __init__(self, vertices, faces, uv=None, normals=None, shading: str | None = None):
@@ -41,6 +46,9 @@ class Mesh:
             raise ValueError(f"faces: indices must lie in [0, {self.vertices.shape[0] - 1}], "
                              f"got [{int(f.min())}, {int(f.max())}]")
         self.faces = f
+        if not bool(_doubled_areas(self.vertices, f).gt(0).any()):
+            raise ValueError(f"faces: all {f.shape[0]} faces have zero area (repeated or collinear corners); "
+                             "the mesh has no surface to render")
         self.uv = None if uv is None else as_tensor(uv, "uv", (self.vertices.shape[0], 2))
         self.normals = None if normals is None else as_tensor(normals, "normals", (self.vertices.shape[0], 3))
         if shading is None:
@@ -123,6 +131,17 @@ class Mesh:
         return f"Mesh(V={self.vertices.shape[0]}, F={self.faces.shape[0]}, shading={self.shading!r})"
 
 
+def _doubled_areas(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Twice the area |(b - a) x (c - a)| [F] of each face, in float64, set to 0 below float32's resolution of
+    the mesh's size L (the bounding-box diagonal): below (eps_32 L)^2 a face is degenerate in the renderer's
+    float32 arithmetic."""
+    v = vertices.detach().double()
+    a, b, c = v[faces].unbind(1)
+    area2 = torch.linalg.cross(b - a, c - a).norm(dim=-1)
+    L = float((v.amax(0) - v.amin(0)).norm())
+    return torch.where(area2 > (torch.finfo(torch.float32).eps * L) ** 2, area2, torch.zeros_like(area2))
+
+
 def _weld_groups(vertices: torch.Tensor, rel_tol: float) -> torch.Tensor:
     """Group labels [V] joining vertices [V, 3] within rel_tol times the bounding-box diagonal of each other
     (transitively, as connected components of the 'close' relation)."""
@@ -151,21 +170,34 @@ def load_mesh(path: str | Path, normals: str = "file", scale: float = 1.0) -> Me
     normals: "file" uses the file's vertex normals when it has them (smooth shading) and face normals
     otherwise; "smooth" computes area-weighted vertex normals; "flat" shades with face normals.
     scale: multiplies the vertex positions (e.g. 1000 for a model in km rendered in metres).
+    Any problem with the file (missing, unreadable, corrupt, truncated, no triangles, or a mesh that `Mesh`
+    refuses) raises a one-line ValueError starting "path: " and naming the file.
     """
     import trimesh
 
     if normals not in _NORMAL_MODES:
         raise ValueError(f"normals: expected one of {_NORMAL_MODES}, got {normals!r}")
+    scale = as_real(scale, "scale")
+    if scale == 0:
+        raise ValueError("scale: expected a non-zero factor, got 0")
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"path: no such mesh file: {str(p)!r}")
     try:
         loaded = trimesh.load(str(p), process=False, maintain_order=True)
+        parts = _flatten(loaded)
     except Exception as exc:  # trimesh raises many types for corrupt files
-        raise ValueError(f"path: cannot read mesh {str(p)!r}: {exc}") from None
-    parts = _flatten(loaded)
+        raise ValueError(f"path: cannot read mesh {str(p)!r}: {one_line(exc)}") from None
     if not parts:
         raise ValueError(f"path: {str(p)!r} contains no triangles")
+    try:
+        return _mesh_from_parts(parts, normals, scale)
+    except ValueError as exc:
+        raise ValueError(f"path: {str(p)!r}: {one_line(exc)}") from None
+
+
+def _mesh_from_parts(parts: list[dict], normals: str, scale: float) -> Mesh:
+    """The Mesh of the flattened parts of a file (see load_mesh)."""
     verts, faces, uvs, vns = [], [], [], []
     offset = 0
     has_uv = all(m.get("uv") is not None for m in parts)
@@ -178,12 +210,13 @@ def load_mesh(path: str | Path, normals: str = "file", scale: float = 1.0) -> Me
             uvs.append(m["uv"])
         if has_n:
             vns.append(m["normals"])
-    V = torch.from_numpy(np.concatenate(verts).astype(np.float32) * np.float32(scale))
+    with np.errstate(over="ignore", invalid="ignore"):  # values beyond float32 become inf, refused below
+        V = torch.from_numpy((np.concatenate(verts) * scale).astype(np.float32))
+        UV = torch.from_numpy(np.concatenate(uvs).astype(np.float32)) if has_uv else None
+        N = torch.from_numpy(np.concatenate(vns).astype(np.float32)) if has_n else None
     F = torch.from_numpy(np.concatenate(faces).astype(np.int64))
-    UV = torch.from_numpy(np.concatenate(uvs).astype(np.float32)) if has_uv else None
-    N = torch.from_numpy(np.concatenate(vns).astype(np.float32)) if has_n else None
     if not bool(torch.isfinite(V).all()):
-        raise ValueError(f"path: {str(p)!r} has non-finite vertex coordinates")
+        raise ValueError("vertices: non-finite coordinates (NaN, infinite, or beyond float32's range)")
     if normals == "flat":
         return Mesh(V, F, UV, None, shading="flat")
     if normals == "smooth":

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from .checks import TensorLike, as_tensor
+from .checks import TensorLike, as_tensor, warn_unknown_keys
 
 _EPS = 1e-8
 
@@ -98,6 +98,7 @@ def gibbs_from_matrix(R: torch.Tensor) -> torch.Tensor:
 
 
 _KINDS = ("matrix", "quaternion", "axis_angle", "gibbs")
+_PARAM_SHAPES = {"matrix": (3, 3), "quaternion": (4,), "axis_angle": (3,), "gibbs": (3,)}
 
 
 class Rotation:
@@ -110,6 +111,11 @@ class Rotation:
     def __init__(self, kind: str, param: torch.Tensor):
         if kind not in _KINDS:
             raise ValueError(f"kind: expected one of {_KINDS}, got {kind!r}")
+        shape = _PARAM_SHAPES[kind]
+        if not isinstance(param, torch.Tensor) or tuple(param.shape[param.dim() - len(shape):]) != shape:
+            got = list(param.shape) if isinstance(param, torch.Tensor) else type(param).__name__
+            raise ValueError(f"param: a {kind} rotation takes a tensor [..., {', '.join(map(str, shape))}], "
+                             f"got {got}")
         self.kind = kind
         self.param = param
 
@@ -294,11 +300,18 @@ class Pose:
 
     @staticmethod
     def from_json(data: dict, name: str = "pose") -> Pose:
-        """{"R": [[3x3]], "t": [3]} (object-to-camera); R must be orthonormal."""
+        """{"R": [[3x3]], "t": [3]} (object-to-camera); R must be orthonormal with det +1. Bad values raise
+        ValueError naming the field ("pose.R: ..."); unknown keys are ignored with a warning."""
         if not isinstance(data, dict) or "R" not in data or "t" not in data:
-            raise ValueError(f"{name}: expected a JSON object with keys 'R' (3x3) and 't' (3), got {data!r:.80}")
+            got = f"keys {sorted(map(str, data))[:8]}" if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"{name}: expected a JSON object with keys 'R' (3x3) and 't' (3), got {got}")
+        warn_unknown_keys(data, ("R", "t"), name)
         R = as_tensor(data["R"], f"{name}.R", (3, 3))
         t = as_tensor(data["t"], f"{name}.t", (3,))
+        if R.dim() != 2:
+            raise ValueError(f"{name}.R: expected one 3x3 matrix, got shape {list(R.shape)}")
+        if t.dim() != 1:
+            raise ValueError(f"{name}.t: expected one vector [3], got shape {list(t.shape)}")
         try:
             rot = Rotation.from_matrix(R)
         except ValueError as exc:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
 
 from .camera import Camera
+from .checks import SceneWarning, box_corners, boxes_in_view, winding_number
 from .light import DirectionalLight, EnvironmentLight, PointLight
 from .material import Diffuse, Microfacet
 from .mesh import Mesh
@@ -14,6 +16,7 @@ from .pose import Pose
 
 Light = PointLight | DirectionalLight | EnvironmentLight
 Material = Diffuse | Microfacet
+INSIDE_WINDING = 0.75  # |winding number| above which a point counts as inside a mesh (1 inside a closed one)
 
 
 class Object:
@@ -30,6 +33,10 @@ class Object:
             pose = Pose()
         if not isinstance(pose, Pose):
             raise ValueError(f"pose: expected an ir.Pose, got {type(pose).__name__}")
+        textured = [k for k, v in material.parameters().items() if v.dim() == 3]
+        if textured and mesh.uv is None:
+            raise ValueError(f"material: its {', '.join(textured)} texture needs a mesh with uv coordinates, "
+                             "and the mesh has none")
         self.mesh, self.material, self.pose = mesh, material, pose
 
     def parameters(self) -> dict[str, torch.Tensor]:
@@ -40,19 +47,24 @@ class Object:
 
 
 class Scene:
-    """Objects, lights and one camera (or a list of cameras with the same image size: a multi-view batch)."""
+    """Objects, lights and one camera (or a list of cameras with the same image size: a multi-view batch).
 
-    def __init__(self, objects: Sequence[Object], lights: Sequence[Light], camera: Camera | Sequence[Camera]):
+    Legal but probably mistaken scenes render as asked, after a SceneWarning (with `check`, see `warnings`):
+    no light, a camera that sees no object or sits inside one, a point light inside an object.
+    """
+
+    def __init__(self, objects: Sequence[Object], lights: Sequence[Light], camera: Camera | Sequence[Camera],
+                 check: bool = True):
         if isinstance(objects, Object):
             raise ValueError("objects: expected a list of ir.Object, got a single ir.Object (wrap it in a list)")
-        self.objects = list(objects)
+        self.objects = _as_list(objects, "objects")
         if not self.objects or not all(isinstance(o, Object) for o in self.objects):
             raise ValueError("objects: expected a non-empty list of ir.Object")
-        self.lights = list(lights)
+        self.lights = _as_list(lights, "lights")
         for i, light in enumerate(self.lights):
             if not isinstance(light, (PointLight, DirectionalLight, EnvironmentLight)):
                 raise ValueError(f"lights[{i}]: expected an ir light, got {type(light).__name__}")
-        cams = [camera] if isinstance(camera, Camera) else list(camera)
+        cams = [camera] if isinstance(camera, Camera) else _as_list(camera, "camera")
         if not cams or not all(isinstance(c, Camera) for c in cams):
             raise ValueError("camera: expected an ir.Camera or a non-empty list of them")
         if len({(c.width, c.height) for c in cams}) != 1:
@@ -60,6 +72,59 @@ class Scene:
         self.camera = camera
         self.cameras = cams
         _ = self.batch_size  # raises on batch sizes that do not match
+        if check:
+            for message in self.warnings():
+                warnings.warn(message, SceneWarning, stacklevel=2)
+
+    def warnings(self) -> list[str]:
+        """What makes this scene's image probably not the one meant, one line each naming the culprit:
+        - "lights": no light at all (the image is black; AOVs are unaffected);
+        - "camera" / "cameras": a view in which no object's bounding box reaches the image (behind the camera
+          or beside the field of view: the image shows only the background), or a camera centre inside an
+          object (|winding number| > INSIDE_WINDING: it sees the object's inside);
+        - "lights[j]": a point light inside an object (its light reaches none of the object's outside).
+        Inside-ness uses the generalised winding number, so a closed mesh is tested exactly and an open one
+        (a sheet, a panel) never counts; a shell whose every face is repeated with the opposite winding sums
+        to 0 and is not caught."""
+        out = []
+        if not self.lights:
+            out.append("lights: the scene has no light; the image will be black (AOVs are unaffected)")
+        B = self.batch_size
+        multi = not isinstance(self.camera, Camera)
+        cams = self.cameras if multi else [self.camera] * B
+        where = "cameras" if multi else "camera"
+        lo_hi = [box_corners(o.mesh.vertices)[[0, 7]] for o in self.objects]      # object-frame boxes
+        Rs, ts = zip(*[_pose_per_view(o.pose, B) for o in self.objects])           # [B, 3, 3], [B, 3]
+        boxes = [box_corners(lh) @ R.transpose(-1, -2) + t[:, None] for lh, R, t in zip(lo_hi, Rs, ts)]
+        blind = [b for b in range(B) if not any(bool(boxes_in_view(cams[b], X[b:b + 1])[0]) for X in boxes)]
+        if blind:
+            what = f"views {blind[:6]}{' ...' if len(blind) > 6 else ''} of {B} see" if B > 1 else "sees"
+            out.append(f"{where}: {what} no object (every object's bounding box lies behind the camera or beside "
+                       "the image); the image will show only the background")
+
+        def inside(point: torch.Tensor, b: int) -> tuple[int, float] | None:
+            for i, (o, lh) in enumerate(zip(self.objects, lo_hi)):
+                p = (point - ts[i][b]) @ Rs[i][b]                                    # X_o = R^T (X - t)
+                if bool(((p >= lh[0]) & (p <= lh[1])).all()):
+                    w = float(winding_number(o.mesh.vertices, o.mesh.faces, p[None])[0])
+                    if abs(w) > INSIDE_WINDING:
+                        return i, w
+            return None
+
+        for b in range(B):
+            hit = inside(cams[b].center.detach().double(), b)
+            if hit is not None:
+                view = f" of view {b}" if B > 1 else ""
+                out.append(f"{where}: the camera centre{view} lies inside object {hit[0]} (winding number "
+                           f"{hit[1]:.2f}); the image will show the object's inside")
+                break
+        for j, light in enumerate(self.lights):
+            if isinstance(light, PointLight):
+                hit = next((h for b in range(B) if (h := inside(light.position.detach().double(), b))), None)
+                if hit is not None:
+                    out.append(f"lights[{j}]: the point light lies inside object {hit[0]} (winding number "
+                               f"{hit[1]:.2f}); none of its light reaches the object's outside")
+        return out
 
     @property
     def batched(self) -> bool:
@@ -80,7 +145,7 @@ class Scene:
         objects = list(self.objects)
         obj = objects[index]
         objects[index] = Object(obj.mesh, obj.material, pose)
-        return Scene(objects, self.lights, self.camera)
+        return Scene(objects, self.lights, self.camera, check=False)
 
     def parameters(self) -> dict[str, torch.Tensor]:
         """Every differentiable tensor of the scene by name, e.g. "objects.0.pose.translation"."""
@@ -93,3 +158,17 @@ class Scene:
             prefix = "camera" if isinstance(self.camera, Camera) else f"cameras.{i}"
             out.update({f"{prefix}.{k}": getattr(c, k) for k in ("fx", "fy", "cx", "cy", "extrinsics")})
         return out
+
+
+def _pose_per_view(pose: Pose, views: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A pose's rotation [views, 3, 3] and translation [views, 3] (float64, detached), a single pose repeated."""
+    R = pose.R.detach().double()
+    t = pose.translation.detach().double()
+    return R.expand(views, 3, 3), t.expand(views, 3)
+
+
+def _as_list(items, name: str) -> list:
+    """list(items) for a list or tuple; anything else raises ValueError(name: ...)."""
+    if not isinstance(items, (list, tuple)):
+        raise ValueError(f"{name}: expected a list, got {type(items).__name__}")
+    return list(items)

@@ -12,8 +12,9 @@ poses), difference.png (|final − target| in false colour) and convergence.png 
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from ..backends.invrender_backend import InvrenderBackend
 from ..features import NAMES as FEATURE_NAMES
 from ..imageio_utils import check_out_dir, read_image, save_figure, srgb_to_linear, write_json, write_png
 from ..scene.camera import Camera
+from ..scene.checks import check_render_memory, one_line, read_json, warn_unknown_keys
 from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
 from ..scene.material import Diffuse
 from ..scene.mesh import Mesh, load_mesh
@@ -35,29 +37,31 @@ BACKENDS = ("invrender", "mitsuba")
 
 # ---- input files --------------------------------------------------------------------------------------------
 
-def _read_json(path: str | Path, name: str):
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{name}: cannot read JSON file {str(path)!r}: {exc}") from None
+_read_json = read_json  # the name cli.py imports
+LIGHT_KEYS = {"directional": ("direction", "irradiance"), "point": ("position", "intensity"),
+              "environment": ("radiance",)}  # per type: the required key, then the optional one
 
 
 def parse_light(data, name: str = "light") -> list:
     """Light JSON (DESIGN): {"type": "directional", "direction": [3], "irradiance": E}, {"type": "point",
-    "position": [3], "intensity": I}, {"type": "environment", "radiance": L}, or a list of these."""
+    "position": [3], "intensity": I}, {"type": "environment", "radiance": L}, or a list of these -> a list of
+    lights. Bad values raise ValueError naming the field ("light[1].intensity: ..."); unknown keys are ignored
+    with a warning."""
     if isinstance(data, list):
         if not data:
             raise ValueError(f"{name}: expected at least one light")
+        if any(isinstance(d, list) for d in data):
+            raise ValueError(f"{name}: expected a list of light objects, got a list inside the list")
         return [light for i, d in enumerate(data) for light in parse_light(d, f"{name}[{i}]")]
     if not isinstance(data, dict) or "type" not in data:
         raise ValueError(f"{name}: expected a JSON object with a 'type' (directional, point, environment)")
-    kind, keys = data["type"], {"directional": ("direction", "irradiance"), "point": ("position", "intensity"),
-                                "environment": ("radiance",)}
-    if kind not in keys:
-        raise ValueError(f"{name}.type: expected one of {sorted(keys)}, got {kind!r}")
-    missing = [k for k in keys[kind][:1] if k not in data]
+    kind = data["type"]
+    if not isinstance(kind, str) or kind not in LIGHT_KEYS:
+        raise ValueError(f"{name}.type: expected one of {sorted(LIGHT_KEYS)}, got {kind!r:.60}")
+    missing = [k for k in LIGHT_KEYS[kind][:1] if k not in data]
     if missing:
         raise ValueError(f"{name}: a {kind} light needs {missing}")
+    warn_unknown_keys(data, ("type", *LIGHT_KEYS[kind]), name)
     try:
         if kind == "directional":
             return [DirectionalLight(data["direction"], data.get("irradiance", 1.0))]
@@ -215,16 +219,22 @@ def _pyramid(text: str) -> tuple[int, ...]:
 def run_pose(args: argparse.Namespace) -> int:
     """Run `invrender pose` with parsed `args`; returns 0 (whether or not the solver converged, see
     result.json). Bad inputs raise ValueError naming the option."""
-    mesh, image, camera, init, lights, albedo, truth = load_inputs(args)
     if not isinstance(args.spp, int) or args.spp < 1:
         raise ValueError(f"spp: expected a positive integer, got {args.spp!r}")
     if not isinstance(args.max_iters, int) or args.max_iters < 0:
         raise ValueError(f"max_iters: expected an integer >= 0, got {args.max_iters!r}")
+    if args.total_iters is not None and args.total_iters < 0:
+        raise ValueError(f"total_iters: expected an integer >= 0, got {args.total_iters!r}")
+    if not isinstance(args.seed, int) or args.seed < 0:
+        raise ValueError(f"seed: expected a non-negative integer, got {args.seed!r}")
+    pyramid = _pyramid(args.pyramid)
+    mesh, image, camera, init, lights, albedo, truth = load_inputs(args)
     scene = Scene([Object(mesh, Diffuse(albedo), init)], lights, camera)
+    check_render_memory(scene, args.spp)  # one view: a lower bound of what the solver's batches need
     backend = make_backend(args.backend, scene, args.spp, args.seed)
     result = estimate_pose(backend, args.features, image, init, jacobian=args.jacobian, method=args.method,
                            max_iters=args.max_iters, total_iters=args.total_iters,
-                           design=args.design, pyramid=_pyramid(args.pyramid),
+                           design=args.design, pyramid=pyramid,
                            robust=args.robust,
                            truth=truth, progress=not args.quiet, camera=camera, mesh=mesh,
                            feature_options={"normalize": True} if getattr(args, "normalize", False) else None)
@@ -241,12 +251,25 @@ def main(argv: list[str] | None = None) -> int:
     """`python -m invrender.tasks.pose_cli ...`: run_pose, with bad input reported as an error (exit code 2)."""
     parser = add_pose_arguments(argparse.ArgumentParser(prog="invrender pose", description=__doc__.split("\n")[0]))
     args = parser.parse_args(argv)
-    try:
-        check_out_dir(args.out, "--out")
-        return run_pose(args)
-    except ValueError as exc:
-        print(f"invrender pose: error: {exc}", file=sys.stderr)
-        return 2
+    with warnings_on_one_line("invrender pose"):
+        try:
+            check_out_dir(args.out, "--out")
+            return run_pose(args)
+        except ValueError as exc:
+            print(f"invrender pose: error: {one_line(exc, 2000)}", file=sys.stderr)
+            return 2
+
+
+@contextlib.contextmanager
+def warnings_on_one_line(prog: str):
+    """Within: each warning shown goes to stderr as one line "prog: warning: message" (not Python's two lines
+    with the source file and the code that warned); the warning filters are left as they are."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{prog}: warning: {one_line(message, 2000)}", file=sys.stderr if file is None else file)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
 
 
 if __name__ == "__main__":
