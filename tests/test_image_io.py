@@ -42,11 +42,11 @@ def test_exr_lossy_compressions_decode_as_the_library_does(tmp_path, compression
     assert np.array_equal(read_image(tmp_path / "a.exr").numpy(), expected)
 
 
-def test_exr_write_roundtrip_zip_float(tmp_path):
+def test_exr_write_roundtrip_float(tmp_path):
     a = _values((6, 5, 4))
     write_exr(tmp_path / "rgba.exr", torch.from_numpy(a))
     header = OpenEXR.File(str(tmp_path / "rgba.exr"), header_only=True).header()
-    assert header["compression"] == OpenEXR.ZIP_COMPRESSION
+    assert header["compression"] == OpenEXR.NO_COMPRESSION
     assert sorted(c.name for c in header["channels"]) == ["A", "B", "G", "R"]
     assert np.array_equal(read_image(tmp_path / "rgba.exr").numpy(), a[..., :3])  # alpha dropped
     write_exr(tmp_path / "y.exr", torch.from_numpy(a[..., :1]))
