@@ -702,3 +702,16 @@ def test_cli_prints_warnings_on_one_line(tmp_path, capsys):
                    "width, height, extrinsics)",
                    "invrender render: warning: camera: sees no object (every object's bounding box lies behind the "
                    "camera or beside the image); the image will show only the background"], err
+
+
+def test_pose_init_filling_the_view_is_in_view():
+    """A close-up in which the object covers the whole image, every vertex outside it, is a legal start."""
+    from invrender.tasks.pose import check_in_view
+
+    cam = camera(16, 16)
+    big = 50 * quad().vertices.double()                                  # 100 m across, 3 m from the camera
+    check_in_view(ir.Pose(), cam, big)
+    with pytest.raises(ValueError, match="^init: .*behind"):
+        check_in_view(ir.Pose(translation=[0.0, 0.0, 10.0]), cam, big)
+    with pytest.raises(ValueError, match="^init: .*out of view"):
+        check_in_view(ir.Pose(translation=[500.0, 0.0, 0.0]), cam, big)

@@ -41,6 +41,7 @@ from ..optim import JacobianSource, RenderedProblem, pose_manifold, solve_coarse
 from ..optim.lm import METHODS
 from ..optim.robust import ROBUST_KINDS
 from ..scene.camera import Camera
+from ..scene.checks import box_corners, boxes_in_view
 from ..scene.mesh import Mesh
 from ..scene.pose import Pose, so3_log
 
@@ -108,21 +109,18 @@ def _camera_and_points(backend: RendererBackend, camera: Camera | None,
 
 
 def check_in_view(pose: Pose, camera: Camera, points: torch.Tensor, name: str = "init") -> None:
-    """Raise ValueError(name: ...) unless some of the object's points [V, 3] at `pose` lie in front of the
-    camera and project inside the image."""
-    X = points @ pose.R.detach().double().T + pose.translation.detach().double()
-    Xc = X @ camera.R.detach().double().T + camera.t.detach().double()
-    front = Xc[:, 2] > camera.near
-    if not bool(front.any()):
-        raise ValueError(f"{name}: the pose puts the model behind the camera (all vertices at depth <= 0); "
+    """Raise ValueError(name: ...) when the object's points [V, 3] at `pose` certainly do not appear in the image:
+    their bounding box lies behind the camera or projects beside the image (checks.boxes_in_view; an object
+    filling the whole view, every vertex outside the image, is in view)."""
+    corners = box_corners(points) @ pose.R.detach().double().T + pose.translation.detach().double()
+    if bool(boxes_in_view(camera, corners[None])[0]):
+        return
+    depth = (corners @ camera.R.detach().double().T + camera.t.detach().double())[:, 2]
+    if bool((depth <= camera.near).all()):
+        raise ValueError(f"{name}: the pose puts the model behind the camera (all of it at depth <= 0); "
                          f"t = {pose.translation.detach().tolist()}")
-    z = Xc[front, 2]
-    u = float(camera.fx) * Xc[front, 0] / z + float(camera.cx)
-    v = float(camera.fy) * Xc[front, 1] / z + float(camera.cy)
-    inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-    if not bool(inside.any()):
-        raise ValueError(f"{name}: the pose puts the model out of view (no vertex projects into the "
-                         f"{camera.width}x{camera.height} image); t = {pose.translation.detach().tolist()}")
+    raise ValueError(f"{name}: the pose puts the model out of view (it projects beside the "
+                     f"{camera.width}x{camera.height} image); t = {pose.translation.detach().tolist()}")
 
 
 def check_reference(image: torch.Tensor, backend: RendererBackend) -> torch.Tensor:
