@@ -79,7 +79,8 @@ class Mesh:
         the exporter leave a CAD model's copies a few ulps apart), and an edge's end points are the first vertex
         index of each point. A face coincident with
         an earlier one (CAD shells often repeat each face with the opposite winding to make it double-sided) is
-        the same surface and is left out of the adjacency. Cached: topology does not change."""
+        the same surface and is left out of the adjacency, as is a face collapsed by the welding (a sliver).
+        Cached: topology does not change."""
         return self._edge_topology()[0]
 
     def seams(self) -> torch.Tensor:
@@ -91,14 +92,31 @@ class Mesh:
         """faces [F, 3] with each vertex index replaced by the first index at the same position."""
         return self._edge_topology()[2]
 
+    def first_copies(self) -> torch.Tensor:
+        """int64 [F]: the first face with the same three welded vertices (the face itself unless it repeats an
+        earlier one; repeats are left out of `edges`)."""
+        return self._edge_topology()[3]
+
+    def repeated_faces(self) -> torch.Tensor:
+        """bool [F]: the face has the same three welded vertices as an earlier one."""
+        return self.first_copies() != torch.arange(self.num_faces)
+
+    def collapsed_faces(self) -> torch.Tensor:
+        """bool [F]: two of the face's corners weld into one point (no area at the weld tolerance; left out of
+        `edges`)."""
+        return self._edge_topology()[4]
+
     def _edge_topology(self):
-        """((edges, adjacency), seams, welded faces), built once (see `edges`)."""
+        """((edges, adjacency), seams, welded faces, first copies, collapsed faces), built once (see `edges`)."""
         if self._topology is None:
             F, V = self.faces.shape[0], int(self.vertices.shape[0])
             same_position = _weld_groups(self.vertices.detach(), WELD_TOL)
             faces_w = _first_of_group(same_position)[self.faces]                  # welded vertex indices
             _, same_face = torch.unique(faces_w.sort(1).values, dim=0, return_inverse=True)
-            kept = _first_of_group(same_face) == torch.arange(F)                # not a repeat of an earlier face
+            first_copy = _first_of_group(same_face)
+            collapsed = (faces_w[:, 0] == faces_w[:, 1]) | (faces_w[:, 1] == faces_w[:, 2]) | (
+                faces_w[:, 2] == faces_w[:, 0])                                 # two corners at one point
+            kept = (first_copy == torch.arange(F)) & ~collapsed                 # nor a repeat of an earlier face
             corners = [[0, 1], [1, 2], [2, 0]]
             e = torch.cat([faces_w[kept][:, c] for c in corners])
             e_orig = torch.cat([self.faces[kept][:, c] for c in corners])        # the same corners, unwelded
@@ -124,7 +142,7 @@ class Mesh:
                 if attr is not None:
                     jumps |= ((attr[o0] - attr[o1]).abs().amax(-1) > 1e-6).any(-1)  # at either end point
             seams = split & jumps
-            self._topology = ((edges, adj), seams, faces_w)
+            self._topology = ((edges, adj), seams, faces_w, first_copy, collapsed)
         return self._topology
 
     def __repr__(self) -> str:
