@@ -11,6 +11,7 @@ import torch
 
 from . import __version__
 from .diagnostics.gradcheck import gradcheck
+from .diagnostics.inspect import add_inspect_arguments, run_inspect
 from .imageio_utils import check_out_dir, write_json, write_npy, write_png
 from .models.scenes import satellite_on_backdrop, sphere_on_backdrop
 from .render.render import AOVS, render
@@ -143,6 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pose", help="estimate an object's pose from one image (Gauss-Newton / LM)")
     add_pose_arguments(p)
     p.set_defaults(func=run_pose)
+    p = sub.add_parser("inspect", help="what a mesh holds (parts, open / closed, duplicate and coplanar faces, "
+                       "self-intersections), what cleaning changes, and the edges that carry boundary terms")
+    add_inspect_arguments(p)
+    p.set_defaults(func=run_inspect)
     return parser
 
 
