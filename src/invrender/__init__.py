@@ -17,7 +17,8 @@ __all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", 
            "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]
 
 from .diagnostics.gradcheck import gradcheck  # noqa: E402
+from .diagnostics.inspect import inspect_mesh  # noqa: E402
 from .render.derivatives import render_derivatives  # noqa: E402
 from .render.render import forward_record, render  # noqa: E402
 
-__all__ += ["forward_record", "gradcheck", "render", "render_derivatives"]
+__all__ += ["forward_record", "gradcheck", "inspect_mesh", "render", "render_derivatives"]
