@@ -293,8 +293,7 @@ class MeshReport:
             f"  faces: {self.repeated_faces:,} repeated, {self.collapsed_faces:,} collapsed by welding",
             f"  coplanar overlapping faces of different parts: {_coplanar(c)}",
             f"  self-intersection segments: {self.self_intersections:,}",
-            f"cleaning: {r.united:,} of {r.closed:,} closed parts united ({r.rejected:,} refused by manifold3d, "
-            f"{r.rewound:,} re-wound), {r.needles:,} needles flipped; faces {r.faces_before:,} -> {r.faces_after:,}",
+            _cleaning(r),
             f"  left: {self.cleaned_boundary_edges:,} open boundary and {self.cleaned_non_manifold_edges:,} "
             f"non-manifold edges, coplanar overlaps {_coplanar(cc)}, {self.cleaned_self_intersections:,} "
             "self-intersection segments (sampled as intersection curves)",
@@ -304,6 +303,14 @@ class MeshReport:
             lines.append(f"view: edges carrying the camera's boundary term (visible/all): {kinds}")
         lines.append(f"({self.seconds:.1f} s)")
         return "\n".join(lines)
+
+
+def _cleaning(r: CleaningReport) -> str:
+    if r.closed < 2 and not (r.closed == 1 and r.repeated_faces):
+        return (f"cleaning: nothing to change ({_count(r.closed, 'closed part')}; it unites two or more, or drops "
+                "the repeated faces of one)")
+    return (f"cleaning: {r.united:,} of {r.closed:,} closed parts united ({r.rejected:,} refused by manifold3d, "
+            f"{r.rewound:,} re-wound), {r.needles:,} needles flipped; faces {r.faces_before:,} -> {r.faces_after:,}")
 
 
 def _coplanar(c: CoplanarOverlaps) -> str:
@@ -499,12 +506,11 @@ def edges_figure(mesh: Mesh, path: str | Path, camera: Camera | None = None, pos
         pixels = float((edges.p1 - edges.p0)[here & edges.visible].norm(dim=-1).sum())
         kinds[name] = {"segments": int(edges.segments[k]), "visible_segments": int(seen),
                        "visible_pixels": round(pixels, 1)}
-        for visible, width, alpha in ((False, 0.5, 0.25), (True, 1.0, 0.95)):
+        for visible, width, alpha in ((False, 0.6, 0.3), (True, 1.2, 0.95)):
             sel = here & (edges.visible == visible)
             if bool(sel.any()):
                 lines = torch.stack([edges.p0[sel], edges.p1[sel]], 1).numpy()
-                ax.add_collection(LineCollection(lines, colors=colour, linewidths=width * scale ** 0.5,
-                                                 alpha=alpha))
+                ax.add_collection(LineCollection(lines, colors=colour, linewidths=width, alpha=alpha))
         ax.plot([], [], color=colour, label=f"{name}: {seen:,} seen of {int(edges.segments[k]):,}")
     ax.set_xlim(0, W)
     ax.set_ylim(H, 0)
