@@ -177,7 +177,7 @@ def coplanar_overlaps(V: torch.Tensor, faces: torch.Tensor, part: torch.Tensor, 
     proper = (area2 > (tol * tol)).nonzero()[:, 0]                             # faces with a plane
     if proper.shape[0] < 2:
         return CoplanarOverlaps()
-    tri, part, face_id = tri[proper], part[proper], proper
+    tri, part = tri[proper], part[proper]
     n = n[proper] / area2[proper, None]
     c = tri.mean(1)
     R = float(tri.norm(dim=-1).amax())
@@ -190,7 +190,7 @@ def coplanar_overlaps(V: torch.Tensor, faces: torch.Tensor, part: torch.Tensor, 
     out = CoplanarOverlaps()
     if shared.numel() < 2:
         return out
-    tri, part, face_id, n, c, s, group = (t[shared] for t in (tri, part, face_id, n, c, s, group))
+    tri, part, n, c, s, group = (t[shared] for t in (tri, part, n, c, s, group))
     # one in-plane frame per plane, from its first face's oriented normal
     rep = torch.full((G,), shared.shape[0], dtype=torch.int64).scatter_reduce(
         0, group, torch.arange(shared.shape[0]), "amin")
