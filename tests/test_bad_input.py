@@ -598,6 +598,12 @@ def test_render_memory_refused_with_the_figure():
     assert check_render_memory(scene(), 16, available=8 << 30) < 1 << 30   # a small render passes
 
 
+def test_ir_render_refuses_an_absurd_size_before_allocating():
+    big = ir.Scene([ir.Object(quad())], [ir.PointLight((0, 0, 3), 5.0)], camera(100000, 100000))
+    with pytest.raises(ValueError, match=r"^camera: 100000x100000 pixels at 16 spp needs ~[\d,]+ GiB"):
+        ir.render(big, spp=16)
+
+
 def test_render_memory_model_grows_with_what_is_kept():
     from invrender.scene.checks import render_memory_bytes
 

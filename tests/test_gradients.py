@@ -14,7 +14,7 @@ import torch
 import invrender as ir
 from invrender.diagnostics.gradcheck import gradcheck
 from invrender.models import backdrop, box, icosphere
-from invrender.models.primitives import box_part, cylinder_part, merge, rotation, to_mesh, transform
+from invrender.models.primitives import box_part, cylinder_part, lathe_part, merge, rotation, to_mesh, transform
 from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
 
 H = 32
@@ -306,3 +306,58 @@ def test_part_poking_4_mm_out_of_a_plate():
     scene = ir.Scene([ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.7), ir.Pose(rot, torch.zeros(3)))],
                      [ir.DirectionalLight((0.3, 1.5, -1.0), 3.0)], camera)
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.01)
+
+
+# ---- CAD assemblies: the cleaned visible surface (scene/cleaning.py) -------------------------------------------
+
+def _assembly(mesh: ir.Mesh) -> ir.Scene:
+    """`mesh` turned and moved in front of a backdrop that catches its shadows, under a point light."""
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.5, -0.4, 0.2]))
+    objects = [ir.Object(mesh, ir.Diffuse(0.7), ir.Pose(rot, torch.tensor([0.1, 0.05, 1.0]))),
+               ir.Object(backdrop(12.0, -1.5), ir.Diffuse(0.8))]
+    return ir.Scene(objects, [ir.PointLight((2.5, 2.0, 5.0), 60.0)], _camera(64))
+
+
+def _pose_checks(scene: ir.Scene, seeds: int = 4) -> None:
+    _check(scene, "objects.0.pose.translation", seeds=seeds, step=0.02)
+    _check(scene, "objects.0.pose.rotation", seeds=seeds, step=0.01, visibility=False)
+
+
+def test_caps_flush_on_the_faces_of_a_box():
+    """A dish (a cone) whose base disk lies on the top face of a box and a boom whose end cap lies on a side face
+    (1e-7 off it: the boom is turned by 1.5708, not pi/2). As given: y +11.6 against FD -37.3; united by exact
+    booleans alone, x -81 against FD -37 (the cap 1e-7 off the face stays a second wall); united after inflating
+    the parts by CONTACT_TOL, the walls are gone."""
+    cone = lathe_part([0.35, 0.0], [0.0, 0.3], 16, cap_start=True)
+    boom = transform(cylinder_part(0.08, 0.6, 12), rotation("y", 1.5708), (0.8, 0.1, 0.0))
+    _pose_checks(_assembly(to_mesh(merge([box_part((1.0, 1.0, 0.6)), transform(cone, None, (0.1, 0.0, 0.3)),
+                                          boom]))))
+
+
+def test_coplanar_overlapping_faces_of_one_material():
+    """Two boxes of one object overlapping, their tops in one plane: the overlap's faces z-fight and their edges
+    inside the other box's face are no image edges; united, the top is one face region."""
+    parts = [box_part((1.0, 0.8, 0.4), (-0.2, 0, 0)), box_part((0.8, 0.5, 0.4), (0.3, 0.1, 0.0))]
+    _pose_checks(_assembly(to_mesh(merge(parts))))
+
+
+def test_rods_crossing_at_right_angles():
+    """Two eight-sided rods through each other at 90 degrees (the shallow crossing is the prism test above)."""
+    rod = cylinder_part(0.06, 1.6, 8)
+    parts = [transform(rod, rotation("x", 1.5708)), transform(rod, rotation("y", 1.5708), (0, 0, 0.03))]
+    _pose_checks(_assembly(to_mesh(merge(parts))), seeds=12)
+
+
+def test_double_sided_sheet_modelled_twice():
+    """A panel modelled as two coincident sheets of opposite winding (how CAD exporters make a sheet
+    double-sided): one surface, not two."""
+    q = torch.tensor([[-0.7, -0.5, 0], [0.7, -0.5, 0], [0.7, 0.5, 0], [-0.7, 0.5, 0]])
+    sheet = ir.Mesh(torch.cat([q, q]), torch.tensor([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]]), shading="flat")
+    _pose_checks(_assembly(sheet))
+
+
+def test_thin_wire_beside_a_box():
+    """A wire of 2 mm square section, 1.2 m long, a hundredth of a pixel wide: its two outlines' jumps cancel
+    but for its width."""
+    _pose_checks(_assembly(to_mesh(merge([box_part((0.8, 0.8, 0.8)), box_part((1.2, 0.002, 0.002),
+                                                                                   (0.2, 0.55, 0.3))]))))

@@ -152,7 +152,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
     sides, depth, shade_dir = [], [], {}
     K = F.shape[1]
-    offset = _shading_offset(world, F, implicit, s_e)[:, None]
+    offset = _shading_offset(world, V, faces, F, implicit, P0, P1, o, s_e)[:, None]
     for c in range(K):
         f = F[:, c].clamp_min(0)
         tri = V[faces[f]]
@@ -197,14 +197,33 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     return L_side[0] - L_side[1]
 
 
-def _shading_offset(world: World, F: torch.Tensor, implicit: torch.Tensor, s_e: torch.Tensor) -> torch.Tensor:
-    """How far [N] into its faces F [N, K] the sides of an edge's jump are shaded. On an open boundary (one
-    face) and on a curve where parts cross (`implicit` [N]), just past the edge: a sliver of shadow there is real
-    (the back sheet of a two-sheet panel lit in a strip narrower than the shadow rays' offset beside its outline;
-    the sliver a part poking 1-2 mm out of a dish casts beside itself). On a mesh edge of two or more faces, 4 ray
-    epsilons in: the forward pass's shadow rays leave a face eps along its normal, which at a concave crease
-    starts them behind the other face, a strip of false shadow along the crease that moves with it and whose far
-    boundary no estimator samples; shading past it counts the crease as if the strip were not there. (Every edge
-    shaded just past it was tried: the ISS's exact-Jacobian pose solves fell from 100 % to 80 %.)"""
-    crease = ((F >= 0).sum(-1) > 1) & ~implicit
-    return torch.where(crease, torch.full_like(s_e, 4 * world.ray_eps), DEPTH_TOL * s_e)
+def _shading_offset(world: World, V: torch.Tensor, faces: torch.Tensor, F: torch.Tensor, implicit: torch.Tensor,
+                    P0: torch.Tensor, P1: torch.Tensor, eye: torch.Tensor, s_e: torch.Tensor) -> torch.Tensor:
+    """How far [N] into its faces F [N, K] the sides of an edge's jump are shaded: just past the edge, except
+    beside a concave crease seen from inside its groove. There the forward pass's shadow rays, which leave a face
+    eps along its normal (towards the viewer), start behind the other face where they are closer to the crease
+    than eps cot(alpha) (alpha: the groove's opening angle, below 90 degrees): a strip of false shadow along the
+    crease, moving with it, whose far boundary no estimator samples. Such a crease is shaded past the strip
+    (1.5 eps cot(alpha), at most 16 eps). Anywhere else a sliver of shadow just past the edge is real (a part
+    poking a few millimetres out of a plate under a grazing light casts one beside itself), so the sides are
+    shaded just past it."""
+    past = DEPTH_TOL * s_e
+    crease = ((F >= 0).sum(-1) == 2) & ~implicit
+    if not bool(crease.any()):
+        return past
+    t = P1 - P0
+    t = t / t.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    u, n = [], []
+    for c in range(2):
+        tri = V[faces[F[:, c].clamp_min(0)]]
+        w = third_vertex(tri, P0, P1) - P0
+        w = w - dot(w, t)[:, None] * t                      # into face c, across the edge
+        u.append(w / w.norm(dim=-1, keepdim=True).clamp_min(1e-30))
+        n.append(torch.linalg.cross(t, u[c]))                # a normal of face c
+    cos_alpha = dot(u[0], u[1]).clamp(-1, 1)                 # the opening angle between the two faces
+    # inside the groove: the viewer lies on the other face's side of each face's plane
+    inside = [torch.sign(dot(n[c], eye - P0)) == torch.sign(dot(n[c], u[1 - c])) for c in range(2)]
+    groove = crease & inside[0] & inside[1] & (cos_alpha > 0)
+    cot = cos_alpha / (1 - cos_alpha ** 2).clamp_min(1e-12).sqrt()
+    strip = (1.5 * cot).clamp_max(16.0) * world.ray_eps
+    return torch.where(groove, torch.maximum(strip, past), past)

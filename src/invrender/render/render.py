@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..parallel import torch_serial
+from ..scene.checks import check_render_memory
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from . import grouping, raster
@@ -328,6 +329,8 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
         raise ValueError(f"boundary_samples: expected a non-negative integer, got {boundary_samples!r}")
     if chunk_size < 1024:
         raise ValueError(f"chunk_size: expected at least 1024 samples, got {chunk_size}")
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in scene.parameters().values())
+    check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size)  # refuse with the figure, before allocating
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
                      boundary_samples, bool(clean))
 

@@ -12,7 +12,8 @@ coplanar face, or sunk in its volume) carries a jump no image has.
    same three welded vertices): a double-sided shell is one surface;
 2. split the faces into parts (connected through shared edges) and find the closed ones: every edge shared by
    exactly two faces, wound consistently (re-wound otherwise) and turned outward (positive signed volume);
-3. replace the closed parts by their union, computed by manifold3d's exact booleans: a cap flush on a face,
+3. replace the closed parts by their union, computed by manifold3d's exact booleans on the parts inflated by
+   CONTACT_TOL of the model size (so that parts flush within that distance overlap): a cap flush on a face,
    a rod through a plate, two boxes sharing a plane become one solid whose edges are ordinary creases, and the
    faces and edges inside it are gone;
 4. keep the open parts (sheets, panels, wires modelled as strips) as they are: their crossings with the rest
@@ -21,8 +22,9 @@ coplanar face, or sunk in its volume) carries a jump no image has.
 The forward pass and the boundary terms both render the cleaned mesh, so the image and its gradient describe
 the same surface. Shading attributes ride along as vertex properties: smooth normals (the input's, or the
 area-weighted normals of the original mesh, so that shading is unchanged away from the new curves) and UVs,
-interpolated where the union cuts a face. Cleaning moves no vertex: every vertex of the result lies on the
-input surface, so it is for rigid objects (pose, camera, light gradients). A mesh whose vertices require
+interpolated where the union cuts a face. Cleaning moves the surface by at most CONTACT_TOL of the model size
+(1e-5: a tenth of a millimetre on a 10 m spacecraft), far below a pixel, but it is a new surface, not a function
+of the input vertices, so it is for rigid objects (pose, camera, light gradients). A mesh whose vertices require
 gradients is rendered as given (see `needs_cleaning`).
 """
 
@@ -35,6 +37,8 @@ import numpy as np
 import torch
 
 from .mesh import WELD_TOL, Mesh
+
+CONTACT_TOL = 1e-5  # closed parts this close (times the model size) touch: each is inflated by it before the union
 
 
 @dataclass
@@ -147,23 +151,46 @@ def _vertex_properties(mesh: Mesh) -> torch.Tensor:
     return torch.cat([c.detach().double() for c in cols], 1)
 
 
-def _manifold(props: torch.Tensor, faces: torch.Tensor, welded: torch.Tensor):
-    """A manifold3d solid from the faces [f, 3] (original vertex indices) of one part, with properties
-    [V, 3 + k] and welded vertex ids [V]: split copies of a point are merged through merge vectors, keeping
-    their own properties. None when manifold3d does not accept it."""
+def _manifold(props: torch.Tensor, faces: torch.Tensor, welded: torch.Tensor, inflate: float):
+    """A manifold3d solid from the faces [f, 3] (original vertex indices, wound outward) of one part, with
+    properties [V, 3 + k] and welded vertex ids [V]: split copies of a point are merged through merge vectors,
+    keeping their own properties. Each face plane moves `inflate` (scene units) outward, every point the
+    same for all its copies (see `_offset_directions`), so that parts flush against each other within that
+    distance overlap and unite
+    (an exact boolean keeps a cap 1e-7 off the face it sits on as a second wall). None when manifold3d does not
+    accept the part."""
     import manifold3d
 
     used, local = torch.unique(faces, return_inverse=True)
+    local = local.reshape(-1, 3)
     w = welded[used]
     first = torch.full((int(w.max()) + 1,), used.shape[0], dtype=torch.int64)
     first = first.scatter_reduce(0, w, torch.arange(used.shape[0]), reduce="amin")[w]
     split = first != torch.arange(used.shape[0])
-    mesh = manifold3d.Mesh64(vert_properties=np.ascontiguousarray(props[used].numpy()),
-                             tri_verts=np.ascontiguousarray(local.reshape(-1, 3).numpy().astype(np.uint64)),
+    X = props[used].clone()
+    X[:, :3] += inflate * _offset_directions(X[:, :3], first[local], first)
+    mesh = manifold3d.Mesh64(vert_properties=np.ascontiguousarray(X.numpy()),
+                             tri_verts=np.ascontiguousarray(local.numpy().astype(np.uint64)),
                              merge_from_vert=np.nonzero(split.numpy())[0].astype(np.uint64),
                              merge_to_vert=first[split].numpy().astype(np.uint64))
     solid = manifold3d.Manifold(mesh)
     return solid if solid.status() == manifold3d.Error.NoError and not solid.is_empty() else None
+
+
+def _offset_directions(X: torch.Tensor, faces: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+    """Displacements d [V, 3] per unit offset that move every face plane of faces [F, 3] (outward wound, corners
+    at their points' first copies `first` [V]) by 1 along its unit normal n: d solves n_i . d = 1 for the faces
+    i at the point in the least-squares, minimum-norm sense, (sum n_i n_i^T)^+ sum n_i; at a box corner d =
+    (1, 1, 1), on a flat fan d = n. Planes that coincide before the offset (two parts' tops) coincide after it,
+    which an offset along averaged vertex normals would not keep."""
+    tri = X[faces]
+    n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+    corner = faces.reshape(-1)
+    n3 = n.repeat_interleave(3, 0)
+    A = torch.zeros(X.shape[0], 3, 3, dtype=X.dtype).index_add(0, corner, n3[:, :, None] * n3[:, None, :])
+    b = torch.zeros(X.shape[0], 3, dtype=X.dtype).index_add(0, corner, n3)
+    d = (torch.linalg.pinv(A, rtol=1e-3, hermitian=True) @ b[:, :, None])[..., 0]
+    return d[first]
 
 
 def clean_mesh(mesh: Mesh) -> CleanedMesh:
@@ -198,9 +225,11 @@ def _clean(mesh: Mesh) -> CleanedMesh:
     welded_id[mesh.faces.reshape(-1)] = mesh.welded_faces().reshape(-1)
     faces, faces_w = _wind_outward(mesh.vertices.detach(), faces, faces_w, part, closed, consistent, report)
     props = _vertex_properties(mesh)
+    lo, hi = mesh.vertices.detach().amin(0), mesh.vertices.detach().amax(0)
+    size = float((hi - lo).norm())
     solids, united = [], torch.zeros(P, dtype=torch.bool)
     for p in closed.nonzero()[:, 0].tolist():  # one solid per closed part (parts, not triangles)
-        solid = _manifold(props, faces[part == p], welded_id)
+        solid = _manifold(props, faces[part == p], welded_id, CONTACT_TOL * size)
         if solid is None:
             report.rejected += 1
             continue
@@ -211,8 +240,7 @@ def _clean(mesh: Mesh) -> CleanedMesh:
         report.faces_after = mesh.num_faces
         return CleanedMesh(mesh, report)
     # slivers of the exact booleans (where faces of two parts share a plane) removed, coplanar edges collapsed
-    lo, hi = mesh.vertices.detach().amin(0), mesh.vertices.detach().amax(0)
-    tolerance = WELD_TOL * float((hi - lo).norm())
+    tolerance = WELD_TOL * size
     union = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).simplify(tolerance).to_mesh64()
     U = np.array(union.vert_properties, dtype=np.float64)
     position = np.arange(U.shape[0])                      # the union's vertex ids by position (split properties)
