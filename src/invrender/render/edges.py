@@ -31,16 +31,24 @@ def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Ten
     return pick, u.to(lengths.dtype)
 
 
+def own_face(world: World, j: int, obj: torch.Tensor, prim: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+    """bool [N]: hit (obj, prim) [N] is one of object j's faces F [N, K] (-1 pads) or a repeat of one (a face
+    with the same three corners, e.g. the opposite-winding twin that makes a CAD sheet double-sided: the same
+    surface, which the edge adjacency lists once)."""
+    first = world.objects[j].mesh.first_copies()
+    return (obj == j) & (first[prim.clamp_min(0)][:, None] == F).any(-1) & (prim >= 0)
+
+
 def trace_past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: int, F: torch.Tensor,
                step: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Nearest hit (s, obj, prim, b12) along rays o + s d [N, 3] of views b that is none of object j's faces
-    F [N, K] (-1 pads): the faces of an edge, which a ray through the edge grazes, are stepped over (by `step`
-    [N] past each such hit). Rays through the edge itself rather than beside it: an offset ray would step over
+    F [N, K] (-1 pads) or their repeats: the faces of an edge, which a ray through the edge grazes, are stepped
+    over (by `step` [N] past each such hit). Rays through the edge itself rather than beside it: an offset ray would step over
     whatever lies closer to the edge than the offset (the panels of CAD spacecraft are two sheets millimetres
     apart)."""
     hits = trace(world, b, o, d, barycentrics=True)
-    for _ in range(F.shape[1]):
-        own = ((hits[1] == j) & (hits[2][:, None] == F).any(-1)).nonzero()[:, 0]
+    for _ in range(2 * F.shape[1]):  # each face and its twin
+        own = own_face(world, j, hits[1], hits[2], F).nonzero()[:, 0]
         if own.numel() == 0:
             break
         s0 = hits[0][own] + step[own]

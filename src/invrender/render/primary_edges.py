@@ -13,6 +13,7 @@ from .edges import (
     EdgeSamples,
     candidate_edges,
     inside_image,
+    own_face,
     stratified_pick,
     third_vertex,
     trace_past,
@@ -141,7 +142,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     den = (a_ * c_ - b_ * b_).clamp_min(1e-30)
     s_e = (b_ * e_ - c_ * d_) / den
     s_hit, obj_hit, prim_hit = trace(world, b, o, d)
-    adjacent = (obj_hit == j) & (prim_hit[:, None] == F).any(-1)
+    adjacent = own_face(world, j, obj_hit, prim_hit, F)
     # visible: the ray through x first meets one of the edge's own faces, or nothing before the edge (a sliver of
     # another face a hair in front still hides it, so the depth tolerance is tight)
     ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - DEPTH_TOL)))

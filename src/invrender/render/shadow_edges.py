@@ -12,6 +12,7 @@ from .edges import (
     EdgeSamples,
     candidate_edges,
     facing,
+    own_face,
     stratified_pick,
     third_vertex,
     trace_past,
@@ -94,7 +95,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         eps = world.ray_eps
         s, obj, prim = trace(world, bv, qd + w * eps, w)
         # a ray that grazes into one of the edge's own faces (a concave edge) casts no shadow edge
-        hit = (obj >= 0) & ~((obj == j) & ((prim == F[:, 0]) | (prim == F[:, 1])))
+        hit = (obj >= 0) & ~own_face(world, j, obj, prim, F[:, :2])
     if not bool(hit.any()):
         return []
     idx = hit.nonzero()[:, 0]

@@ -54,6 +54,7 @@ class CleaningReport:
     rejected: int = 0
     repeated_faces: int = 0
     collapsed_faces: int = 0
+    retriangulated_faces: int = 0
     needles: int = 0
     rewound: int = 0
     faces_before: int = 0
@@ -61,7 +62,8 @@ class CleaningReport:
 
     def __str__(self) -> str:
         return (f"{self.parts} parts, {self.closed} closed ({self.united} united, {self.rejected} kept as given), "
-                f"{self.repeated_faces} repeated and {self.collapsed_faces} collapsed faces, {self.rewound} closed "
+                f"{self.repeated_faces} repeated, {self.retriangulated_faces} re-triangulated and "
+                f"{self.collapsed_faces} collapsed faces, {self.rewound} closed "
                 f"parts re-wound, {self.needles} needles flipped; "
                 f"faces {self.faces_before} -> {self.faces_after}")
 
@@ -111,10 +113,42 @@ def signed_volumes(V: torch.Tensor, faces: torch.Tensor, part: torch.Tensor, num
     return torch.zeros(num_parts, dtype=torch.float64).index_add(0, part, det)
 
 
+def retriangulated_faces(mesh: Mesh, cos_tol: float = 1e-4) -> torch.Tensor:
+    """bool [F]: the face belongs to a quad, two coplanar faces on one edge, whose four (welded) corners an earlier
+    quad of the mesh also spans with the other diagonal: the same surface modelled twice (the ISS's handrails
+    repeat their side walls this way), which leaves every edge of the quad's outline with four faces. The
+    later quad's two faces are marked. Coplanar: |n_0 . n_1| > 1 - cos_tol."""
+    edges, adj = mesh.edges()
+    two = (adj[:, 1] >= 0) & ((adj[:, 2] < 0) if adj.shape[1] > 2 else True)
+    f0, f1 = adj[two, 0], adj[two, 1]
+    tri = mesh.vertices.detach().double()[mesh.faces]
+    n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+    flat = (n[f0] * n[f1]).sum(-1).abs() > 1 - cos_tol
+    f0, f1 = f0[flat], f1[flat]
+    fw = mesh.welded_faces()
+    corners = torch.cat([fw[f0], fw[f1]], 1).sort(1).values                       # [Q, 6], each shared corner twice
+    keep = torch.ones_like(corners, dtype=torch.bool)
+    keep[:, 1:] = corners[:, 1:] != corners[:, :-1]
+    quads = corners[keep].reshape(-1, 4)                                           # the 4 corners of each quad
+    out = torch.zeros(mesh.num_faces, dtype=torch.bool)
+    if quads.shape[0] < 2:
+        return out
+    _, key, count = torch.unique(quads, dim=0, return_inverse=True, return_counts=True)
+    first = torch.full((count.shape[0],), quads.shape[0], dtype=torch.int64).scatter_reduce(
+        0, key, torch.arange(quads.shape[0]), reduce="amin")
+    faces_of = torch.stack([f0, f1], 1)
+    later = (count[key] > 1) & (torch.arange(quads.shape[0]) != first[key])
+    # the later quad repeats the first only when they share no face (a flat fan spans a quad from either edge)
+    shared = (faces_of[later][:, :, None] == faces_of[first[key[later]]][:, None, :]).any((1, 2))
+    out[faces_of[later][~shared].reshape(-1)] = True
+    return out
+
+
 def mesh_parts(mesh: Mesh) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The mesh's faces as parts: (kept [F'] the indices of the faces that are neither repeats of an earlier face
-    nor collapsed by the welding, part [F'] the part label of each, closed [P], consistently wound [P])."""
-    kept = (~mesh.repeated_faces() & ~mesh.collapsed_faces()).nonzero()[:, 0]
+    (`Mesh.repeated_faces`, `retriangulated_faces`) nor collapsed by the welding, part [F'] the part label of
+    each, closed [P], consistently wound [P])."""
+    kept = (~mesh.repeated_faces() & ~mesh.collapsed_faces() & ~retriangulated_faces(mesh)).nonzero()[:, 0]
     faces_w = mesh.welded_faces()[kept]
     part = face_parts(faces_w)
     return (kept, part, *closed_parts(faces_w, part))
@@ -214,6 +248,7 @@ def _clean(mesh: Mesh) -> CleanedMesh:
     report = CleaningReport(faces_before=mesh.num_faces)
     repeated, collapsed = mesh.repeated_faces(), mesh.collapsed_faces()
     report.repeated_faces, report.collapsed_faces = int(repeated.sum()), int(collapsed.sum())
+    report.retriangulated_faces = int(retriangulated_faces(mesh).sum())
     kept, part, closed, consistent = mesh_parts(mesh)
     faces, faces_w = mesh.faces[kept], mesh.welded_faces()[kept]
     P = int(closed.shape[0])
