@@ -100,3 +100,18 @@ def test_vertices_that_require_gradients_are_rendered_as_given_with_a_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")                                        # once per mesh
         ir.render(scene, spp=2)
+
+
+def test_a_wall_modelled_twice_with_the_other_diagonal_is_one_wall():
+    """A box whose +x wall is modelled a second time, split by the other diagonal: the outline of that wall has
+    edges of four faces; cleaning drops the second copy and the box unites as a closed part."""
+    V, F = box_part((1, 1, 1))
+    quads = [[4, 6, 7, 5]]                                      # the +x quad of box_part, counter-clockwise
+    again = torch.tensor([[q[0], q[1], q[3]] for q in quads] + [[q[1], q[2], q[3]] for q in quads])
+    mesh = ir.Mesh(torch.from_numpy(V).float(), torch.cat([torch.from_numpy(F), again]), shading="flat")
+    _, adj = mesh.edges()
+    assert adj.shape[1] > 2 and bool((adj[:, 2] >= 0).any())                # the wall's outline: 3-4 faces
+    out = clean_mesh(mesh)
+    assert out.report.retriangulated_faces == 2 and out.report.closed == 1 and out.report.united == 1
+    _, adj = out.mesh.edges()
+    assert adj.shape[1] == 2 and bool((adj[:, 1] >= 0).all())

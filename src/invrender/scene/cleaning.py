@@ -155,10 +155,11 @@ def mesh_parts(mesh: Mesh) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, to
 
 
 def needs_cleaning(mesh: Mesh) -> bool:
-    """Whether `clean_mesh` would change the surface: more than one closed part, or a closed part whose faces are
-    repeated (cheap: topology only, no boolean)."""
+    """Whether `clean_mesh` would change the surface: more than one closed part, a closed part whose faces are
+    repeated, or a quad modelled twice (cheap: topology only, no boolean)."""
     _, _, closed, _ = mesh_parts(mesh)
-    return int(closed.sum()) > 1 or (int(closed.sum()) == 1 and bool(mesh.repeated_faces().any()))
+    n = int(closed.sum())
+    return n > 1 or (n == 1 and bool(mesh.repeated_faces().any())) or bool(retriangulated_faces(mesh).any())
 
 
 def warn_uncleaned(mesh: Mesh, name: str) -> None:
@@ -253,7 +254,7 @@ def _clean(mesh: Mesh) -> CleanedMesh:
     faces, faces_w = mesh.faces[kept], mesh.welded_faces()[kept]
     P = int(closed.shape[0])
     report.parts, report.closed = P, int(closed.sum())
-    if report.closed < 2 and not (report.closed == 1 and report.repeated_faces):
+    if not needs_cleaning(mesh):
         report.faces_after = mesh.num_faces
         return CleanedMesh(mesh, report)
     welded_id = torch.zeros(mesh.vertices.shape[0], dtype=torch.int64)
@@ -271,17 +272,17 @@ def _clean(mesh: Mesh) -> CleanedMesh:
         solids.append(solid)
         united[p] = True
     report.united = len(solids)
-    if not solids:
-        report.faces_after = mesh.num_faces
-        return CleanedMesh(mesh, report)
-    # slivers of the exact booleans (where faces of two parts share a plane) removed, coplanar edges collapsed
-    tolerance = WELD_TOL * size
-    union = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).simplify(tolerance).to_mesh64()
-    U = np.array(union.vert_properties, dtype=np.float64)
-    position = np.arange(U.shape[0])                      # the union's vertex ids by position (split properties)
-    position[np.asarray(union.merge_from_vert, dtype=np.int64)] = np.asarray(union.merge_to_vert, dtype=np.int64)
-    UF, report.needles = flip_needles(U[:, :3], np.array(union.tri_verts, dtype=np.int64), position, tolerance)
-    U, UF = torch.from_numpy(U), torch.from_numpy(UF)
+    U, UF = props[:0], torch.zeros(0, 3, dtype=torch.int64)
+    if solids:
+        # slivers of the exact booleans (where faces of two parts share a plane) removed, coplanar edges collapsed
+        tolerance = WELD_TOL * size
+        union = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add).simplify(tolerance).to_mesh64()
+        X = np.array(union.vert_properties, dtype=np.float64)
+        position = np.arange(X.shape[0])                  # the union's vertex ids by position (split properties)
+        position[np.asarray(union.merge_from_vert, dtype=np.int64)] = np.asarray(union.merge_to_vert, dtype=np.int64)
+        faces_u, report.needles = flip_needles(X[:, :3], np.array(union.tri_verts, dtype=np.int64), position,
+                                               tolerance)
+        U, UF = torch.from_numpy(X), torch.from_numpy(faces_u)
     as_given = ~united[part]                                                        # [len(kept)]
     # the faces kept as given: the open parts, with their repeats (a two-sided sheet modelled twice stays so)
     part_of = torch.full((mesh.num_faces,), -1, dtype=torch.int64)
