@@ -56,6 +56,7 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     faces = mesh.faces
     E_all, adj_all = mesh.edges()
     e_idx, h = _edge_crossings(V[E_all[:, 0]], V[E_all[:, 1]], accel)
+    h = mesh.first_copies()[h]  # a face's twin (same corners) is the same face: its crossings pair with the face's
     E, adj = E_all[e_idx], adj_all[e_idx]
     d = V[E[:, 1]] - V[E[:, 0]]
     welded = mesh.welded_faces()  # edges() names vertices by their welded index
