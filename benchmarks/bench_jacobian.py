@@ -26,6 +26,39 @@ from invrender.tasks.pose import pixel_steps
 AXES = ("rx", "ry", "rz", "tx", "ty", "tz")
 
 
+def jacobian_columns(scenario: str = "iss", size: int = 256, level: int = 1, spp: int = 8,
+                     boundary_samples: int | None = None, seed: int = 0) -> dict | None:
+    """Exact (autodiff) against central-difference feature Jacobian on `scenario`'s seed-`seed` pose scene.
+
+    size: image side (px); level: feature pyramid level; spp: samples per pixel of the renders.
+    Returns {"axes": AXES, "norm_ratio": [6], "cosine": [6], "angle_deg": [6]} per pose axis (rotation axes in
+    rad, translation axes in m, columns of J [features, 6]); None when the scenario's data file is absent.
+    """
+    setup = SETUPS[scenario]
+    if setup.needs and not (DATA / setup.needs).is_file():
+        return None
+    mesh = centred(setup.load())
+    truth = random_truth(setup, torch.Generator().manual_seed(seed))
+    backend = InvrenderBackend(scene_for(mesh, setup, size, truth), spp=spp)
+    features = make_features("intensity", level=level, blur_sigma=2.0)
+    with torch.no_grad():
+        features.set_reference(ir.render(backend.scene, spp=4 * spp, seed=99))
+    problem = RenderedProblem(backend.render, features, pose_manifold())
+    x = truth.retract(torch.tensor([0.002, -0.001, 0.001, 0.05, -0.03, 0.1]) * setup.distance / 190.0)
+    f0 = problem.features_at(x, torch.zeros(1, 6))[0]
+    steps = pixel_steps(x, backend.camera, mesh.vertices.double(), 1.0) * 2 ** level
+    J_fd = CentralDifferenceJacobian(steps)(problem, x, f0).J.double()
+    J_ad = AutodiffJacobian(backend.scene, features, 0, spp, 0,
+                            boundary_samples=boundary_samples)(problem, x, f0).J.double()
+    ratios, cosines = [], []
+    for k in range(len(AXES)):
+        a, c = J_ad[:, k], J_fd[:, k]
+        cosines.append(float(a @ c / (a.norm() * c.norm()).clamp_min(1e-300)))
+        ratios.append(float(a.norm() / c.norm().clamp_min(1e-300)))
+    angles = [math.degrees(math.acos(max(-1.0, min(1.0, c)))) for c in cosines]
+    return {"axes": list(AXES), "norm_ratio": ratios, "cosine": cosines, "angle_deg": angles}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="iss", choices=sorted(SETUPS))
@@ -35,29 +68,13 @@ def main() -> None:
     ap.add_argument("--boundary-samples", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    setup = SETUPS[args.scenario]
-    if setup.needs and not (DATA / setup.needs).is_file():
-        print(f"{args.scenario}: skipped, {DATA / setup.needs} is absent")
+    res = jacobian_columns(args.scenario, args.size, args.level, args.spp, args.boundary_samples, args.seed)
+    if res is None:
+        print(f"{args.scenario}: skipped, {DATA / SETUPS[args.scenario].needs} is absent")
         return
-    mesh = centred(setup.load())
-    truth = random_truth(setup, torch.Generator().manual_seed(args.seed))
-    backend = InvrenderBackend(scene_for(mesh, setup, args.size, truth), spp=args.spp)
-    features = make_features("intensity", level=args.level, blur_sigma=2.0)
-    with torch.no_grad():
-        features.set_reference(ir.render(backend.scene, spp=4 * args.spp, seed=99))
-    problem = RenderedProblem(backend.render, features, pose_manifold())
-    x = truth.retract(torch.tensor([0.002, -0.001, 0.001, 0.05, -0.03, 0.1]) * setup.distance / 190.0)
-    f0 = problem.features_at(x, torch.zeros(1, 6))[0]
-    steps = pixel_steps(x, backend.camera, mesh.vertices.double(), 1.0) * 2 ** args.level
-    J_fd = CentralDifferenceJacobian(steps)(problem, x, f0).J.double()
-    J_ad = AutodiffJacobian(backend.scene, features, 0, args.spp, 0,
-                            boundary_samples=args.boundary_samples)(problem, x, f0).J.double()
     print(f"{args.scenario}, {args.size}x{args.size}, level {args.level}, {args.spp} spp: exact vs central differences")
-    for k, axis in enumerate(AXES):
-        a, c = J_ad[:, k], J_fd[:, k]
-        cos = float(a @ c / (a.norm() * c.norm()).clamp_min(1e-300))
-        print(f"  {axis}: norm ratio {float(a.norm() / c.norm().clamp_min(1e-300)):.3f}  cosine {cos:.3f}  "
-              f"(angle {math.degrees(math.acos(max(-1.0, min(1.0, cos)))):.0f} deg)")
+    for axis, ratio, cos, angle in zip(res["axes"], res["norm_ratio"], res["cosine"], res["angle_deg"]):
+        print(f"  {axis}: norm ratio {ratio:.3f}  cosine {cos:.3f}  (angle {angle:.0f} deg)")
 
 
 if __name__ == "__main__":
