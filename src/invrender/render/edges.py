@@ -43,9 +43,9 @@ def trace_past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, 
                step: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """Nearest hit (s, obj, prim, b12) along rays o + s d [N, 3] of views b that is none of object j's faces
     F [N, K] (-1 pads) or their repeats: the faces of an edge, which a ray through the edge grazes, are stepped
-    over (by `step` [N] past each such hit). Rays through the edge itself rather than beside it: an offset ray would step over
-    whatever lies closer to the edge than the offset (the panels of CAD spacecraft are two sheets millimetres
-    apart)."""
+    over (by `step` [N] past each such hit). Rays through the edge itself rather than beside it: an offset ray
+    would step over whatever lies closer to the edge than the offset (the panels of CAD spacecraft are two
+    sheets millimetres apart)."""
     hits = trace(world, b, o, d, barycentrics=True)
     for _ in range(2 * F.shape[1]):  # each face and its twin
         own = own_face(world, j, hits[1], hits[2], F).nonzero()[:, 0]
