@@ -361,3 +361,24 @@ def test_thin_wire_beside_a_box():
     but for its width."""
     _pose_checks(_assembly(to_mesh(merge([box_part((0.8, 0.8, 0.8)), box_part((1.2, 0.002, 0.002),
                                                                                    (0.2, 0.55, 0.3))]))))
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect: false shadow strip beside a crossing curve in a narrow groove (issue 12)")
+def test_open_tube_through_an_open_plate():
+    """An open triangular tube (no end caps) through an open plate, seen from the side where the tube's bottom
+    and one side face show: the side face meets the plate in a 66-degree groove, where the forward pass's shadow
+    rays from the plate start behind the side face (a false dark strip eps cot(alpha) wide beside the crossing
+    curve, whose far edge no estimator samples): y -480 against FD -66 (the ISS's truss members through its
+    plates do this). Shading the curve's sides past the strip fixes this scene (y -72) but moves the ISS's x
+    gradient from +21 to -104 against FD +42, so it is not applied to crossing curves yet."""
+    L, w, h, z0 = 1.6, 0.12, 0.14, -0.09
+    tri = torch.tensor([[0.0, -w / 2, z0], [0.0, w / 2, z0], [0.0, 0.0, z0 + h]])
+    plate = torch.tensor([[-1.0, -0.8, 0.0], [1.0, -0.8, 0.0], [1.0, 0.8, 0.0], [-1.0, 0.8, 0.0]])
+    V = torch.cat([tri - torch.tensor([L / 2, 0, 0]), tri + torch.tensor([L / 2, 0, 0]), plate])
+    F = [f for a, b in ((0, 1), (1, 2), (2, 0)) for f in ([a, b, b + 3], [a, b + 3, a + 3])] + [[6, 7, 8], [6, 8, 9]]
+    rot = ir.Rotation.from_axis_angle(torch.tensor([2.6, 0.3, 0.2]))
+    scene = ir.Scene([ir.Object(ir.Mesh(V, torch.tensor(F), shading="flat"), ir.Diffuse(0.7),
+                                ir.Pose(rot, torch.tensor([0.05, 0.02, 1.0])))],
+                     [ir.DirectionalLight((-0.3, -0.2, -1.0), 3.0)], _camera(64))
+    _check(scene, "objects.0.pose.translation", seeds=4, step=0.02, visibility=False)

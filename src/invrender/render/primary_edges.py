@@ -151,9 +151,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     probe = {sigma: camera_rays(world, b, x + 1e-2 * sigma * n)[1] for sigma in (-1.0, 1.0)}
     X_e = o + s_e[:, None] * d
     # which side of the edge each adjacent face lies on, and its depth along a probe ray on that side
-    sides, depth, shade_dir = [], [], {}
+    sides, depth, along = [], [], {}
     K = F.shape[1]
-    offset = _shading_offset(world, V, faces, F, implicit, P0, P1, o, s_e)[:, None]
     for c in range(K):
         f = F[:, c].clamp_min(0)
         tri = V[faces[f]]
@@ -169,25 +168,33 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
             s_f = ray_plane(o, dp, tri[:, 0], ng)
             depth_c[sigma] = torch.where(s_f > 0, s_f, torch.full_like(s_f, float("inf")))  # met behind: not seen
             # the face is shaded off the edge point in 3D, along the face (an image-plane offset would slide
-            # far along a face seen edge-on)
-            t_c = normalize(o + torch.where(torch.isfinite(s_f), s_f, torch.zeros_like(s_f))[:, None] * dp - X_e)
-            X_n = X_e + t_c * offset
-            shade_dir[(c, sigma)] = normalize(X_n - o)
+            # far along a face seen edge-on): the direction from the edge point to the probe's point on it
+            along[(c, sigma)] = normalize(o + torch.where(torch.isfinite(s_f), s_f, torch.zeros_like(s_f))[:, None]
+                                          * dp - X_e)
         depth.append(depth_c)
+    # each side shows the nearest of the faces that lie on it
+    on, nearest = {}, {}
+    for sigma in (-1.0, 1.0):
+        on[sigma] = torch.stack([((sides[c] == sigma) | implicit) & ok & (F[:, c] >= 0) for c in range(K)], -1)
+        d_on = torch.where(on[sigma], torch.stack([depth[c][sigma] for c in range(K)], -1), float("inf"))
+        nearest[sigma] = d_on.argmin(-1)
+    rows = torch.arange(N)
+    seen = {sigma: torch.stack([along[(c, sigma)] for c in range(K)], 1)[rows, nearest[sigma]] for sigma in (-1.0, 1.0)}
+    # (crossing curves are shaded just past themselves whatever their groove: with the groove rule on them the
+    # ISS's x gradient went from +21 to -104 against FD +42, while an open tube through a plate needs it; see the
+    # strict xfail test_open_tube_through_an_open_plate)
+    offset = _shading_offset(world, P1 - P0, seen[-1.0], seen[1.0], o - X_e,
+                             on[-1.0].any(-1) & on[1.0].any(-1) & ~implicit, s_e)[:, None]
     L_side = []
     for sigma in (-1.0, 1.0):
         L = torch.zeros(N, 3)
-        # this side shows the nearest of the faces that lie on it
-        on = torch.stack([((sides[c] == sigma) | implicit) & ok & (F[:, c] >= 0) for c in range(K)], -1)  # [N, K]
-        d_on = torch.where(on, torch.stack([depth[c][sigma] for c in range(K)], -1), float("inf"))
-        nearest = d_on.argmin(-1)
         for c in range(K):
-            k = (on.any(-1) & (nearest == c)).nonzero()[:, 0]
+            k = (on[sigma].any(-1) & (nearest[sigma] == c)).nonzero()[:, 0]
             if k.numel():
-                L[k] = shade_crossings(world, j, b[k], o[k], shade_dir[(c, sigma)][k], F[k, c],
-                                       counter[k] * (K + 1) + c, seed)
+                shade_dir = normalize(X_e[k] + along[(c, sigma)][k] * offset[k] - o[k])
+                L[k] = shade_crossings(world, j, b[k], o[k], shade_dir, F[k, c], counter[k] * (K + 1) + c, seed)
         # no adjacent face on this side: what lies behind the edge
-        k = (ok & ~on.any(-1)).nonzero()[:, 0]
+        k = (ok & ~on[sigma].any(-1)).nonzero()[:, 0]
         if k.numel():
             # along the ray through the edge point, from just past the surfaces counted as at the edge
             start = o[k] + (s_e[k] * (1 + DEPTH_TOL))[:, None] * d[k]
@@ -198,33 +205,26 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     return L_side[0] - L_side[1]
 
 
-def _shading_offset(world: World, V: torch.Tensor, faces: torch.Tensor, F: torch.Tensor, implicit: torch.Tensor,
-                    P0: torch.Tensor, P1: torch.Tensor, eye: torch.Tensor, s_e: torch.Tensor) -> torch.Tensor:
-    """How far [N] into its faces F [N, K] the sides of an edge's jump are shaded: just past the edge, except
-    beside a concave crease seen from inside its groove. There the forward pass's shadow rays, which leave a face
-    eps along its normal (towards the viewer), start behind the other face where they are closer to the crease
-    than eps cot(alpha) (alpha: the groove's opening angle, below 90 degrees): a strip of false shadow along the
-    crease, moving with it, whose far boundary no estimator samples. Such a crease is shaded past the strip
-    (1.5 eps cot(alpha), at most 16 eps). Anywhere else a sliver of shadow just past the edge is real (a part
-    poking a few millimetres out of a plate under a grazing light casts one beside itself), so the sides are
-    shaded just past it."""
+def _shading_offset(world: World, tangent: torch.Tensor, u_minus: torch.Tensor, u_plus: torch.Tensor,
+                    view: torch.Tensor, both: torch.Tensor, s_e: torch.Tensor) -> torch.Tensor:
+    """How far [N] past an edge or crossing curve (direction `tangent` [N, 3]) its two sides are shaded, given
+    the directions u_minus, u_plus [N, 3] along the faces that the two sides show, away from the curve, the
+    direction to the viewer [N, 3], and whether both sides show one of the curve's faces [N]: just past the
+    curve, except where the viewer looks into a groove narrower than 90 degrees between the two faces (a concave
+    crease, or parts crossing). There the forward pass's shadow rays, which leave a face eps along its normal
+    (towards the viewer), start behind the other face where they are closer to the curve than eps cot(alpha)
+    (alpha: the groove's opening angle): a strip of false shadow along the curve, moving with it, whose far
+    boundary no estimator samples. Such a curve is shaded past the strip (1.5 eps cot(alpha), at most 16 eps).
+    Anywhere else a sliver of shadow just past the curve is real (a part poking a few millimetres out of a plate
+    under a grazing light casts one beside itself)."""
     past = DEPTH_TOL * s_e
-    crease = ((F >= 0).sum(-1) == 2) & ~implicit
-    if not bool(crease.any()):
-        return past
-    t = P1 - P0
-    t = t / t.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    u, n = [], []
-    for c in range(2):
-        tri = V[faces[F[:, c].clamp_min(0)]]
-        w = third_vertex(tri, P0, P1) - P0
-        w = w - dot(w, t)[:, None] * t                      # into face c, across the edge
-        u.append(w / w.norm(dim=-1, keepdim=True).clamp_min(1e-30))
-        n.append(torch.linalg.cross(t, u[c]))                # a normal of face c
-    cos_alpha = dot(u[0], u[1]).clamp(-1, 1)                 # the opening angle between the two faces
-    # inside the groove: the viewer lies on the other face's side of each face's plane
-    inside = [torch.sign(dot(n[c], eye - P0)) == torch.sign(dot(n[c], u[1 - c])) for c in range(2)]
-    groove = crease & inside[0] & inside[1] & (cos_alpha > 0)
+    t = normalize(tangent)
+    ua, ub, v = (normalize(w - dot(w, t)[:, None] * t) for w in (u_minus, u_plus, view))
+    cos_alpha = dot(ua, ub).clamp(-1, 1)
+    # the viewer inside the wedge spanned by ua and ub (their non-negative combinations)
+    inside = (dot(torch.linalg.cross(ua, v), torch.linalg.cross(ua, ub)) >= 0) & (
+        dot(torch.linalg.cross(ub, v), torch.linalg.cross(ub, ua)) >= 0)
+    groove = both & inside & (cos_alpha > 0)
     cot = cos_alpha / (1 - cos_alpha ** 2).clamp_min(1e-12).sqrt()
     strip = (1.5 * cot).clamp_max(16.0) * world.ray_eps
     return torch.where(groove, torch.maximum(strip, past), past)
