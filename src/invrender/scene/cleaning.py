@@ -121,8 +121,7 @@ def retriangulated_faces(mesh: Mesh, cos_tol: float = 1e-4) -> torch.Tensor:
     edges, adj = mesh.edges()
     two = (adj[:, 1] >= 0) & ((adj[:, 2] < 0) if adj.shape[1] > 2 else True)
     f0, f1 = adj[two, 0], adj[two, 1]
-    tri = mesh.vertices.detach().double()[mesh.faces]
-    n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+    n = torch.nn.functional.normalize(_normals(mesh.vertices.detach(), mesh.faces), dim=-1)
     flat = (n[f0] * n[f1]).sum(-1).abs() > 1 - cos_tol
     f0, f1 = f0[flat], f1[flat]
     fw = mesh.welded_faces()
@@ -144,11 +143,14 @@ def retriangulated_faces(mesh: Mesh, cos_tol: float = 1e-4) -> torch.Tensor:
     return out
 
 
-def mesh_parts(mesh: Mesh) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def mesh_parts(mesh: Mesh, retriangulated: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The mesh's faces as parts: (kept [F'] the indices of the faces that are neither repeats of an earlier face
-    (`Mesh.repeated_faces`, `retriangulated_faces`) nor collapsed by the welding, part [F'] the part label of
-    each, closed [P], consistently wound [P])."""
-    kept = (~mesh.repeated_faces() & ~mesh.collapsed_faces() & ~retriangulated_faces(mesh)).nonzero()[:, 0]
+    (`Mesh.repeated_faces`, `retriangulated_faces`, passed in when already computed) nor collapsed by the
+    welding, part [F'] the part label of each, closed [P], consistently wound [P])."""
+    if retriangulated is None:
+        retriangulated = retriangulated_faces(mesh)
+    kept = (~mesh.repeated_faces() & ~mesh.collapsed_faces() & ~retriangulated).nonzero()[:, 0]
     faces_w = mesh.welded_faces()[kept]
     part = face_parts(faces_w)
     return (kept, part, *closed_parts(faces_w, part))
@@ -157,9 +159,14 @@ def mesh_parts(mesh: Mesh) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, to
 def needs_cleaning(mesh: Mesh) -> bool:
     """Whether `clean_mesh` would change the surface: more than one closed part, a closed part whose faces are
     repeated, or a quad modelled twice (cheap: topology only, no boolean)."""
-    _, _, closed, _ = mesh_parts(mesh)
+    retriangulated = retriangulated_faces(mesh)
+    return _changes(mesh, mesh_parts(mesh, retriangulated)[2], retriangulated)
+
+
+def _changes(mesh: Mesh, closed: torch.Tensor, retriangulated: torch.Tensor) -> bool:
+    """`needs_cleaning` from the closed parts [P] and re-triangulated faces [F] already found."""
     n = int(closed.sum())
-    return n > 1 or (n == 1 and bool(mesh.repeated_faces().any())) or bool(retriangulated_faces(mesh).any())
+    return n > 1 or (n == 1 and bool(mesh.repeated_faces().any())) or bool(retriangulated.any())
 
 
 def warn_uncleaned(mesh: Mesh, name: str) -> None:
@@ -168,8 +175,9 @@ def warn_uncleaned(mesh: Mesh, name: str) -> None:
     if getattr(mesh, "_warned_uncleaned", False):
         return
     mesh._warned_uncleaned = True
-    if needs_cleaning(mesh):
-        _, _, closed, _ = mesh_parts(mesh)
+    retriangulated = retriangulated_faces(mesh)
+    closed = mesh_parts(mesh, retriangulated)[2]
+    if _changes(mesh, closed, retriangulated):
         warnings.warn(f"{name}: the mesh's vertices require gradients, so it is rendered as given, not cleaned; "
                       f"it has {int(closed.sum())} closed parts and {int(mesh.repeated_faces().sum())} repeated "
                       "faces: edge gradients may be wrong where parts touch or cross (ir.inspect_mesh reports them)",
@@ -218,8 +226,7 @@ def _offset_directions(X: torch.Tensor, faces: torch.Tensor, first: torch.Tensor
     i at the point in the least-squares, minimum-norm sense, (sum n_i n_i^T)^+ sum n_i; at a box corner d =
     (1, 1, 1), on a flat fan d = n. Planes that coincide before the offset (two parts' tops) coincide after it,
     which an offset along averaged vertex normals would not keep."""
-    tri = X[faces]
-    n = torch.nn.functional.normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), dim=-1)
+    n = torch.nn.functional.normalize(_normals(X, faces), dim=-1)
     corner = faces.reshape(-1)
     n3 = n.repeat_interleave(3, 0)
     A = torch.zeros(X.shape[0], 3, 3, dtype=X.dtype).index_add(0, corner, n3[:, :, None] * n3[:, None, :])
@@ -249,12 +256,13 @@ def _clean(mesh: Mesh) -> CleanedMesh:
     report = CleaningReport(faces_before=mesh.num_faces)
     repeated, collapsed = mesh.repeated_faces(), mesh.collapsed_faces()
     report.repeated_faces, report.collapsed_faces = int(repeated.sum()), int(collapsed.sum())
-    report.retriangulated_faces = int(retriangulated_faces(mesh).sum())
-    kept, part, closed, consistent = mesh_parts(mesh)
+    retriangulated = retriangulated_faces(mesh)
+    report.retriangulated_faces = int(retriangulated.sum())
+    kept, part, closed, consistent = mesh_parts(mesh, retriangulated)
     faces, faces_w = mesh.faces[kept], mesh.welded_faces()[kept]
     P = int(closed.shape[0])
     report.parts, report.closed = P, int(closed.sum())
-    if not needs_cleaning(mesh):
+    if not _changes(mesh, closed, retriangulated):
         report.faces_after = mesh.num_faces
         return CleanedMesh(mesh, report)
     welded_id = torch.zeros(mesh.vertices.shape[0], dtype=torch.int64)
@@ -326,25 +334,31 @@ def flip_needles(X: np.ndarray, faces: np.ndarray, position: np.ndarray, toleran
         needles = np.nonzero(area2 < tolerance * length.max(1))[0]                  # height 2A / L < tolerance
         if needles.size == 0:
             break
+        # the face across each needle's long edge a c: the one holding the directed edge a -> c (by position)
         pos = position[faces]
-        owner = {(int(pos[f, i]), int(pos[f, (i + 1) % 3])): (f, i) for f in range(len(faces)) for i in range(3)}
+        V = int(position.max()) + 1
+        code = (pos * V + np.roll(pos, -1, 1)).reshape(-1)                # directed edge (corner i -> i + 1)
+        order = np.argsort(code, kind="stable")
+        rb = k[needles]                                                   # b = corner rb, long edge a c after it
+        b, c, a = (faces[needles, (rb + i) % 3] for i in range(3))
+        want = position[a] * V + position[c]
+        at = np.maximum(np.searchsorted(code[order], want, side="right") - 1, 0)  # the last such face
+        found = code[order][at] == want
         busy = set()
-        for f in needles.tolist():
-            rb = int(k[f])                                              # b = corner rb, long edge a c after it
-            b, c, a = (faces[f, (rb + i) % 3] for i in range(3))
-            across = owner.get((int(position[a]), int(position[c])))
-            if across is None or f in busy or across[0] in busy:
+        for f, bf, slot, ok in zip(needles.tolist(), b, order[at].tolist(), found):
+            g, i = divmod(slot, 3)                                        # face g holds the edge a -> c at corner i
+            if not ok or f in busy or g in busy:
                 continue
-            g, i = across                                                 # face g holds the edge a -> c at corner i
             a_g, c_g, d = faces[g, i], faces[g, (i + 1) % 3], faces[g, (i + 2) % 3]
-            faces[f] = (b, c_g, d)
-            faces[g] = (a_g, b, d)
+            faces[f] = (bf, c_g, d)
+            faces[g] = (a_g, bf, d)
             busy.update((f, g))
             removed += 1
     return faces, removed
 
 
 def _normals(V: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """e1 x e2 [F, 3] (float64, not unit: |n| = 2 area) of faces [F, 3] of points V [V, 3]."""
     tri = V.double()[faces]
     return torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
