@@ -211,12 +211,12 @@ def _shading_offset(world: World, tangent: torch.Tensor, u_minus: torch.Tensor, 
     the directions u_minus, u_plus [N, 3] along the faces that the two sides show, away from the curve, the
     direction to the viewer [N, 3], and whether both sides show one of the curve's faces [N]: just past the
     curve, except where the viewer looks into a groove narrower than 90 degrees between the two faces (a concave
-    crease, or parts crossing). There the forward pass's shadow rays, which leave a face eps along its normal
-    (towards the viewer), start behind the other face where they are closer to the curve than eps cot(alpha)
-    (alpha: the groove's opening angle): a strip of false shadow along the curve, moving with it, whose far
-    boundary no estimator samples. Such a curve is shaded past the strip (1.5 eps cot(alpha), at most 16 eps).
-    Anywhere else a sliver of shadow just past the curve is real (a part poking a few millimetres out of a plate
-    under a grazing light casts one beside itself)."""
+    crease; `both` is False for crossing curves, see the caller). There the forward pass's shadow rays, which
+    leave a face eps along its normal (towards the viewer), start behind the other face where they are closer to
+    the curve than eps cot(alpha) (alpha: the groove's opening angle): a strip of false shadow along the curve,
+    moving with it, whose far boundary no estimator samples. Such a curve is shaded past the strip (1.5 eps
+    cot(alpha), at most 16 eps). Anywhere else a sliver of shadow just past the curve is real (a part poking a
+    few millimetres out of a plate under a grazing light casts one beside itself)."""
     past = DEPTH_TOL * s_e
     t = normalize(tangent)
     ua, ub, v = (normalize(w - dot(w, t)[:, None] * t) for w in (u_minus, u_plus, view))
