@@ -399,3 +399,27 @@ def test_open_fin_standing_on_an_open_plate():
     scene = ir.Scene([ir.Object(mesh, ir.Diffuse(0.7), ir.Pose(rot, torch.tensor([0.05, 0.02, 1.0])))],
                      [ir.DirectionalLight((-0.3, -0.2, -1.0), 3.0)], _camera(64))
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.02, visibility=False)
+
+
+def _box_before_a_sphere() -> ir.Scene:
+    """A 12-face box in front of a 1,280-face sphere, lit from the side so that the box shadows the sphere."""
+    return ir.Scene([ir.Object(box(0.6), ir.Diffuse(0.7), ir.Pose(translation=torch.tensor([0.3, 0.0, 2.0]))),
+                     ir.Object(icosphere(3), ir.Diffuse(0.5))], [ir.DirectionalLight((-1.0, -0.5, -0.7), 3.0)],
+                    _camera(48))
+
+
+def test_small_object_in_front_of_a_larger_one_backward_runs():
+    """The rays through the box's edges hit the sphere, whose face indices lie beyond the box's: the own-face
+    test once indexed the box's faces with them and the backward pass raised an IndexError."""
+    scene = _box_before_a_sphere()
+    t = scene.objects[0].pose.translation.requires_grad_(True)
+    ir.render(scene, spp=4, seed=0).sum().backward()
+    assert bool(torch.isfinite(t.grad).all()) and float(t.grad.abs().max()) > 0
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect: a box's x gradient before a sphere it shadows (issue 12's family)")
+def test_small_object_in_front_of_a_larger_one():
+    """x -56 against FD +8.6 (y, z within 3 %); also wrong with the light at (0.8, 0.4, -0.6) (+118 vs +101) and
+    near the camera (+199 vs +165); the same at 186b175, before this change."""
+    _check(_box_before_a_sphere(), "objects.0.pose.translation", seeds=4, step=0.02)

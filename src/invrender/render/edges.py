@@ -35,8 +35,9 @@ def own_face(world: World, j: int, obj: torch.Tensor, prim: torch.Tensor, F: tor
     """bool [N]: hit (obj, prim) [N] is one of object j's faces F [N, K] (-1 pads) or a repeat of one (a face
     with the same three corners, e.g. the opposite-winding twin that makes a CAD sheet double-sided: the same
     surface, which the edge adjacency lists once)."""
-    first = world.objects[j].mesh.first_copies()
-    return (obj == j) & (first[prim.clamp_min(0)][:, None] == F).any(-1) & (prim >= 0)
+    mine = (obj == j) & (prim >= 0)
+    first = world.objects[j].mesh.first_copies()[torch.where(mine, prim, 0)]  # another object's prim: any index
+    return mine & (first[:, None] == F).any(-1)
 
 
 def trace_past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: int, F: torch.Tensor,
