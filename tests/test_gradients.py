@@ -401,9 +401,9 @@ def test_open_fin_standing_on_an_open_plate():
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.02, visibility=False)
 
 
-def _box_before_a_sphere() -> ir.Scene:
-    """A 12-face box in front of a 1,280-face sphere, lit from the side so that the box shadows the sphere."""
-    return ir.Scene([ir.Object(box(0.6), ir.Diffuse(0.7), ir.Pose(translation=torch.tensor([0.3, 0.0, 2.0]))),
+def _box_before_a_sphere(x: float = 0.35) -> ir.Scene:
+    """A 12-face box (edge 0.6) at (x, 0, 2) in front of a 1,280-face sphere, lit from the camera's side."""
+    return ir.Scene([ir.Object(box(0.6), ir.Diffuse(0.7), ir.Pose(translation=torch.tensor([x, 0.0, 2.0]))),
                      ir.Object(icosphere(3), ir.Diffuse(0.5))], [ir.DirectionalLight((-1.0, -0.5, -0.7), 3.0)],
                     _camera(48))
 
@@ -417,9 +417,15 @@ def test_small_object_in_front_of_a_larger_one_backward_runs():
     assert bool(torch.isfinite(t.grad).all()) and float(t.grad.abs().max()) > 0
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: a box's x gradient before a sphere it shadows (issue 12's family)")
 def test_small_object_in_front_of_a_larger_one():
-    """x -56 against FD +8.6 (y, z within 3 %); also wrong with the light at (0.8, 0.4, -0.6) (+118 vs +101) and
-    near the camera (+199 vs +165); the same at 186b175, before this change."""
     _check(_box_before_a_sphere(), "objects.0.pose.translation", seeds=4, step=0.02)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect: a face seen exactly edge-on, its plane through the camera (issue 12)")
+def test_a_face_seen_exactly_edge_on():
+    """The same box at x = 0.3: its left face (x = 0) lies in a plane through the camera (x = 0), so its front and
+    back edges project onto one line. The image has a kink there (moving +x hides the face, -x shows it), central
+    differences see the mean of the two one-sided derivatives, and autodiff counts the jump of both edges:
+    x -56 against FD +8.6 (y, z within 3 %; at x = 0.35 all pass)."""
+    _check(_box_before_a_sphere(0.3), "objects.0.pose.translation", seeds=4, step=0.02)
