@@ -384,13 +384,12 @@ def test_open_tube_through_an_open_plate():
     _check(scene, "objects.0.pose.translation", seeds=4, step=0.02, visibility=False)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: the shadow of an open sheet standing on an open plate (issue 12)")
 def test_open_fin_standing_on_an_open_plate():
     """An open fin (one quad) standing upright on an open plate, touching it along a line (no crossing, no
-    intersection curve), under a directional light: y +367 against FD +47, of which +284 from the shadow that the
-    fin's top edge casts on the plate beside the contact line. The same fin sunk 5 cm into the plate at 30
-    degrees passes; at 60 degrees it fails too. The simplest of the ISS's contacts between open parts."""
+    intersection curve), under a directional light. Beside the fin's foot edge, on the side away from the fin,
+    the camera sees the plate, which passes through the edge itself; the ray through the edge point, started just
+    past it, went under the plate and saw the black sky: y +723 against FD +79 (now the plate, seen along a probe
+    just off the edge: +76)."""
     fin = torch.tensor([[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0], [0.7, 0.0, 0.5], [-0.7, 0.0, 0.5]])
     plate = torch.tensor([[-1.0, -0.8, 0.0], [1.0, -0.8, 0.0], [1.0, 0.8, 0.0], [-1.0, 0.8, 0.0]])
     mesh = ir.Mesh(torch.cat([fin, plate]), torch.tensor([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]),

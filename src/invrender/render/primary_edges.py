@@ -126,7 +126,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     """L- - L+ [N, 3] across segments P0 P1 [N, 3] of object j (faces F [N, K]) at image points x [N, 2],
     evaluated exactly on the segment: each side shows the nearest of the faces that lie there (a mesh edge's
     faces lie on the side of their third vertex, the two faces of an intersection curve on both sides), or,
-    where none lies, whatever the camera sees behind the edge. Segments hidden behind other surfaces give 0.
+    where none lies, what the camera sees beside the edge (`_beside`). Segments hidden behind other surfaces give 0.
     (Offsetting two rays by a small eps instead double counts slivers thinner than eps near silhouettes.)"""
     N = x.shape[0]
     if N == 0:
@@ -193,16 +193,57 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
             if k.numel():
                 shade_dir = normalize(X_e[k] + along[(c, sigma)][k] * offset[k] - o[k])
                 L[k] = shade_crossings(world, j, b[k], o[k], shade_dir, F[k, c], counter[k] * (K + 1) + c, seed)
-        # no adjacent face on this side: what lies behind the edge
+        # no adjacent face on this side: what the camera sees there past the edge's own faces
         k = (ok & ~on[sigma].any(-1)).nonzero()[:, 0]
         if k.numel():
-            # along the ray through the edge point, from just past the surfaces counted as at the edge
-            start = o[k] + (s_e[k] * (1 + DEPTH_TOL))[:, None] * d[k]
-            hits = trace_past(world, b[k], start, d[k], j, F[k], DEPTH_TOL * s_e[k])
-            Lb, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], start, d[k], seed, hits=hits)
+            dirs, hits = _beside(world, b[k], o[k], d[k], probe[sigma][k], probe[-sigma][k], X_e[k], s_e[k], j,
+                                 F[k])
+            Lb, _, _ = job.radiance_from(world, counter[k] * (K + 1) + K, b[k], o[k], dirs, seed, hits=hits)
             L[k] = Lb
         L_side.append(L)
     return L_side[0] - L_side[1]
+
+
+def _beside(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, d_side: torch.Tensor,
+            d_across: torch.Tensor, X_e: torch.Tensor, s_e: torch.Tensor, j: int, F: torch.Tensor
+            ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+    """What the camera sees beside an edge point X_e [N, 3] (depth s_e [N] along the ray (o, d) [N, 3] through it)
+    on the side where none of the edge's faces F [N, K] of object j lie.
+
+    Where a surface passes through the edge point and goes on across the edge (a part standing on a plate: the
+    plate, hidden behind the part on the other side), that surface, seen along the probe d_side [N, 3] just off
+    the edge: the probes on both sides (d_side, d_across), past the edge's own faces, meet surfaces through the
+    edge point. Anywhere else, the nearest hit along the ray through the edge point from just past it, the edge's
+    faces stepped over: a sliver of another sheet poking out by less than the probe's offset counts, and a
+    surface that ends at the edge (two parts side by side, their boundary edges on one line) does not, so that
+    each edge's jump is its own part against what lies past both and the two add up to the image's one jump.
+    -> (ray directions [N, 3] from o, their nearest hits (s, obj, prim, b12), s along them from o)."""
+    step = DEPTH_TOL * s_e
+    start = o + (s_e * (1 + DEPTH_TOL))[:, None] * d  # from just past the surfaces counted as at the edge
+    hits = trace_past(world, b, start, d, j, F, step)
+    hits = (hits[0] + s_e * (1 + DEPTH_TOL), *hits[1:])
+    dirs = d.clone()
+    side = trace_past(world, b, o, d_side, j, F, step)
+    k = _through(world, b, side, X_e, s_e).nonzero()[:, 0]
+    on = _through(world, b[k], trace_past(world, b[k], o[k], d_across[k], j, F[k], step[k]), X_e[k], s_e[k])
+    goes_on = k[on]
+    hits = tuple(h.index_copy(0, goes_on, hs[goes_on]) for h, hs in zip(hits, side))
+    dirs[goes_on] = d_side[goes_on]
+    return dirs, hits
+
+
+def _through(world: World, b: torch.Tensor, hits: tuple[torch.Tensor, ...], X: torch.Tensor, s: torch.Tensor
+             ) -> torch.Tensor:
+    """bool [N]: the hit triangles' planes pass through the points X [N, 3] (at depth s [N]), to DEPTH_TOL."""
+    obj, prim = hits[1], hits[2]
+    out = torch.zeros(obj.shape[0], dtype=torch.bool)
+    for r in range(len(world.objects)):
+        k = (obj == r).nonzero()[:, 0]
+        if k.numel():
+            tri = world.objects[r].triangles(b[k], prim[k]).detach()
+            n = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+            out[k] = dot(n, X[k] - tri[:, 0]).abs() <= 4 * DEPTH_TOL * s[k]
+    return out
 
 
 def _shading_offset(world: World, tangent: torch.Tensor, u_minus: torch.Tensor, u_plus: torch.Tensor,
