@@ -172,8 +172,9 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
     face seen edge-on from the light casts onto the edge itself), and the lit side's light path is the one through
     q itself, the edge's own faces apart (a path beside q would pass outside another sheet a hair away, whose
     shadow hides this edge's). An intersection curve has no third vertex: there both light paths beside it are
-    traced, +-4 eps along `across` (perpendicular to the edge and to the light ray), and the side whose path
-    alone is free is the lit one.
+    traced, DEPTH_TOL (extent + |q|) along `across` (perpendicular to the edge and to the light ray: as close as
+    float precision allows, since parts cross near their own edges, a few millimetres from them on the ISS), and the
+    side whose path alone is free is the lit one.
     """
     kind, params, _ = world.lights[l_idx]
     eps = world.ray_eps
@@ -207,7 +208,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
         return to_light & (s_r >= ray_plane(q_out, w, tri_r[:, 0], nr) * (1 - 1e-3) - 4 * eps)
 
     def free_beside(sign):
-        q_out = q + sign * across * (4 * eps)
+        q_out = q + sign * across * (DEPTH_TOL * (world.extent + q.norm(dim=-1)))[:, None]
         to_light = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
         return lit_path(q_out, to_light, trace(world, b, q_out, w)[0])
 
