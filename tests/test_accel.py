@@ -171,6 +171,49 @@ def test_side_faces_of_boxes_sharing_their_top_cross_up_to_the_top(backend):
             assert float(dist.min()) < 1e-5, (p, z, float(dist.min()))
 
 
+def _hinge(flap: float) -> ir.Mesh:
+    """Two open 0.85 x 1.2 panels crossing along the y axis 100 degrees apart, each running `flap` past the
+    crossing (the radiator hinges of the ISS): their crossing spans their whole width, its ends on both panels'
+    borders, where a ray query along an edge hits or misses the other panel as float rounding falls."""
+    def panel(angle: float) -> torch.Tensor:
+        u = torch.tensor([math.cos(angle), 0.0, math.sin(angle)])
+        a, b = -flap * u, 0.8 * u
+        y = torch.tensor([0.0, 0.6, 0.0])
+        return torch.stack([a - y, b - y, b + y, a + y])
+    return ir.Mesh(torch.cat([panel(0.45), panel(2.2)]), torch.tensor([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]),
+                   shading="flat")
+
+
+@pytest.mark.parametrize("backend", ["embree", "torch"])
+@pytest.mark.parametrize("flap", [0.003, 0.05])
+def test_panels_crossing_along_their_whole_width(backend, flap):
+    """The crossing is the whole segment y in [-0.6, 0.6] on the y axis (each face pair's segment from the two
+    triangles themselves; before, one pair's two end points were both found at y = 0.6 and the curve was 0.07
+    long)."""
+    from invrender.render.intersections import self_intersections
+
+    mesh = _hinge(flap)
+    cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
+    Q0, Q1 = cuts.endpoints(mesh.vertices, mesh.faces)
+    assert float((Q1 - Q0).norm(dim=-1).sum()) == pytest.approx(1.2, abs=1e-5)
+    assert float(torch.cat([Q0, Q1])[:, [0, 2]].abs().max()) < 1e-6
+    ys = torch.cat([Q0[:, 1], Q1[:, 1]])
+    assert float(ys.min()) == pytest.approx(-0.6, abs=1e-6) and float(ys.max()) == pytest.approx(0.6, abs=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["embree", "torch"])
+def test_a_part_resting_on_a_face_crosses_nothing(backend):
+    """A fin standing on a plate touches it along its bottom edge without passing through it: no crossing
+    curve (the fin's edge is already an open boundary; a curve there too would count its jump twice)."""
+    from invrender.render.intersections import self_intersections
+
+    fin = torch.tensor([[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0], [0.7, 0.0, 0.5], [-0.7, 0.0, 0.5]])
+    plate = torch.tensor([[-1.0, -0.8, 0.0], [1.0, -0.8, 0.0], [1.0, 0.8, 0.0], [-1.0, 0.8, 0.0]])
+    mesh = ir.Mesh(torch.cat([fin, plate]), torch.tensor([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]]))
+    cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
+    assert cuts.faces.shape[0] == 0
+
+
 def test_embree_packets_do_not_pass_between_faces_that_share_an_edge():
     """Edge sampling aims rays exactly at mesh edges: such a ray must hit one of the faces that share the edge,
     not pass between them to something behind. Embree's packet queries do so only in its robust mode (without

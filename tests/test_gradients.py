@@ -363,6 +363,21 @@ def test_thin_wire_beside_a_box():
                                                                                    (0.2, 0.55, 0.3))]))))
 
 
+@pytest.mark.parametrize("flap", [0.003, 0.05])
+def test_open_panels_crossing_at_a_hinge(flap):
+    """Two open panels crossing along their whole width, each running `flap` past the crossing (tests/test_accel.py
+    _hinge), before a backdrop that catches their shadow: x +24 against FD -20 when the crossing curve was found
+    only in part (now -20.2)."""
+    from test_accel import _hinge
+
+    rot = ir.Rotation.from_axis_angle(torch.tensor([0.3, 0.2, 0.1]))
+    scene = ir.Scene([ir.Object(_hinge(flap), ir.Diffuse(0.7), ir.Pose(rot, torch.tensor([0.0, 0.1, 0.5]))),
+                      ir.Object(backdrop(8.0, -1.0), ir.Diffuse(0.5))],
+                     [ir.DirectionalLight((-0.25, -0.2, -1.0), 3.0)], _camera(64))
+    _check(scene, "objects.0.pose.translation", seeds=4, step=0.02)
+    _check(scene, "lights.0.direction", seeds=4, step=0.01, visibility=False)
+
+
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="known defect: false shadow strip beside a crossing curve in a narrow groove (issue 12)")
 def test_open_tube_through_an_open_plate():

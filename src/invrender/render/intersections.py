@@ -75,54 +75,65 @@ def self_intersections(mesh: Mesh, V: torch.Tensor, accel: RayAccel) -> Intersec
     if e_idx.numel() == 0:
         _CACHE[key] = none
         return none
-    # each crossing (edge e, face h) is an end point of the segments (f, h), f a face of e
+    # each crossing (edge e, face h) names the face pairs (f, h), f a face of e, that cross; their segment is
+    # found from the two triangles themselves (a crossing exactly on a triangle's border, common where CAD
+    # panels of one size cross along their whole width, is hit or missed by the ray query as float rounding falls)
     f = adj[e_idx]  # [C, K]
-    rec = []
-    for c in range(f.shape[1]):
-        ok = f[:, c] >= 0
-        fe, he = f[ok, c], h[e_idx[ok]]
-        rec.append((torch.minimum(fe, he), torch.maximum(fe, he), E[e_idx[ok], 0], E[e_idx[ok], 1], he))
-    lo, hi, ea, eb, ph = (torch.cat(t) for t in zip(*rec))
+    he = h[e_idx][:, None].expand_as(f)
+    ok = f >= 0
     F = faces.shape[0]
-    code = lo * F + hi
-    order = torch.argsort(code, stable=True)
-    code, ea, eb, ph, lo, hi = code[order], ea[order], eb[order], ph[order], lo[order], hi[order]
-    _, counts = torch.unique_consecutive(code, return_counts=True)
-    first = torch.cumsum(counts, 0) - counts
-    pair = (counts >= 2).nonzero()[:, 0]
-    i0, i1 = first[pair], first[pair] + 1
-    many = counts[pair] > 2
-    if bool(many.any()):
-        i0[many], i1[many] = _extremes(V, faces, ea, eb, ph, lo, hi, counts, pair[many])
-    ends = torch.stack([torch.stack([ea[i0], eb[i0], ph[i0]], -1), torch.stack([ea[i1], eb[i1], ph[i1]], -1)], 1)
-    out = Intersections(torch.stack([lo[i0], hi[i0]], -1), ends)
+    code = torch.unique(torch.minimum(f[ok], he[ok]) * F + torch.maximum(f[ok], he[ok]))
+    lo, hi = code // F, code % F
+    ends, found = _segments(V, faces, lo, hi)
+    out = Intersections(torch.stack([lo, hi], -1)[found], ends[found])
     if len(_CACHE) > 32:
         _CACHE.clear()
     _CACHE[key] = out
     return out
 
 
-def _extremes(V, faces, ea, eb, ph, lo, hi, counts, groups) -> tuple[torch.Tensor, torch.Tensor]:
-    """The records [G] x 2 of the two extreme end points, along the pair's line n_lo x n_hi, of the face pairs
-    `groups` [G] that have more than two (some coincide: where two creases cross on a plane both parts share,
-    the corner is found once from each face's edge); the segment spans them. Records (ea, eb, ph, lo, hi [R])
-    are sorted by pair, counts [pairs] of each."""
-    R = ea.shape[0]
-    pair_of = torch.repeat_interleave(torch.arange(counts.shape[0]), counts)        # [R]
-    slot = torch.full((counts.shape[0],), -1, dtype=torch.int64)
-    slot[groups] = torch.arange(groups.shape[0])
-    k = (slot[pair_of] >= 0).nonzero()[:, 0]                                     # the groups' records
-    g = slot[pair_of[k]]
-    tri_lo, tri_hi = V[faces[lo[k]]], V[faces[hi[k]]]
-    u = torch.linalg.cross(torch.linalg.cross(tri_lo[:, 1] - tri_lo[:, 0], tri_lo[:, 2] - tri_lo[:, 0]),
-                           torch.linalg.cross(tri_hi[:, 1] - tri_hi[:, 0], tri_hi[:, 2] - tri_hi[:, 0]))
-    t = (_crossing(V, faces, ea[k], eb[k], ph[k]) * u).sum(-1)
-    out = []
-    for reduce in ("amin", "amax"):
-        best = t.new_zeros(groups.shape[0]).scatter_reduce(0, g, t, reduce, include_self=False)
-        at = torch.where(t == best[g], k, R)                                      # the first record at it
-        out.append(torch.full_like(groups, R).scatter_reduce(0, g, at, "amin"))
-    return out[0], out[1]
+def _segments(V: torch.Tensor, faces: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The segment along which triangles lo and hi [P] cross: of the six points where an edge of one crosses
+    the other's plane, those inside both triangles (to 1e-6 of their size), the two extreme ones along the
+    planes' common line n_lo x n_hi. -> (end records [P, 2, 3] as in Intersections.ends, found [P]: the
+    triangles pass through each other, each with corners on both sides of the other's plane, along a segment
+    of non-zero length)."""
+    P = lo.shape[0]
+    f_lo, f_hi = faces[lo], faces[hi]
+    nxt = torch.tensor([1, 2, 0])
+    a = torch.cat([f_lo, f_hi], 1)                                    # [P, 6] edge starts
+    b = torch.cat([f_lo[:, nxt], f_hi[:, nxt]], 1)                    # edge ends
+    h = torch.cat([hi[:, None].expand(P, 3), lo[:, None].expand(P, 3)], 1)  # the plane each edge crosses
+    A, B, tri = V[a], V[b], V[faces[h]]                               # [P, 6, 3], [P, 6, 3, 3]
+    n = torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    d = B - A
+    den = dot(n, d)
+    size = length(d).amax(-1, keepdim=True)                           # [P, 1]
+    steep = den.abs() > 1e-4 * length(n) * length(d)
+    s = dot(n, tri[..., 0, :] - A) / torch.where(steep, den, torch.ones_like(den))
+    p = A + s[..., None] * d
+    tol = 1e-6
+    inside = steep & (s >= -tol) & (s <= 1 + tol)
+    for k in range(3):  # on the inner side of each edge of the triangle whose plane is crossed
+        e0, e1 = tri[..., k, :], tri[..., (k + 1) % 3, :]
+        side = dot(torch.linalg.cross(e1 - e0, p - e0), n)
+        inside &= side >= -tol * length(n) * size
+    n_hi, n_lo = n[:, 0], n[:, 3]  # the planes that lo's and hi's edges cross
+    u = torch.linalg.cross(n_lo, n_hi)                                 # [P, 3]
+    t = dot(p, u[:, None, :].expand_as(p))
+    big = torch.finfo(t.dtype).max
+    i0 = torch.where(inside, t, torch.full_like(t, big)).argmin(-1)
+    i1 = torch.where(inside, t, torch.full_like(t, -big)).argmax(-1)
+    rows = torch.arange(P)
+    span = (p[rows, i1] - p[rows, i0]).norm(dim=-1)
+    found = (inside.sum(-1) >= 2) & (span > tol * size[:, 0]) & (length(u) > 1e-6 * length(n_lo) * length(n_hi))
+    # each passes through the other's plane (a part that only touches it, an edge resting on a face, crosses nothing)
+    for T, m, o in ((V[f_lo], n_hi, V[f_hi][:, 0]), (V[f_hi], n_lo, V[f_lo][:, 0])):
+        dist = dot(T - o[:, None, :], m[:, None, :].expand_as(T)) / length(m)[:, None]
+        found &= (dist.amax(-1) > tol * size[:, 0]) & (dist.amin(-1) < -tol * size[:, 0])
+    rec = torch.stack([a, b, h], -1)                                  # [P, 6, 3]
+    return torch.stack([rec[rows, i0], rec[rows, i1]], 1), found
 
 
 MAX_CROSSINGS = 16  # faces one edge may pass through (a box face's diagonal through a boom: two)
