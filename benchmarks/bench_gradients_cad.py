@@ -372,10 +372,16 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
 
 
+def ad_noise(row: dict, q: str) -> float:
+    """|se| / |g_FD| of the autodiff 3-vector q ("t" or "w") over its seeds: the error it would show if unbiased."""
+    se = np.array(row["autodiff"][q + "_se"])
+    return float(np.linalg.norm(se) / max(np.linalg.norm(row["mitsuba_fd"][q]), 1e-30))
+
+
 def gradient_lines(rows: list[dict]) -> list[str]:
     lines = ["| model | view | px | q | invrender AD (interior + boundary) | own FD | Mitsuba FD +- se (seeds) | "
-             "Mitsuba direct_projective | err AD | err own FD | err proj. | FD noise |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Mitsuba direct_projective | err AD | AD noise | err own FD | err proj. | FD noise |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for q, label in (("t", "t"), ("w", "rot")):
             ad = f"{_vec(r['autodiff'][q])} = {_vec(r['interior'][q])} + {_vec(r['boundary'][q])}"
@@ -385,9 +391,10 @@ def gradient_lines(rows: list[dict]) -> list[str]:
                 mfd = f"{_vec(m[q])} +- {_vec(m[q + '_se'])} ({m['seeds']})"
                 proj = _vec(r["mitsuba_projective"][q])
                 errs = [_pct(r[f"err_{k}"][q]) for k in ("autodiff", "own_fd", "mitsuba_projective")]
+                errs.insert(1, _pct(ad_noise(r, q)))
                 nz = _pct(r["noise"][q]) + ("" if r["noise"][q] < NOISE_TARGET else " (over 2 %)")
             else:
-                mfd, proj, errs, nz = "n/a", "n/a", ["n/a"] * 3, "n/a"
+                mfd, proj, errs, nz = "n/a", "n/a", ["n/a"] * 4, "n/a"
             lines.append(f"| {r['model']} | {r['view']} | {r['size']} | {label} | {ad} | {own} | {mfd} | {proj} | "
                          f"{' | '.join(errs)} | {nz} |")
     return lines
@@ -399,7 +406,8 @@ def markdown(meta: dict, rows: list[dict], forward: list[dict], jacobian: dict |
              f"- wall time: {meta['wall_seconds']:.0f} s", "",
              "L = sum(W * image), W = smooth_weights; gradients in the camera frame: t (per m) and a left rotation "
              "exp([w]x) R (per rad). err = |g - g_FD| / |g_FD| of the 3-vector against Mitsuba's central "
-             "differences; FD noise = |se| / |g_FD| of Mitsuba's FD. AD and Mitsuba's direct_projective: mean over "
+             "differences; AD noise and FD noise = |se| / |g_FD| of the autodiff and of Mitsuba's FD. AD and Mitsuba's "
+             "direct_projective: mean over "
              f"{meta['settings']['ad_seeds']} seeds. Seeds of the FDs in parentheses.", ""]
     lines += gradient_lines(rows)
     extra = [f"| {r['model']} | {r['view']} | {_pct(r.get('image_rrmse'))} | "
@@ -439,7 +447,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--max-seeds", type=int, default=32)
     ap.add_argument("--fd-budget-s", type=float, default=60.0,
                     help="with the default --seeds: stop adding seeds to one FD after this many seconds")
-    ap.add_argument("--ad-seeds", type=int, default=2, help="seeds of the autodiff gradients")
+    ap.add_argument("--ad-seeds", type=int, default=8, help="seeds of the autodiff gradients")
     ap.add_argument("--spp", type=int, default=16, help="samples per pixel of the autodiff renders")
     ap.add_argument("--fd-spp", type=int, default=256,
                     help="samples per pixel of the FD renders (their noise falls as 1 / sqrt(spp), their time "
