@@ -721,3 +721,14 @@ def test_pose_init_filling_the_view_is_in_view():
         check_in_view(ir.Pose(translation=[0.0, 0.0, 10.0]), cam, big)
     with pytest.raises(ValueError, match="^init: .*out of view"):
         check_in_view(ir.Pose(translation=[500.0, 0.0, 0.0]), cam, big)
+
+
+@pytest.mark.parametrize("width", [2**64, 1 << 21])
+def test_camera_refuses_an_absurd_image_size(width):
+    """A size past 2^20 pixels a side (hypothesis found 2^64 as the float 1.8446744073709552e+19 in a camera
+    JSON: it passed as an integer and overflowed deep in the scene checks) is refused naming the field."""
+    with pytest.raises(ValueError, match=r"^width: expected at most 1,048,576 pixels"):
+        ir.Camera(20.0, 20.0, 8.0, 8.0, width, 16)
+    with pytest.raises(ValueError, match=r"^camera.width: expected at most"):
+        ir.Camera.from_json({"fx": 20.0, "fy": 20.0, "cx": 8.0, "cy": 8.0, "width": float(width), "height": 16},
+                            "camera")

@@ -179,8 +179,13 @@ class Camera:
                 f"cy={float(self.cy):.2f}, {self.width}x{self.height})")
 
 
+MAX_SIDE = 1 << 20  # pixels a side at most (a larger size is a typo, and overflows the pixel arithmetic)
+
+
 def _pixels(value, name: str) -> int:
-    """An image size: a positive integer (bools refused), else ValueError(name: ...)."""
+    """An image size: a positive integer (bools refused) up to MAX_SIDE, else ValueError(name: ...)."""
     if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value <= 0:
         raise ValueError(f"{name}: expected a positive integer number of pixels, got {value!r:.60}")
+    if value > MAX_SIDE:
+        raise ValueError(f"{name}: expected at most {MAX_SIDE:,} pixels, got {value:,}")
     return int(value)
