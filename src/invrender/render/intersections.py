@@ -2,11 +2,12 @@
 
 CAD models of spacecraft are assemblies of parts that sink into each other (a boom into the bus, a mast into
 a dish). Where part A's faces pierce part B's, the image shows a discontinuity (A's shading against B's) that
-lies on no mesh edge. These segments are found once per mesh, in its own frame, with the ray queries: every
-edge (a, b) is traced from a to b; a hit on a triangle h that shares no vertex with the edge is a crossing
-point p = a + s (b - a), s = n_h . (v_h - a) / n_h . (b - a). Each crossing is an end point of the segment of
-(f, h) for both faces f of the edge; a face pair with two end points is a segment, one with more (a corner found
-from both faces' edges) spans its two extreme ones.
+lies on no mesh edge. These segments are found once per mesh, in its own frame. The ray queries name the
+face pairs that cross: every edge (a, b) is traced from a to b, and a hit on a triangle h that shares no vertex
+with the edge pairs h with both faces f of the edge. Each pair's segment then comes from the two triangles
+alone: of the six points p = a + s (b - a), s = n_h . (v_h - a) / n_h . (b - a), where an edge of one crosses
+the other's plane, the two extreme ones inside both (the ray hits themselves are not used: a crossing exactly
+on a triangle's border is hit or missed as float rounding falls).
 """
 
 from __future__ import annotations
@@ -111,7 +112,7 @@ def _segments(V: torch.Tensor, faces: torch.Tensor, lo: torch.Tensor, hi: torch.
     den = dot(n, d)
     size = length(d).amax(-1, keepdim=True)                           # [P, 1]
     steep = den.abs() > 1e-4 * length(n) * length(d)
-    s = dot(n, tri[..., 0, :] - A) / torch.where(steep, den, torch.ones_like(den))
+    s = ray_plane(A, d, tri[..., 0, :], n)
     p = A + s[..., None] * d
     tol = 1e-6
     inside = steep & (s >= -tol) & (s <= 1 + tol)

@@ -237,12 +237,11 @@ def _through(world: World, b: torch.Tensor, hits: tuple[torch.Tensor, ...], X: t
     """bool [N]: the hit triangles' planes pass through the points X [N, 3] (at depth s [N]), to DEPTH_TOL."""
     obj, prim = hits[1], hits[2]
     out = torch.zeros(obj.shape[0], dtype=torch.bool)
-    for r in range(len(world.objects)):
+    for r, ow in enumerate(world.objects):
         k = (obj == r).nonzero()[:, 0]
         if k.numel():
-            tri = world.objects[r].triangles(b[k], prim[k]).detach()
-            n = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-            out[k] = dot(n, X[k] - tri[:, 0]).abs() <= 4 * DEPTH_TOL * s[k]
+            corner = ow.triangles(b[k], prim[k])[:, 0].detach()
+            out[k] = dot(ow.face_normals(b[k], prim[k]), X[k] - corner).abs() <= 4 * DEPTH_TOL * s[k]
     return out
 
 

@@ -185,6 +185,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
     else:
         w = (params["direction"] / params["direction"].norm()).detach().expand_as(q)
         dist_l = None
+    near = DEPTH_TOL * (world.extent + q.norm(dim=-1))  # [N] the closest to q that float precision resolves
     across = torch.linalg.cross(edge, w)
     across = normalize(across)
     nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
@@ -208,15 +209,14 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
         return to_light & (s_r >= ray_plane(q_out, w, tri_r[:, 0], nr) * (1 - 1e-3) - 4 * eps)
 
     def free_beside(sign):
-        q_out = q + sign * across * (DEPTH_TOL * (world.extent + q.norm(dim=-1)))[:, None]
+        q_out = q + sign * across * near[:, None]
         to_light = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
         return lit_path(q_out, to_light, trace(world, b, q_out, w)[0])
 
     def free_through_q():
-        step = DEPTH_TOL * (world.extent + q.norm(dim=-1))
-        s_l = trace_past(world, b, q - step[:, None] * w, -w, j, F, step)[0]
+        s_l = trace_past(world, b, q - near[:, None] * w, -w, j, F, near)[0]
         to_light = s_l >= (float("inf") if dist_l is None else dist_l - 2 * eps)
-        return lit_path(q, to_light, trace_past(world, b, q + step[:, None] * w, w, j, F, step)[0] + step)
+        return lit_path(q, to_light, trace_past(world, b, q + near[:, None] * w, w, j, F, near)[0] + near)
 
     # mesh edges: the shadowed side from the faces' cast third vertices; the lit path passes on the other side
     offsets = [screen_side(t) for t in thirds]
