@@ -186,15 +186,18 @@ def _hinge(flap: float) -> ir.Mesh:
 
 @pytest.mark.parametrize("backend", ["embree", "torch"])
 @pytest.mark.parametrize("flap", [0.003, 0.05])
-def test_panels_crossing_along_their_whole_width(backend, flap):
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3])
+def test_panels_crossing_along_their_whole_width(backend, flap, scale):
     """The crossing is the whole segment y in [-0.6, 0.6] on the y axis (each face pair's segment from the two
     triangles themselves; before, one pair's two end points were both found at y = 0.6 and the curve was 0.07
-    long)."""
+    long), in any unit: scaled by 1e3 (millimetres) it is 1e3 times as long (a tolerance in absolute units once
+    lost 6 % of it there)."""
     from invrender.render.intersections import self_intersections
 
-    mesh = _hinge(flap)
+    hinge = _hinge(flap)
+    mesh = ir.Mesh(hinge.vertices * scale, hinge.faces, shading="flat")
     cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
-    Q0, Q1 = cuts.endpoints(mesh.vertices, mesh.faces)
+    Q0, Q1 = (Q / scale for Q in cuts.endpoints(mesh.vertices, mesh.faces))
     assert float((Q1 - Q0).norm(dim=-1).sum()) == pytest.approx(1.2, abs=1e-5)
     assert float(torch.cat([Q0, Q1])[:, [0, 2]].abs().max()) < 1e-6
     ys = torch.cat([Q0[:, 1], Q1[:, 1]])

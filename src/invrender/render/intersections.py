@@ -116,10 +116,10 @@ def _segments(V: torch.Tensor, faces: torch.Tensor, lo: torch.Tensor, hi: torch.
     p = A + s[..., None] * d
     tol = 1e-6
     inside = steep & (s >= -tol) & (s <= 1 + tol)
-    for k in range(3):  # on the inner side of each edge of the triangle whose plane is crossed
+    for k in range(3):  # on the inner side of each edge of the triangle whose plane is crossed, to tol * size
         e0, e1 = tri[..., k, :], tri[..., (k + 1) % 3, :]
-        side = dot(torch.linalg.cross(e1 - e0, p - e0), n)
-        inside &= side >= -tol * length(n) * size
+        side = dot(torch.linalg.cross(e1 - e0, p - e0), n)  # = (distance inside) |e1 - e0| |n|
+        inside &= side >= -tol * size * length(e1 - e0) * length(n)
     n_hi, n_lo = n[:, 0], n[:, 3]  # the planes that lo's and hi's edges cross
     u = torch.linalg.cross(n_lo, n_hi)                                 # [P, 3]
     t = dot(p, u[:, None, :].expand_as(p))
