@@ -47,6 +47,30 @@ def test_embree_matches_brute_force(n):
     assert torch.equal(make_accel(mesh.vertices, mesh.faces, "embree").occluded(o, d, beyond)[same], hit[same])
 
 
+def test_a_sliver_far_from_the_camera_is_met_on_its_plane():
+    """The replay's differentiable ray-triangle test (render/interaction.py) on a CAD sliver (8 mm by 3 m, from
+    the Atlas V model) 63 m away: in float32 arithmetic the hit lay up to 0.5 mm behind the plane, where the
+    shadow ray's offset no longer cleared the surface and the boundary term shaded the sliver black."""
+    from invrender.render.interaction import ray_triangle
+
+    tri = torch.tensor([[-3.06615, 7.98411, 63.02650], [-2.07350, 5.25197, 62.28935], [-2.08186, 5.25026, 62.28456]])
+    g = torch.Generator().manual_seed(0)
+    w = torch.rand(64, 3, generator=g) + 1e-3
+    target = (w / w.sum(1, keepdim=True)).double() @ tri.double()  # points inside the triangle
+    d = (target / target.norm(dim=1, keepdim=True)).float()
+    o = torch.zeros(64, 3)
+    s, b1, b2 = ray_triangle(o, d, tri.expand(64, 3, 3))
+    assert s.dtype == torch.float32
+    t64 = tri.double()
+    n = torch.linalg.cross(t64[1] - t64[0], t64[2] - t64[0])
+    s_exact = (t64[0] @ n) / (d.double() @ n)
+    assert (s.double() - s_exact).abs().max() < 2e-5  # float32 rounding at 63 m is 4e-6
+    x = (1 - b1 - b2)[:, None].double() * t64[0] + b1[:, None].double() * t64[1] + b2[:, None].double() * t64[2]
+    assert (x - s_exact[:, None] * d.double()).norm(dim=1).max() < 2e-5
+    s_e, p_e = make_accel(tri, torch.tensor([[0, 1, 2]]), "embree").intersect(o, d)
+    assert (p_e == 0).all() and (s_e.double() - s_exact).abs().max() < 2e-5
+
+
 def test_embree_answers_an_empty_batch():
     mesh = box(1.0)
     s, p = make_accel(mesh.vertices, mesh.faces, "embree").intersect(torch.zeros(0, 3), torch.zeros(0, 3))

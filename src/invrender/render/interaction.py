@@ -14,14 +14,21 @@ from .world import World
 def ray_triangle(o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Moller-Trumbore: rays o + s d [N, 3] against triangles tri [N, 3, 3] -> (s, b1, b2) [N], the hit
-    x = (1 - b1 - b2) v0 + b1 v1 + b2 v2 = o + s d, differentiable in o, d and the vertices."""
+    x = (1 - b1 - b2) v0 + b1 v1 + b2 v2 = o + s d, differentiable in o, d and the vertices.
+
+    Evaluated in float64 and returned in the inputs' dtype: in float32 the cross products of a sliver's nearly
+    parallel edges lose most of their digits, and the error grows with the ray's length (a CAD sliver 8 mm wide
+    and 3 m long seen from 63 m was met 0.5 mm behind its plane, where the shadow ray's eps offset no longer
+    clears it)."""
+    dtype = torch.promote_types(o.dtype, tri.dtype)
+    o, d, tri = o.double(), d.double(), tri.double()
     v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     p = torch.linalg.cross(d, e2)
     det = dot(e1, p)
-    det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
+    det = torch.where(det.abs() < 1e-300, torch.full_like(det, 1e-300), det)
     sv = o - v0
     q = torch.linalg.cross(sv, e1)
-    return dot(e2, q) / det, dot(sv, p) / det, dot(d, q) / det
+    return tuple((x / det).to(dtype) for x in (dot(e2, q), dot(sv, p), dot(d, q)))
 
 
 @dataclass
