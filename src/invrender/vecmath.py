@@ -24,9 +24,19 @@ def normalize(a: torch.Tensor, eps: float = 1e-30) -> torch.Tensor:
 
 def ray_plane(o: torch.Tensor, d: torch.Tensor, p: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     """Parameter s [...] where the line o + s d meets the plane through p with normal n (any length):
-    s = n . (p - o) / n . d (a line parallel to the plane gets a huge s instead of a division by zero).
-    The quotient is taken in float64, so that its first and second derivatives (num / den^2 ...) stay finite
-    even for a floored denominator (a degenerate triangle's n = 0), where float32 squares underflow to 0/0."""
-    den = dot(n, d).double()
+    s = n . (p - o) / n . d (a line parallel to the plane gets a huge s instead of a division by zero), in the
+    dtype of o. Taken in float64 throughout: |p - o| may be many times the plane's own size (a CAD sliver seen
+    from 63 m), so float32 rounding of n . (p - o) moves the point by millimetres, and the quotient's first and
+    second derivatives (num / den^2 ...) stay finite even for a floored denominator (a degenerate triangle's
+    n = 0), where float32 squares underflow to 0/0. Give it a triangle's normal from `triangle_normal`."""
+    o64, d64, p64, n64 = o.double(), d.double(), p.double(), n.double()
+    den = dot(n64, d64)
     den = torch.where(den.abs() < 1e-30, torch.full_like(den, 1e-30), den)
-    return (dot(n, p - o).double() / den).to(o.dtype)
+    return (dot(n64, p64 - o64) / den).to(o.dtype)
+
+
+def triangle_normal(tri: torch.Tensor) -> torch.Tensor:
+    """(v1 - v0) x (v2 - v0) [..., 3] in float64 of triangles tri [..., 3, 3] (not unit): in float32 the cross
+    product of a sliver's nearly parallel edges keeps few digits of its direction."""
+    t = tri.double()
+    return torch.linalg.cross(t[..., 1, :] - t[..., 0, :], t[..., 2, :] - t[..., 0, :])

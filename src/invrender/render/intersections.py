@@ -19,7 +19,7 @@ import torch
 from ..accel import RayAccel
 from ..accel.base import fingerprint
 from ..scene.mesh import Mesh
-from ..vecmath import dot, length, ray_plane
+from ..vecmath import dot, length, ray_plane, triangle_normal
 
 
 @dataclass
@@ -40,8 +40,7 @@ def _crossing(V: torch.Tensor, faces: torch.Tensor, a: torch.Tensor, b: torch.Te
               ) -> torch.Tensor:
     """Where the edges (a, b) [C] (vertex indices) cross the planes of faces h [C] -> points [C, 3]."""
     A, B, tri = V[a], V[b], V[faces[h]]
-    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    return A + ray_plane(A, B - A, tri[:, 0], n)[:, None] * (B - A)
+    return A + ray_plane(A, B - A, tri[:, 0], triangle_normal(tri))[:, None] * (B - A)
 
 
 _CACHE: dict = {}
@@ -107,7 +106,7 @@ def _segments(V: torch.Tensor, faces: torch.Tensor, lo: torch.Tensor, hi: torch.
     b = torch.cat([f_lo[:, nxt], f_hi[:, nxt]], 1)                    # edge ends
     h = torch.cat([hi[:, None].expand(P, 3), lo[:, None].expand(P, 3)], 1)  # the plane each edge crosses
     A, B, tri = V[a], V[b], V[faces[h]]                               # [P, 6, 3], [P, 6, 3, 3]
-    n = torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    n = triangle_normal(tri)
     d = B - A
     den = dot(n, d)
     size = length(d).amax(-1, keepdim=True)                           # [P, 1]

@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from ..vecmath import dot, normalize, ray_plane
+from ..vecmath import dot, normalize, ray_plane, triangle_normal
 from .edges import (
     DEPTH_TOL,
     EdgeSamples,
@@ -161,7 +161,7 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
         side = torch.sign(((p3 - x) * n).sum(-1))
         side = torch.where(F[:, c] >= 0, side, torch.zeros_like(side))
         sides.append(side)
-        ng = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        ng = triangle_normal(tri)
         depth_c = {}
         for sigma in (-1.0, 1.0):  # depth of the face's plane along a probe ray just off the edge on each side
             dp = probe[sigma]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from ..vecmath import dot, normalize, ray_plane
+from ..vecmath import dot, normalize, ray_plane, triangle_normal
 from .direct import shade
 from .edges import (
     DEPTH_TOL,
@@ -154,8 +154,9 @@ def _cast(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: floa
     plane (on sheets a few eps apart the shift is a large part of the shadow's width).
     -> (y [N, 3] differentiable, s [N], beyond [N] bool: the raised plane lies past the occluder point; where it
     does not, the receiver's shadow rays start beyond the occluder and the forward pass casts no shadow there)."""
-    ng = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-    lift = (-eps * torch.sign(dot(ng, dirn)).detach())[:, None] * ng  # eps towards the light
+    ng = triangle_normal(tri)
+    unit = normalize(ng).to(tri.dtype)
+    lift = (-eps * torch.sign(dot(unit, dirn)).detach())[:, None] * unit  # eps towards the light
     s = ray_plane(origin, dirn, tri[:, 0] + lift, ng)
     return origin + s[:, None] * dirn - lift, s, s.detach() > s_q
 
@@ -188,7 +189,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
     near = DEPTH_TOL * (world.extent + q.norm(dim=-1))  # [N] the closest to q that float precision resolves
     across = torch.linalg.cross(edge, w)
     across = normalize(across)
-    nr = torch.linalg.cross(tri_r[:, 1] - tri_r[:, 0], tri_r[:, 2] - tri_r[:, 0])
+    nr = triangle_normal(tri_r)
 
     def screen_side(p):
         """sign of n . (image of p cast from the light onto the receiver plane - x)."""
