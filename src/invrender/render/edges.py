@@ -10,9 +10,10 @@ import torch
 
 from ..vecmath import dot, normalize
 from .sampling import uniform
-from .world import World, trace
+from .world import World, project, trace
 
 DEPTH_TOL = 2e-6  # relative depth within which a surface is at an edge point, neither in front of it nor behind
+EDGE_DENSITY = 8.0  # default edge samples per pixel of candidate curve in the image (complex CAD meshes)
 
 
 def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Tensor
@@ -156,3 +157,35 @@ class EdgeSamples:
     def normal_motion(self) -> torch.Tensor:
         """n . x(theta) [N]: its derivative is the normal velocity of the curve at each sample."""
         return (self.n * self.x).sum(-1)
+
+
+def clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tensor):
+    """Clip 3D segments to z > near in camera space, project, clip to the image rectangle.
+    -> (kept mask [E], 3D params beta [E', 2], image params alpha [E', 2], image length [E'])."""
+    bv = torch.full((X0.shape[0],), b, dtype=torch.int64)
+    _, z0 = project(world, bv, X0)
+    _, z1 = project(world, bv, X1)
+    near = 1e-3 * world.extent
+    keep = (z0 > near) | (z1 > near)
+    dz = torch.where((z1 - z0).abs() < 1e-30, torch.full_like(z0, 1e-30), z1 - z0)
+    bc = ((near - z0) / dz).clamp(0, 1)
+    beta0 = torch.where(z0 > near, torch.zeros_like(z0), bc)
+    beta1 = torch.where(z1 > near, torch.ones_like(z0), bc)
+    A = X0 + beta0[:, None] * (X1 - X0)
+    B = X0 + beta1[:, None] * (X1 - X0)
+    pA, _ = project(world, bv, A)
+    pB, _ = project(world, bv, B)
+    d = pB - pA
+    # Liang-Barsky against [0, W] x [0, H]
+    lo = torch.zeros_like(z0)
+    hi = torch.ones_like(z0)
+    for p, q in ((-d[:, 0], pA[:, 0]), (d[:, 0], world.W - pA[:, 0]), (-d[:, 1], pA[:, 1]),
+                 (d[:, 1], world.H - pA[:, 1])):
+        par = p.abs() < 1e-12
+        r = q / torch.where(par, torch.ones_like(p), p)
+        keep &= ~(par & (q < 0))
+        lo = torch.where(~par & (p < 0), torch.maximum(lo, r), lo)
+        hi = torch.where(~par & (p > 0), torch.minimum(hi, r), hi)
+    length = (hi - lo).clamp_min(0) * d.norm(dim=-1)
+    keep &= length > 0
+    return keep, torch.stack([beta0, beta1], -1)[keep], torch.stack([lo, hi], -1)[keep], length[keep]

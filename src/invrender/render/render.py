@@ -344,8 +344,10 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     the re-evaluated hits, the boundary term (silhouettes, creases, shadow edges) by edge sampling when
     `boundary` (dR/dtheta = int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
     per pixel from counter-based random numbers keyed by `seed`. `boundary_samples`: edge samples per view and
-    estimator (default: 4 spp (H + W), and for the camera's edges at least 2 per pixel of their projected
-    length: a spacecraft of many parts has tens of thousands of pixels of candidate edges). With `aovs`
+    estimator (default: 4 spp (H + W), and at least 8 per pixel of the candidate edges' projected length, for
+    shadows of the light's silhouette edges as the camera sees them: a spacecraft of many parts has tens of
+    thousands of pixels of candidate edges, and at that density the stratified samples come a few per edge,
+    which is what keeps the estimate's variance low). With `aovs`
     (any of depth, mask, normal, albedo, triangle_id) returns
     a RenderOutput dict with "image" and one [.., H, W, C] tensor per AOV. `clean`: render each rigid object's
     visible surface, resolved once per mesh (scene/cleaning.py: repeated faces dropped, touching and crossing

@@ -3,14 +3,18 @@ jump (the light's contribution at the receiver) evaluated exactly (see boundary.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..vecmath import dot, normalize, ray_plane, triangle_normal
 from .direct import shade
 from .edges import (
     DEPTH_TOL,
+    EDGE_DENSITY,
     EdgeSamples,
     candidate_edges,
+    clip_near_and_image,
     facing,
     own_face,
     stratified_pick,
@@ -45,9 +49,14 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
         total_len = lengths.sum()
         if float(total_len) <= 0:
             continue
-        counter = torch.arange(M, dtype=torch.int64) + l_idx * M
+        M_b = M  # this view's samples: at least EDGE_DENSITY per pixel of the occluders' outline as the camera sees it
+        if job.boundary_samples is None:
+            with torch.no_grad():
+                seen = sum(float(clip_near_and_image(world, b, s[1].detach(), s[2].detach())[3].sum()) for s in segs)
+            M_b = max(M, math.ceil(EDGE_DENSITY * seen))
+        counter = torch.arange(M_b, dtype=torch.int64) + (l_idx << 32)
         seed = job.seed ^ STREAM_SHADOW
-        pick, u = stratified_pick(lengths, M, seed, counter)
+        pick, u = stratified_pick(lengths, M_b, seed, counter)
         u = u[:, None]
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
         for k, (j, P0, P1, F, implicit, lens) in enumerate(segs):
@@ -56,7 +65,7 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
                 continue
             e = pick[sel] - starts[k]
             out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], u[sel],
-                                   total_len / (lens[e] * M), counter[sel], seed)
+                                   total_len / (lens[e] * M_b), counter[sel], seed)
     return out
 
 
