@@ -1,10 +1,9 @@
 """Slow: ir.gradcheck on the CAD spacecraft of ../shared/data (ISS, CubeSat, Atlas V), translation and rotation,
 in the sunlit view of benchmarks/bench_gradients_cad.py (the same scene builder). Skipped where the data is
 absent. gradcheck passes a component when autodiff and central differences agree within 4 standard errors of
-both or 2 %, so a noisy estimate passes and a biased one fails. The ISS's and the Atlas V's rotations fail
-this at 96 px by 4-5 standard errors (Atlas V: z (-65 +- 6, -52 +- 2, +283 +- 19) against FD (-97 +- 11,
--30 +- 5, +181 +- 8); docs/limitations.md, issue 12): too close to the threshold for a strict expected
-failure that holds on every CPU, so they are left out here."""
+both or 2 %, so a noisy estimate passes and a biased one fails. The ISS's and the Atlas V's rotations failed
+this by 4-5 standard errors until the hit points were computed in float64 and the edge samples densified
+(Atlas V z: +283 +- 19 against FD +181 +- 8, now +219 +- 19; largest z now 2.2 and 2.5)."""
 
 from __future__ import annotations
 
@@ -19,8 +18,7 @@ BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
 sys.path.insert(0, str(BENCH))
 import bench_gradients_cad as cad  # noqa: E402
 
-CASES = [("iss", "objects.0.pose.translation"), ("cubesat", "objects.0.pose.translation"),
-         ("cubesat", "objects.0.pose.rotation"), ("atlas_v", "objects.0.pose.translation")]
+CASES = [(model, f"objects.0.pose.{q}") for model in ("iss", "cubesat", "atlas_v") for q in ("translation", "rotation")]
 
 
 @pytest.mark.slow
