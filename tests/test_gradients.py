@@ -386,7 +386,7 @@ def test_open_tube_through_an_open_plate():
     rays from the plate start behind the side face (a false dark strip eps cot(alpha) wide beside the crossing
     curve, whose far edge no estimator samples): y -480 against FD -66 (the ISS's truss members through its
     plates do this). Shading the curve's sides past the strip fixes this scene (y -72) but moves the ISS's pose x
-    gradient from +38 to -82 against FD +39 (2026-12-19), so it is not applied to crossing curves yet."""
+    gradient from +71 to -54 against FD +39 (2026-12-19, 8 seeds), so it is not applied to crossing curves yet."""
     L, w, h, z0 = 1.6, 0.12, 0.14, -0.09
     tri = torch.tensor([[0.0, -w / 2, z0], [0.0, w / 2, z0], [0.0, 0.0, z0 + h]])
     plate = torch.tensor([[-1.0, -0.8, 0.0], [1.0, -0.8, 0.0], [1.0, 0.8, 0.0], [-1.0, 0.8, 0.0]])

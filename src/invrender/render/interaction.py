@@ -25,7 +25,7 @@ def ray_triangle(o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor
     v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     p = torch.linalg.cross(d, e2)
     det = dot(e1, p)
-    det = torch.where(det.abs() < 1e-300, torch.full_like(det, 1e-300), det)
+    det = torch.where(det.abs() < 1e-30, torch.full_like(det, 1e-30), det)
     sv = o - v0
     q = torch.linalg.cross(sv, e1)
     return tuple((x / det).to(dtype) for x in (dot(e2, q), dot(sv, p), dot(d, q)))

@@ -150,8 +150,8 @@ def _primary_jump(world: World, job, b, j, P0, P1, F, implicit, x, n, counter, s
     rows = torch.arange(N)
     seen = {sigma: torch.stack([along[(c, sigma)] for c in range(K)], 1)[rows, nearest[sigma]] for sigma in (-1.0, 1.0)}
     # (crossing curves are shaded just past themselves whatever their groove: with the groove rule on them the
-    # ISS pose x gradient went from +38 to -82 against FD +39, while an open tube through a plate needs it; see the
-    # strict xfail test_open_tube_through_an_open_plate)
+    # ISS pose x gradient goes from +71 to -54 against FD +39 (2026-12-19, 8 seeds), while an open tube through a
+    # plate and the CubeSat's pose view need it; see the strict xfail test_open_tube_through_an_open_plate)
     offset = _shading_offset(world, P1 - P0, seen[-1.0], seen[1.0], o - X_e,
                              on[-1.0].any(-1) & on[1.0].any(-1) & ~implicit, s_e)[:, None]
     L_side = []
