@@ -17,11 +17,15 @@ from . import grouping, raster
 from .direct import background, shade
 from .fused import shade_fused, supported
 from .interaction import surface
+from .path import Adjoint, PathSettings, trace_paths
 from .sampling import pixel_samples
 from .world import World, build_world, camera_rays, project, trace
 
 AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
-INTEGRATORS = ("direct",)
+INTEGRATORS = ("direct", "path")
+# the light parameters the path tracer differentiates (and every material value); geometry, poses, cameras and
+# light positions move visibility, whose boundary terms it does not estimate yet
+PATH_LIGHT_PARAMETERS = ("intensity", "irradiance", "radiance")
 
 
 class RenderOutput(dict):
@@ -46,6 +50,9 @@ class RenderJob:
     aovs: tuple[str, ...]
     boundary_samples: int | None
     clean: bool = True  # render rigid objects' cleaned visible surfaces (scene/cleaning.py)
+    integrator: str = "direct"
+    path: PathSettings = field(default_factory=PathSettings)
+    grad: bool = False  # a backward pass may follow (the path tracer then keeps each sample's radiance)
     cache: list = field(default_factory=list)
     aov_out: dict = field(default_factory=dict)
     sample_memo: dict | None = None  # (i0, i1[, subset]) -> samples, kept while a caller replays the chunks many times
@@ -111,7 +118,8 @@ class RenderJob:
         """`samples` of a forward pass's chunk and its camera rays (i, b, pix, px, o, d): in one compiled loop where
         raster.py applies (kept in sample_memo like `samples`), else `samples` and world.camera_rays. Without
         `ids` (a pass that keeps no samples and shades with the compiled loops alone) i, pix, px may be None."""
-        if not raster.available(world) or (self.sample_memo is not None and (i0, i1) in self.sample_memo):
+        if (not raster.available(world) or self.integrator == "path"
+                or (self.sample_memo is not None and (i0, i1) in self.sample_memo)):
             i, b, pix, px = self.samples(world, i0, i1)
             return (i, b, pix, px, *camera_rays(world, b, px))
         i, b, pix, px, o, d = raster.camera_samples(world, self.seed, i0, i1, self.spp,
@@ -127,6 +135,8 @@ class RenderJob:
         first sample when px are the chunk's own samples, whose nearest hits raster.py then finds by binning.
         `rays`: the rays (o, d) through px, if known."""
         o, d = camera_rays(world, b, px) if rays is None else rays
+        if self.integrator == "path":
+            return trace_paths(world, b, o, d, i, self.seed, self.path)
         hits = None
         if cached is None and first is not None and raster.available(world):
             hits = raster.primary_hits(world, first, self.spp, d)
@@ -212,8 +222,8 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
     img = torch.zeros(world.B * world.H * world.W, 3)
     acc: dict = {}
     job.cache = []
-    serial = raster.available(world) and world.environment() is None and not job.aovs and all(
-        supported(world, j) for j in range(len(world.objects)))  # compiled loops all the way: torch idle
+    serial = (job.integrator == "direct" and raster.available(world) and world.environment() is None
+              and not job.aovs and all(supported(world, j) for j in range(len(world.objects))))  # compiled: torch idle
     with torch.no_grad(), (torch_serial() if serial else nullcontext()):
         for i0, i1 in job.chunks(world):
             i, b, pix, px, o, d = job.forward_samples(world, i0, i1, ids=not serial)
@@ -226,7 +236,7 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
             else:
                 pix = torch.arange(i0, i1) // job.spp if pix is None else pix
                 img.index_add_(0, pix, L / job.spp)
-            job.cache.append(cached)
+            job.cache.append((*cached, L) if job.integrator == "path" and job.grad else cached)
             if job.aovs:
                 _aov_accumulate(job, world, acc, pix, cached[0].to(torch.int64), cached[1], surfaces, i)
     shape = (world.B, world.H, world.W)
@@ -266,6 +276,15 @@ def forward_record(scene: Scene, spp: int = 16, seed: int = 0, backend: str = "a
     return ForwardRecord(image, job.cache, spp, seed, job.chunk)
 
 
+def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate) -> None:
+    """Path Replay Backpropagation of a path-traced render (render/path.py): every chunk's paths replayed with
+    the forward pass's random numbers against its radiance record, g [B H W, 3] the image's gradient."""
+    for (i0, i1), cached in zip(job.chunks(world), job.cache):
+        i, b, pix, px = job.samples(world, i0, i1)
+        o, d = camera_rays(world, b, px)
+        trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(cached[3], g[pix] / job.spp, accumulate))
+
+
 class _Render(torch.autograd.Function):
     @staticmethod
     def forward(ctx, job: RenderJob, *tensors):
@@ -295,12 +314,15 @@ class _Render(torch.autograd.Function):
                         if gk is not None:
                             grads[k] += gk
 
-            moved = moved_objects([n for n, need in zip(job.names, needs) if need])
-            for i, b, pix, px, cached in job.replay_inputs(world, moved):
-                L, _, _ = job.radiance(world, i, b, px, cached)
-                accumulate((L * g[pix]).sum() / job.spp)
-            if job.boundary:
-                accumulate(boundary_terms.boundary_loss(world, job, grad_img))
+            if job.integrator == "path":
+                replay_paths(job, world, g, accumulate)
+            else:
+                moved = moved_objects([n for n, need in zip(job.names, needs) if need])
+                for i, b, pix, px, cached in job.replay_inputs(world, moved):
+                    L, _, _ = job.radiance(world, i, b, px, cached)
+                    accumulate((L * g[pix]).sum() / job.spp)
+                if job.boundary:
+                    accumulate(boundary_terms.boundary_loss(world, job, grad_img))
         out, k = [], 0
         for n in needs:
             out.append(grads[k] if n else None)
@@ -309,7 +331,8 @@ class _Render(torch.autograd.Function):
 
 
 def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str, ...], boundary: bool,
-             backend: str, chunk_size: int, boundary_samples: int | None, clean: bool = True) -> RenderJob:
+             backend: str, chunk_size: int, boundary_samples: int | None, clean: bool = True,
+             path: PathSettings | None = None) -> RenderJob:
     """Validate the arguments of a render and bundle them."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
@@ -329,15 +352,29 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
         raise ValueError(f"boundary_samples: expected a non-negative integer, got {boundary_samples!r}")
     if chunk_size < 1024:
         raise ValueError(f"chunk_size: expected at least 1024 samples, got {chunk_size}")
+    path = PathSettings() if path is None else path
+    for name, value in (("max_depth", path.max_depth), ("rr_depth", path.rr_depth)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name}: expected a positive integer (segments, the camera ray included), got {value!r}")
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in scene.parameters().values())
-    check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size)  # refuse with the figure, before allocating
+    if grad and integrator == "path":
+        for name, t in scene.parameters().items():
+            kind, _, key = (name.split(".") + ["", ""])[:3]
+            if t.requires_grad and not (kind == "objects" and key == "material" or
+                                        kind == "lights" and key in PATH_LIGHT_PARAMETERS):
+                raise ValueError(f"integrator: 'path' differentiates material values and light intensities, not "
+                                 f"{name!r} (geometry, poses, cameras and light positions move visibility, whose "
+                                 "boundary terms the path tracer does not estimate yet): use integrator='direct', "
+                                 "or render under torch.no_grad()")
+    check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size, path=integrator == "path")
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
-                     boundary_samples, bool(clean))
+                     boundary_samples, bool(clean), integrator, path, grad)
 
 
 def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),
            boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
-           boundary_samples: int | None = None, clean: bool = True) -> torch.Tensor | RenderOutput:
+           boundary_samples: int | None = None, clean: bool = True, max_depth: int = 6,
+           rr_depth: int = 5) -> torch.Tensor | RenderOutput:
     """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
 
     Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
@@ -353,8 +390,15 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     visible surface, resolved once per mesh (scene/cleaning.py: repeated faces dropped, touching and crossing
     closed parts united), so that its edges are the image's real silhouettes and creases; False renders the
     meshes as given.
+
+    integrator: "direct" (one bounce: the lights and the sky at the camera rays' hits) or "path" (path tracing
+    with next-event estimation and MIS, render/path.py; `max_depth` segments at most, camera ray included, as
+    Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates material
+    values (textures too) and light intensities, irradiances and sky radiance by path replay; gradients of
+    geometry, poses, cameras and light positions are the direct integrator's.
     """
-    job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean)
+    job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean,
+                   PathSettings(max_depth, rr_depth))
     P = scene.parameters()
     if torch.is_grad_enabled() and any(t.requires_grad for t in P.values()):
         job.keep_samples()  # the backward pass replays the forward's samples

@@ -44,6 +44,16 @@ def evaluate_value(value: torch.Tensor, uv: torch.Tensor | None, n: int, channel
     return value.reshape(1, -1).expand(n, -1) if value.numel() == channels else value.reshape(1, 1).expand(n, channels)
 
 
+def ggx_D(cos_h: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+    """GGX normal distribution D(h) = a^2 / (pi ((n.h)^2 (a^2 - 1) + 1)^2) for cos_h = n.h, a2 = alpha^2."""
+    return a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
+
+
+def smith_g1(c: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+    """Smith's masking G1(v) = 2 cos / (cos + sqrt(a^2 + (1 - a^2) cos^2)) of GGX, for c = n.v > 0."""
+    return 2 * c / (c + torch.sqrt(a2 + (1 - a2) * c * c))
+
+
 class Diffuse:
     """Lambertian BRDF f = albedo / pi. albedo: number, RGB [3] or texture [H, W, 1|3], in [0, 1]."""
 
@@ -94,16 +104,19 @@ class Microfacet:
     def albedo_at(self, uv: torch.Tensor | None, n: int, params: dict | None = None) -> torch.Tensor:
         return evaluate_value((params or self.parameters())["base_color"], uv, n)
 
+    def values(self, uv: torch.Tensor | None, n: int, params: dict | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """At n shading points: base colour [n, 3], GGX alpha = roughness^2 (floored at 1e-4), metallic and
+        specular [n, 1]."""
+        p = params or self.parameters()
+        rough = evaluate_value(p["roughness"], uv, n, 1)
+        return (self.albedo_at(uv, n, p), (rough * rough).clamp_min(1e-4), evaluate_value(p["metallic"], uv, n, 1),
+                evaluate_value(p["specular"], uv, n, 1))
+
     def eval(self, uv, n_s: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor, params: dict | None = None
              ) -> torch.Tensor:
         """f(wi, wo) cos(theta_i) -> [N, 3]; see Diffuse.eval."""
-        p = params or self.parameters()
-        n = n_s.shape[0]
-        base = self.albedo_at(uv, n, p)
-        rough = evaluate_value(p["roughness"], uv, n, 1)
-        metal = evaluate_value(p["metallic"], uv, n, 1)
-        spec = evaluate_value(p["specular"], uv, n, 1)
-        a = (rough * rough).clamp_min(1e-4)
+        base, a, metal, spec = self.values(uv, n_s.shape[0], params)
         cos_i = dot(n_s, wi)[:, None]
         cos_o = dot(n_s, wo)[:, None]
         valid = (cos_i > 0) & (cos_o > 0)
@@ -112,13 +125,8 @@ class Microfacet:
         h = normalize(h, 1e-12)
         cos_h = dot(n_s, h)[:, None].clamp_min(0)
         a2 = a * a
-        D = a2 / (math.pi * (cos_h * cos_h * (a2 - 1) + 1) ** 2)
-
-        def g1(c):
-            return 2 * c / (c + torch.sqrt(a2 + (1 - a2) * c * c))
-
         F0 = (F0_PER_SPECULAR * spec) * (1 - metal) + base * metal
         F = F0 + (1 - F0) * (1 - dot(wo, h)[:, None].clamp(0, 1)) ** 5
-        specular = D * g1(ci) * g1(co) * F / (4 * ci * co)
+        specular = ggx_D(cos_h, a2) * smith_g1(ci, a2) * smith_g1(co, a2) * F / (4 * ci * co)
         diffuse = (1 - metal) * (1 - F) * base / math.pi
         return torch.where(valid, (diffuse + specular) * ci, torch.zeros_like(base))

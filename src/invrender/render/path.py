@@ -1,0 +1,169 @@
+"""Unidirectional path tracing with next-event estimation and multiple importance sampling, and its gradient by
+Path Replay Backpropagation (Vicini, Speierer and Jakob 2021).
+
+The radiance along a camera ray is estimated by a random walk x_0, x_1, ... (the rendering equation unrolled):
+
+    L = sum_k beta_k E_k,    beta_0 = 1,    beta_{k+1} = beta_k f_k(w_k) cos / (p_k(w_k) q_k),
+
+where E_k is what the walk collects at step k: the environment's radiance if the ray of step k escapes (weighted
+by the power heuristic w = p_bsdf^2 / (p_bsdf^2 + p_env^2) against the environment's own sampling; 1 for camera
+rays), else the next-event estimates at x_k of every light (point and directional lights: their one direction;
+the environment: one luminance-sampled direction, weighted w = p_env^2 / (p_env^2 + p_bsdf^2)). w_k is drawn
+from the BRDF (render/bsdf.py), q_k is Russian roulette's survival probability (min(max beta, 0.95) from
+`rr_depth` segments on). Depths count segments, the camera ray included, as Mitsuba's `max_depth` does: 1 sees
+the sky only, 2 is direct light.
+
+PRB: the derivative of one path's estimate with respect to a material or light parameter theta is
+
+    dL/dtheta = sum_k [ beta_k dE_k/dtheta + R_k (df_k/dtheta) / f_k ],    R_k = L - sum_{j <= k} beta_j E_j,
+
+R_k the radiance the path gathers after x_k's next-event estimate (the sampled directions held fixed and the
+densities and MIS weights detached: an unbiased estimator of the integral's derivative). The
+forward pass keeps each path's L; the backward pass replays every path with the same random numbers, step by
+step, and backpropagates each step's terms before the next: memory does not grow with the path's depth.
+
+Random dimensions: the camera's pixel samples use 0 and 1; step k uses DIM_PATH + DIMS_PER_STEP k + (0, 1, 2:
+environment sample; 3, 4, 5: BRDF lobe and direction; 6: Russian roulette).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..vecmath import dot
+from . import bsdf
+from .direct import shadow_ray, visible
+from .emitters import EnvironmentSampler
+from .interaction import surface
+from .sampling import uniform
+from .world import World, trace
+
+DIM_PATH = 4
+DIMS_PER_STEP = 8
+RR_MAX_SURVIVAL = 0.95
+
+
+@dataclass(frozen=True)
+class PathSettings:
+    """max_depth: longest path in segments, camera ray included (>= 1); rr_depth: Russian roulette from this
+    many segments on (>= 1)."""
+
+    max_depth: int = 6
+    rr_depth: int = 5
+
+
+@dataclass
+class Adjoint:
+    """What the replay of a chunk needs: each path's estimate L [N, 3] from the forward pass, dLoss/dL [N, 3]
+    (the image's gradient at the path's pixel over spp), and `accumulate(loss)`, which backpropagates one step's
+    scalar loss into the parameters' gradients."""
+
+    L: torch.Tensor
+    g: torch.Tensor
+    accumulate: object
+
+
+def power_heuristic(p_a: torch.Tensor, p_b: torch.Tensor) -> torch.Tensor:
+    """Veach's power heuristic (beta = 2): the weight p_a^2 / (p_a^2 + p_b^2) of the strategy that drew the sample."""
+    a2 = p_a * p_a
+    return a2 / (a2 + p_b * p_b).clamp_min(1e-30)
+
+
+def _ratio(f: torch.Tensor) -> torch.Tensor:
+    """f / stop_grad(f), 0 where f is 0: its derivative is (df/dtheta) / f."""
+    fd = f.detach()
+    nz = fd > 0
+    return torch.where(nz, f / torch.where(nz, fd, torch.ones_like(fd)), torch.zeros_like(f))
+
+
+def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, counter: torch.Tensor, seed: int,
+                settings: PathSettings, adjoint: Adjoint | None = None):
+    """Radiance [N, 3] along camera rays (o, d) [N, 3] of views b [N], the paths' random numbers keyed by
+    (seed, counter [N], dimension). Returns (L, first, surfaces): first = (object [N] int8, primitive [N] int32,
+    an empty visibility record) of the camera rays' hits, surfaces = {object: (indices, Surface)} of those hits
+    (for AOVs). With `adjoint`, replays the paths and backpropagates every step (see the module docstring)."""
+    N = o.shape[0]
+    env = next(((params, src) for kind, params, src in world.lights if kind == "environment"), None)
+    sampler = EnvironmentSampler(env[1], env[0]["radiance"]) if env is not None else None
+    L = torch.zeros(N, 3)
+    collected = torch.zeros(N, 3) if adjoint is not None else None
+    alive = torch.arange(N)
+    beta = torch.ones(N, 3)
+    p_prev = None  # BRDF density of each alive path's ray (None: camera rays)
+    first_obj = torch.full((N,), -1, dtype=torch.int8)
+    first_prim = torch.full((N,), -1, dtype=torch.int32)
+    surfaces = {}
+    for k in range(settings.max_depth):
+        loss = torch.zeros(())
+        s, obj, prim, b12 = trace(world, b[alive], o, d, barycentrics=True)
+        if k == 0:
+            first_obj[:], first_prim[:] = obj.to(torch.int8), prim.to(torch.int32)
+        miss = (obj < 0).nonzero()[:, 0]
+        if env is not None and miss.numel():  # E_k of an escaping ray: the sky, MIS-weighted
+            dm = d[miss]
+            w = 1.0 if p_prev is None else power_heuristic(p_prev[miss], sampler.pdf(dm))[:, None]
+            e = beta[miss] * w * env[1].eval(dm, env[0]["radiance"])
+            L[alive[miss]] += e.detach()
+            if adjoint is not None:
+                collected[alive[miss]] += e.detach()
+                loss = loss + (adjoint.g[alive[miss]] * e).sum()
+        if k + 2 > settings.max_depth:  # no segment left for a light or a bounce
+            if adjoint is not None:
+                adjoint.accumulate(loss)
+            break
+        nxt = []
+        for j in range(len(world.objects)):
+            idx = (obj == j).nonzero()[:, 0]
+            if idx.numel() == 0:
+                continue
+            a = alive[idx]
+            S = surface(world, j, b[a], o[idx], d[idx], prim[idx], (s[idx], b12[idx]))
+            if k == 0:
+                surfaces[j] = (a, S)
+            material = world.objects[j].source.material
+            mp = world.material_params[j]
+            mp = {name: mp[name] for name in material.parameters()}
+            wo = -d[idx]
+            dim = DIM_PATH + DIMS_PER_STEP * k
+            front = torch.ones_like(S.back) if material.two_sided else ~S.back
+            nee = torch.zeros(idx.numel(), 3)
+            for kind, params, src in world.lights:  # next-event estimation: E_k at x_k
+                if kind == "environment":
+                    wi, p_env = sampler.sample(*(uniform(seed, counter[a], dim + c) for c in range(3)))
+                    v = visible(world, b[a], S, wi, torch.full_like(p_env, float("inf")))
+                    w = power_heuristic(p_env, bsdf.pdf(material, S.uv, S.ns, wi, wo, mp))
+                    scale = torch.where(v, w / p_env.clamp_min(1e-30), torch.zeros_like(w))[:, None]
+                    nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * src.eval(wi, params["radiance"]) * scale
+                else:
+                    wi, Li, dist = shadow_ray(world, S, kind, params)
+                    v = visible(world, b[a], S, wi, dist)
+                    nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * Li * v[:, None]
+            e = beta[idx] * nee * front[:, None]
+            L[a] += e.detach()
+            # the next direction w_k ~ p_k, the throughput beta_{k+1}, Russian roulette
+            wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, counter[a], dim + c) for c in (3, 4, 5)),
+                                mp)
+            f = material.eval(S.uv, S.ns, wi, wo, mp)
+            beta_next = beta[idx] * f.detach() / p.clamp_min(1e-30)[:, None]
+            go = front & (p > 0) & (dot(S.ng, wi) > 0) & (beta_next.amax(-1) > 0)
+            if k + 1 >= settings.rr_depth:
+                q = beta_next.amax(-1).clamp_max(RR_MAX_SURVIVAL)
+                go &= uniform(seed, counter[a], dim + 6) < q
+                beta_next = beta_next / q.clamp_min(1e-30)[:, None]
+            if adjoint is not None:
+                collected[a] += e.detach()
+                R = (adjoint.L[a] - collected[a]) * go[:, None]  # R_k: what the path gathers after x_k
+                loss = loss + (adjoint.g[a] * e).sum() + (adjoint.g[a] * R * _ratio(f)).sum()
+            keep = go.nonzero()[:, 0]
+            nxt.append((a[keep], (S.x + S.ng * world.ray_eps)[keep].detach(), wi[keep], beta_next[keep],
+                        p[keep]))
+        if adjoint is not None:
+            adjoint.accumulate(loss)
+        if not nxt:
+            break
+        alive, o, d, beta, p_prev = (torch.cat(parts) for parts in zip(*nxt))
+        if alive.numel() == 0:
+            break
+    return L, (first_obj, first_prim, torch.zeros(N, 0, dtype=torch.bool)), surfaces
