@@ -24,7 +24,7 @@ import torch
 import invrender as ir
 from invrender.backends.mitsuba import MitsubaUnavailable, load_mitsuba, render_mitsuba
 from invrender.models import backdrop, box, icosphere
-from invrender.models.scenes import satellite_on_backdrop, sphere_on_backdrop
+from invrender.models.scenes import satellite_on_backdrop, sphere_in_a_corner, sphere_on_backdrop
 
 try:
     load_mitsuba()
@@ -35,12 +35,14 @@ TOLERANCE = 0.03
 MITSUBA_SPP_FACTOR = 4
 
 
-def crosscheck(name: str, scene: ir.Scene, spp: int, mitsuba_spp: int | None = None) -> tuple[float, float]:
+def crosscheck(name: str, scene: ir.Scene, spp: int, mitsuba_spp: int | None = None, integrator: str = "direct",
+               max_depth: int = 6) -> tuple[float, float]:
     """Render `scene` with invrender at `spp` samples per pixel and with Mitsuba at `mitsuba_spp` (default
-    MITSUBA_SPP_FACTOR * spp); print and return (rel RMSE, max |a - b|)."""
+    MITSUBA_SPP_FACTOR * spp), both with `integrator` (and `max_depth` for "path"); print and return
+    (rel RMSE, max |a - b|)."""
     mitsuba_spp = MITSUBA_SPP_FACTOR * spp if mitsuba_spp is None else mitsuba_spp
-    a = ir.render(scene, spp=spp, seed=0).detach()
-    b = render_mitsuba(scene, spp=mitsuba_spp, seed=0, integrator="direct")
+    a = ir.render(scene, integrator=integrator, spp=spp, seed=0, max_depth=max_depth).detach()
+    b = render_mitsuba(scene, spp=mitsuba_spp, seed=0, integrator=integrator, max_depth=max_depth)
     assert a.shape == b.shape, (a.shape, b.shape)
     assert torch.isfinite(a).all() and torch.isfinite(b).all()
     a64, b64 = a.double(), b.double()
@@ -217,3 +219,33 @@ def test_env_image_elevation_matches_mitsuba():
     env = col[:, None].expand(H, 32, 3).contiguous()
     rel, max_abs = crosscheck("9b-env-image-elevation", scene_env_image(env, (0, 2.5, 1.5), (0, 0, -1)), 128)
     assert rel < TOLERANCE, f"rel RMSE {rel:.4f} >= {TOLERANCE} (max |diff| {max_abs:.4f})"
+
+
+# ---- the path tracer against Mitsuba's `path` -----------------------------------------------------------------
+
+def _sky_map() -> torch.Tensor:
+    """An equirectangular sky [8, 16, 3]: a bright patch (a low sun) over a dim gradient."""
+    H, W = 8, 16
+    r = torch.arange(H, dtype=torch.float32)[:, None, None] / (H - 1)
+    sky = (0.15 + 0.25 * (1 - r)) * torch.tensor([0.6, 0.8, 1.0])
+    sky = sky.expand(H, W, 3).clone()
+    sky[2:4, 3:5] = torch.tensor([6.0, 5.0, 4.0])
+    return sky
+
+
+PATH_CASES = {
+    # name: (scene builder, max_depth, invrender spp)
+    "p1-corner-diffuse-depth-4": (lambda: sphere_in_a_corner(32, 32), 4, 256),
+    "p2-corner-sky-depth-6": (lambda: sphere_in_a_corner(32, 32, sky=0.3), 6, 256),
+    # principled with metallic = 1 is the same GGX conductor as Microfacet's (no diffuse lobe to differ in)
+    # the sun patch's glints make this one noisier: more samples
+    "p3-corner-metal-sphere-sky-map": (lambda: sphere_in_a_corner(24, 24, sky=_sky_map(), sphere_material=ir.Microfacet(
+        (0.9, 0.6, 0.3), roughness=0.35, metallic=1.0)), 3, 2048),
+}
+
+
+@pytest.mark.parametrize("name", list(PATH_CASES))
+def test_path_tracer_matches_mitsuba(name):
+    build, depth, spp = PATH_CASES[name]
+    rel, max_abs = crosscheck(name, build(), spp, integrator="path", max_depth=depth)
+    assert rel < TOLERANCE, f"{name}: rel RMSE {rel:.4f} >= {TOLERANCE} (max |diff| {max_abs:.4f})"

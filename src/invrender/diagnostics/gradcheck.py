@@ -86,6 +86,10 @@ def gradcheck(scene: Scene, parameter: str, integrator: str = "direct", spp: int
         raise ValueError(f"seeds: expected an integer >= 2 (the standard error needs them), got {seeds!r}")
     if step is not None and not as_real(step, "step") > 0:
         raise ValueError(f"step: expected a finite step > 0, got {step!r}")
+    if out is not None and integrator != "direct":
+        raise ValueError(f"out: the derivative images are drawn in forward mode, which integrator={integrator!r} "
+                         "does not have; leave out out= (the numbers are checked all the same)")
+    render_kw = dict(render_kw, integrator=integrator)
     theta = params[parameter]
     if theta.numel() > 64:
         raise ValueError(f"parameter: {parameter!r} has {theta.numel()} entries; gradcheck checks at most 64 "
@@ -155,7 +159,8 @@ def _write_report(out: Path, result: GradcheckResult, scene: Scene, parameter: s
         e = torch.zeros(theta.numel())
         e[k] = 1.0
         directions.append({parameter: e.reshape(theta.shape)})
-    _, ad_images = render_derivatives(scene, directions, spp=spp, seed=0, **render_kw)
+    kw = {k: v for k, v in render_kw.items() if k != "integrator"}
+    _, ad_images = render_derivatives(scene, directions, spp=spp, seed=0, **kw)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "gradcheck.json", result.to_json())
     derivative_figure(out / "gradcheck.png", fd_images, ad_images, result)

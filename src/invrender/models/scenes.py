@@ -1,4 +1,5 @@
-"""The project's benchmark scenes: an object in front of a backdrop that catches its shadow from a point light.
+"""The project's benchmark scenes: an object in front of a backdrop that catches its shadow from a point light,
+and a sphere in a corner of coloured walls for the path tracer (light bouncing between surfaces).
 
 World frame (metres): the object is centred at the origin, the camera looks at it from +z (image up = world
 +y), the backdrop is the plane z = -backdrop_distance facing the camera, and the point light sits up and to
@@ -13,12 +14,12 @@ import math
 import torch
 
 from ..scene.camera import Camera
-from ..scene.light import PointLight
+from ..scene.light import EnvironmentLight, PointLight
 from ..scene.material import Diffuse
 from ..scene.mesh import Mesh
 from ..scene.pose import Pose, Rotation
-from ..scene.scene import Object, Scene
-from .primitives import backdrop, icosphere
+from ..scene.scene import Light, Material, Object, Scene
+from .primitives import backdrop, box, icosphere
 from .spacecraft import satellite
 
 
@@ -48,3 +49,22 @@ def satellite_on_backdrop(width: int = 256, height: int = 256, seed: int = 0) ->
     of a backdrop catching its shadow, lit by a point light."""
     pose = Pose(Rotation.from_axis_angle(torch.tensor([0.35, -0.4, 0.1])))
     return _object_on_backdrop(satellite(seed), pose, 3.0, width, height, (0.75, 0.72, 0.65))
+
+
+def sphere_in_a_corner(width: int = 64, height: int = 64, sky=None, sphere_material: Material | None = None,
+                       lights: list[Light] | None = None) -> Scene:
+    """A sphere (radius 0.6 m, objects[3]) on a grey floor (objects[0]) in the corner of a red wall (objects[1],
+    x = -2 m) and a green one (objects[2], z = -2 m), lit by a point light (8 W/sr at (1, 2.5, 1) m) or
+    `lights`, plus an EnvironmentLight(sky) when `sky` is given: the colour bleeding between the walls, floor
+    and sphere is light that only a path tracer carries."""
+    camera = Camera.look_at(eye=(2.5, 2.0, 3.5), target=(0, 0.6, 0), up=(0, 1, 0), fov_y_deg=45.0, width=width,
+                            height=height)
+    objects = [Object(box((4, 0.1, 4), (0, -0.05, 0)), Diffuse((0.7, 0.7, 0.7))),
+               Object(box((0.1, 3, 4), (-2.05, 1.5, 0)), Diffuse((0.8, 0.2, 0.2))),
+               Object(box((4, 3, 0.1), (0, 1.5, -2.05)), Diffuse((0.2, 0.8, 0.2))),
+               Object(icosphere(3, 0.6), sphere_material or Diffuse((0.8, 0.8, 0.3)),
+                      Pose(translation=torch.tensor([0.0, 0.6, 0.0])))]
+    lights = [PointLight((1.0, 2.5, 1.0), 8.0)] if lights is None else list(lights)
+    if sky is not None:
+        lights.append(EnvironmentLight(sky))
+    return Scene(objects, lights, camera)

@@ -1,0 +1,198 @@
+"""The path tracer (integrator="path"): its sampling routines against their densities, its estimates against
+the direct integrator and closed forms, and its Path Replay Backpropagation against central finite differences
+with common random numbers. (Images against Mitsuba 3's `path`: tests/test_crosscheck_mitsuba.py.)"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import invrender as ir
+from invrender.diagnostics.gradcheck import gradcheck
+from invrender.models import icosphere
+from invrender.models.scenes import sphere_in_a_corner
+from invrender.render import bsdf
+from invrender.render.emitters import EnvironmentSampler
+from invrender.render.sampling import uniform
+
+
+def corner(size: int = 24, env=None, sphere_material=None, lights=None) -> ir.Scene:
+    return sphere_in_a_corner(size, size, env, sphere_material, lights)
+
+
+def _frame_inputs(n: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    ns = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    wo = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
+    wo = torch.where(((ns * wo).sum(-1) < 0)[:, None], -wo, wo)
+    return ns, wo
+
+
+@pytest.mark.parametrize("material", [ir.Diffuse(0.5), ir.Microfacet(0.5, roughness=0.3, metallic=0.0),
+                                      ir.Microfacet((0.9, 0.5, 0.2), roughness=0.7, metallic=1.0),
+                                      ir.Microfacet(0.5, roughness=0.1, metallic=0.5)])
+def test_bsdf_sampling_matches_its_density(material):
+    """E[1 / p(w)] over w ~ p is the measure of p's support, the hemisphere: 2 pi (any mismatch between the
+    sampling routine and the density it reports shows up here); and p integrates over the hemisphere to the share
+    of samples drawn above it."""
+    n = 400_000
+    ns, wo = _frame_inputs(n)
+    counter = torch.arange(n)
+    u = [uniform(7, counter, d) for d in range(3)]
+    params = material.parameters()
+    wi, p = bsdf.sample(material, None, ns, wo, *u, params)
+    assert torch.allclose(wi.norm(dim=-1), torch.ones(n), atol=1e-4)
+    assert torch.allclose(p, bsdf.pdf(material, None, ns, wi, wo, params), rtol=1e-3, atol=1e-6)
+    up = (p > 0) & ((wi * ns).sum(-1) > 0)
+    assert float(up.float().mean()) > 0.8  # reflections off a rough lobe may fall below the horizon (f = 0 there)
+    inv = torch.where(up, 1 / p.clamp_min(1e-30), torch.zeros_like(p)).double()
+    est, se = float(inv.mean()), float(inv.std() / math.sqrt(n))
+    assert abs(est - 2 * math.pi) < 4 * se + 0.01 * 2 * math.pi, (est, se)
+    # p over the hemisphere (uniform quadrature) integrates to the share of samples that land above it
+    w = torch.nn.functional.normalize(torch.randn(n, 3, generator=torch.Generator().manual_seed(3)), dim=-1)
+    total = (bsdf.pdf(material, None, ns, w, wo, params) * 4 * math.pi).double()
+    share = float(up.double().mean())
+    assert abs(float(total.mean()) - share) < 4 * float(total.std()) / math.sqrt(n) + 0.005, (total.mean(), share)
+
+
+@pytest.mark.parametrize("radiance", [torch.tensor([0.3, 0.4, 0.5]), "map"])
+def test_environment_sampling_matches_its_density(radiance):
+    if radiance == "map":
+        g = torch.Generator().manual_seed(1)
+        radiance = torch.rand(16, 32, 3, generator=g) ** 4 * 5  # a few bright texels, as a sky with a sun
+        radiance[:, 5:9] = 0  # and a dark band, whose cells must never be sampled
+    light = ir.EnvironmentLight(radiance)
+    sampler = EnvironmentSampler(light, light.radiance)
+    n = 300_000
+    counter = torch.arange(n)
+    w, p = sampler.sample(*(uniform(3, counter, d) for d in range(3)))
+    assert torch.allclose(w.norm(dim=-1), torch.ones(n), atol=1e-4)
+    assert torch.allclose(p, sampler.pdf(w), rtol=1e-3)
+    inv = (1 / p).double()  # E[1/p] = the solid angle of the support
+    Le = light.eval(w).amax(-1)
+    support = 4 * math.pi if light.radiance.dim() == 1 else None
+    if support is not None:
+        assert abs(float(inv.mean()) - support) < 1e-3 * support
+    # the estimate E[L(w) / p(w)] of the integral of the radiance over the sphere, against a uniform quadrature
+    est = (light.eval(w) / p[:, None]).double().mean(0)
+    m = 400_000
+    g = torch.Generator().manual_seed(5)
+    u = torch.nn.functional.normalize(torch.randn(m, 3, generator=g), dim=-1)
+    ref = (light.eval(u) * 4 * math.pi).double().mean(0)
+    assert torch.allclose(est, ref, rtol=0.02), (est, ref)
+    if support is None:  # cells whose every texel is dark are never drawn
+        col = torch.floor(torch.remainder(torch.atan2(w[:, 0], -w[:, 2]) / (2 * math.pi), 1.0) * 32)
+        assert not bool(((col >= 6) & (col <= 7)).any())
+        assert float((Le > 0).float().mean()) > 0.95
+
+
+def test_white_furnace_sphere_reflects_the_sky_it_sees():
+    """A convex white sphere under a uniform sky of radiance 1 looks exactly as bright as the sky (it sees only
+    the sky): every pixel is 1 at any depth >= 2, in expectation. Catches MIS weights that do not sum to 1."""
+    camera = ir.Camera.look_at(eye=(0, 0, 3), target=(0, 0, 0), up=(0, 1, 0), fov_y_deg=30.0, width=24, height=24)
+    scene = ir.Scene([ir.Object(icosphere(3, 0.5), material=ir.Diffuse(1.0))], [ir.EnvironmentLight(1.0)], camera)
+    for depth in (2, 4):
+        img = ir.render(scene, integrator="path", spp=64, max_depth=depth)
+        assert abs(float(img.mean()) - 1) < 0.01, (depth, float(img.mean()))
+    mask = ir.render(scene, integrator="path", spp=4, aovs=("mask",))["mask"]
+    assert float(mask.amax()) == 1.0 and float(mask.amin()) == 0.0  # the sphere's silhouette is in view
+
+
+def test_depth_two_is_the_direct_integrator():
+    """With point and directional lights, two segments are direct light: the same next-event estimate."""
+    lights = [ir.PointLight(position=(1.0, 2.5, 1.0), intensity=8.0), ir.DirectionalLight((0.3, -1, -0.4), 1.5)]
+    scene = corner(lights=lights)
+    path = ir.render(scene, integrator="path", spp=8, max_depth=2)
+    direct = ir.render(scene, spp=8)
+    assert torch.allclose(path, direct, rtol=1e-4, atol=1e-5)
+    assert float(ir.render(scene, integrator="path", spp=8, max_depth=1).abs().max()) == 0  # no sky: black
+    deeper = ir.render(scene, integrator="path", spp=8, max_depth=4)
+    assert float(deeper.mean()) > 1.05 * float(path.mean())  # interreflections add light
+
+
+def test_depth_two_with_a_sky_agrees_with_the_direct_integrators_estimate():
+    """The direct integrator samples the sky by cosine; the path tracer by luminance and BRDF with MIS: two
+    unbiased estimates of one image."""
+    sky = torch.rand(8, 16, 3, generator=torch.Generator().manual_seed(0)) * 0.6
+    scene = corner(env=sky)
+    a = ir.render(scene, integrator="path", spp=64, max_depth=2)
+    b = ir.render(scene, spp=64)
+    assert abs(float(a.mean()) / float(b.mean()) - 1) < 0.01
+    assert float((a - b).norm() / b.norm()) < 0.08
+
+
+def test_russian_roulette_keeps_the_estimate():
+    scene = corner(env=0.2)
+    a = ir.render(scene, integrator="path", spp=64, max_depth=8, rr_depth=2)
+    b = ir.render(scene, integrator="path", spp=64, max_depth=8, rr_depth=8)
+    assert abs(float(a.mean()) / float(b.mean()) - 1) < 0.01
+
+
+def _path_check(scene, name, spp=16, seeds=3, step=1e-2):
+    result = gradcheck(scene, name, integrator="path", spp=spp, seeds=seeds, step=step, max_depth=4)
+    assert result.passed, str(result)
+    fd = torch.tensor(result.finite_difference)
+    assert bool((fd.abs() > 0).all()), str(result)
+    return result
+
+
+def test_path_replay_gradient_of_an_albedo_seen_only_through_bounces():
+    """The red wall's albedo reaches the pixels of the floor and the sphere through the bounces: the gradient's
+    indirect part must be there (the depth-2 gradient, direct light only, is much smaller on those pixels)."""
+    scene = corner()
+    r = _path_check(scene, "objects.1.material.albedo")
+    rel = torch.tensor(r.relative_error)
+    assert bool((rel < 0.01).all()), str(r)
+
+
+def test_path_replay_gradients_of_lights_and_sky():
+    scene = corner(env=torch.tensor([0.3, 0.35, 0.4]),
+                   lights=[ir.PointLight((1.0, 2.5, 1.0), 8.0), ir.DirectionalLight((0.3, -1, -0.4), 1.5)])
+    for name in ("lights.0.intensity", "lights.1.irradiance", "lights.2.radiance"):
+        r = _path_check(scene, name)
+        assert bool((torch.tensor(r.relative_error) < 0.01).all()), str(r)
+
+
+def test_path_replay_gradients_of_a_textured_sky_and_a_microfacet_material():
+    sky = torch.rand(4, 8, 3, generator=torch.Generator().manual_seed(2)) + 0.1
+    material = ir.Microfacet(base_color=(0.5, 0.6, 0.8), roughness=0.4, metallic=0.3)
+    scene = corner(env=sky, sphere_material=material)
+    _path_check(scene, "objects.3.material.base_color")
+    _path_check(scene, "objects.3.material.roughness", seeds=6)
+    light = scene.lights[-1]
+    texel = light.radiance  # gradcheck takes at most 64 entries: check one row of the sky's texels
+    texel.requires_grad_(True)
+    (ir.render(scene, integrator="path", spp=8, seed=0, max_depth=4)).sum().backward()
+    grad_all = texel.grad.clone()
+    texel.requires_grad_(False)
+    texel.grad = None
+    k = int(grad_all.sum(-1).argmax())  # the texel row the picture depends on most
+    row, col = divmod(k, texel.shape[1])
+    h = 1e-2
+    with torch.no_grad():
+        base = texel[row, col].clone()
+        texel[row, col] = base + h
+        plus = ir.render(scene, integrator="path", spp=8, seed=0, max_depth=4).sum()
+        texel[row, col] = base - h
+        minus = ir.render(scene, integrator="path", spp=8, seed=0, max_depth=4).sum()
+        texel[row, col] = base
+    fd = (plus - minus) / (2 * h)
+    assert torch.allclose(grad_all[row, col].sum(), fd, rtol=0.01), (grad_all[row, col], fd)
+
+
+def test_path_tracer_refuses_gradients_it_does_not_estimate():
+    scene = corner()
+    scene.objects[3].pose.translation.requires_grad_(True)
+    with pytest.raises(ValueError, match="objects.3.pose.translation"):
+        ir.render(scene, integrator="path", spp=1)
+    with torch.no_grad():
+        assert ir.render(scene, integrator="path", spp=1).shape == (24, 24, 3)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="max_depth"):
+            ir.render(corner(), integrator="path", spp=1, max_depth=bad)
+    with pytest.raises(ValueError, match="rr_depth"):
+        ir.render(corner(), integrator="path", spp=1, rr_depth=0)
+    with pytest.raises(ValueError, match="out"):
+        gradcheck(corner(), "lights.0.intensity", integrator="path", out="/tmp/unused")
