@@ -18,9 +18,9 @@ PRB: the derivative of one path's estimate with respect to a material or light p
     dL/dtheta = sum_k [ beta_k dE_k/dtheta + R_k (df_k/dtheta) / f_k ],    R_k = L - sum_{j <= k} beta_j E_j,
 
 R_k the radiance the path gathers after x_k's next-event estimate (the sampled directions held fixed and the
-densities and MIS weights detached: an unbiased estimator of the integral's derivative). The
-forward pass keeps each path's L; the backward pass replays every path with the same random numbers, step by
-step, and backpropagates each step's terms before the next: memory does not grow with the path's depth.
+densities and MIS weights detached: an unbiased estimator of the integral's derivative). The backward pass
+estimates each path's L again (no graph), then replays every path with the same random numbers, step by step,
+and backpropagates each step's terms before the next: memory does not grow with the path's depth.
 
 Random dimensions: the camera's pixel samples use 0 and 1; step k uses DIM_PATH + DIMS_PER_STEP k + (0, 1, 2:
 environment sample; 3, 4, 5: BRDF lobe and direction; 6: Russian roulette).
@@ -56,7 +56,7 @@ class PathSettings:
 
 @dataclass
 class Adjoint:
-    """What the replay of a chunk needs: each path's estimate L [N, 3] from the forward pass, dLoss/dL [N, 3]
+    """What the replay of a chunk needs: each path's estimate L [N, 3] (a pass without a graph), dLoss/dL [N, 3]
     (the image's gradient at the path's pixel over spp), and `accumulate(loss)`, which backpropagates one step's
     scalar loss into the parameters' gradients."""
 
@@ -89,7 +89,8 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
     sampler = EnvironmentSampler(env[1], env[0]["radiance"]) if env is not None else None
     L = torch.zeros(N, 3)
     collected = torch.zeros(N, 3) if adjoint is not None else None
-    alive = torch.arange(N)
+    alive = torch.arange(N)  # the paths still walking, and their views, counters, rays and throughputs:
+    ba, ca = b, counter
     beta = torch.ones(N, 3)
     p_prev = None  # BRDF density of each alive path's ray (None: camera rays)
     first_obj = torch.full((N,), -1, dtype=torch.int8)
@@ -97,7 +98,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
     surfaces = {}
     for k in range(settings.max_depth):
         loss = torch.zeros(())
-        s, obj, prim, b12 = trace(world, b[alive], o, d, barycentrics=True)
+        s, obj, prim, b12 = trace(world, ba, o, d, barycentrics=True)
         if k == 0:
             first_obj[:], first_prim[:] = obj.to(torch.int8), prim.to(torch.int32)
         miss = (obj < 0).nonzero()[:, 0]
@@ -105,10 +106,11 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             dm = d[miss]
             w = 1.0 if p_prev is None else power_heuristic(p_prev[miss], sampler.pdf(dm))[:, None]
             e = beta[miss] * w * env[1].eval(dm, env[0]["radiance"])
-            L[alive[miss]] += e.detach()
+            am = alive[miss]
+            L.index_add_(0, am, e.detach())
             if adjoint is not None:
-                collected[alive[miss]] += e.detach()
-                loss = loss + (adjoint.g[alive[miss]] * e).sum()
+                collected.index_add_(0, am, e.detach())
+                loss = loss + (adjoint.g[am] * e).sum()
         if k + 2 > settings.max_depth:  # no segment left for a light or a bounce
             if adjoint is not None:
                 adjoint.accumulate(loss)
@@ -118,8 +120,8 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             idx = (obj == j).nonzero()[:, 0]
             if idx.numel() == 0:
                 continue
-            a = alive[idx]
-            S = surface(world, j, b[a], o[idx], d[idx], prim[idx], (s[idx], b12[idx]))
+            a, bj, cj = alive[idx], ba[idx], ca[idx]
+            S = surface(world, j, bj, o[idx], d[idx], prim[idx], (s[idx], b12[idx]))
             if k == 0:
                 surfaces[j] = (a, S)
             material = world.objects[j].source.material
@@ -131,39 +133,38 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             nee = torch.zeros(idx.numel(), 3)
             for kind, params, src in world.lights:  # next-event estimation: E_k at x_k
                 if kind == "environment":
-                    wi, p_env = sampler.sample(*(uniform(seed, counter[a], dim + c) for c in range(3)))
-                    v = visible(world, b[a], S, wi, torch.full_like(p_env, float("inf")))
+                    wi, p_env = sampler.sample(*(uniform(seed, cj, dim + c) for c in range(3)))
+                    v = visible(world, bj, S, wi, torch.full_like(p_env, float("inf")))
                     w = power_heuristic(p_env, bsdf.pdf(material, S.uv, S.ns, wi, wo, mp))
                     scale = torch.where(v, w / p_env.clamp_min(1e-30), torch.zeros_like(w))[:, None]
                     nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * src.eval(wi, params["radiance"]) * scale
                 else:
                     wi, Li, dist = shadow_ray(world, S, kind, params)
-                    v = visible(world, b[a], S, wi, dist)
+                    v = visible(world, bj, S, wi, dist)
                     nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * Li * v[:, None]
             e = beta[idx] * nee * front[:, None]
-            L[a] += e.detach()
+            L.index_add_(0, a, e.detach())
             # the next direction w_k ~ p_k, the throughput beta_{k+1}, Russian roulette
-            wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, counter[a], dim + c) for c in (3, 4, 5)),
-                                mp)
+            wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in (3, 4, 5)), mp)
             f = material.eval(S.uv, S.ns, wi, wo, mp)
             beta_next = beta[idx] * f.detach() / p.clamp_min(1e-30)[:, None]
             go = front & (p > 0) & (dot(S.ng, wi) > 0) & (beta_next.amax(-1) > 0)
             if k + 1 >= settings.rr_depth:
                 q = beta_next.amax(-1).clamp_max(RR_MAX_SURVIVAL)
-                go &= uniform(seed, counter[a], dim + 6) < q
+                go &= uniform(seed, cj, dim + 6) < q
                 beta_next = beta_next / q.clamp_min(1e-30)[:, None]
             if adjoint is not None:
-                collected[a] += e.detach()
+                collected.index_add_(0, a, e.detach())
                 R = (adjoint.L[a] - collected[a]) * go[:, None]  # R_k: what the path gathers after x_k
                 loss = loss + (adjoint.g[a] * e).sum() + (adjoint.g[a] * R * _ratio(f)).sum()
             keep = go.nonzero()[:, 0]
-            nxt.append((a[keep], (S.x + S.ng * world.ray_eps)[keep].detach(), wi[keep], beta_next[keep],
-                        p[keep]))
+            nxt.append((a[keep], bj[keep], cj[keep], (S.x + S.ng * world.ray_eps)[keep].detach(), wi[keep],
+                        beta_next[keep], p[keep]))
         if adjoint is not None:
             adjoint.accumulate(loss)
         if not nxt:
             break
-        alive, o, d, beta, p_prev = (torch.cat(parts) for parts in zip(*nxt))
+        alive, ba, ca, o, d, beta, p_prev = (torch.cat(parts) for parts in zip(*nxt))
         if alive.numel() == 0:
             break
     return L, (first_obj, first_prim, torch.zeros(N, 0, dtype=torch.bool)), surfaces

@@ -52,7 +52,6 @@ class RenderJob:
     clean: bool = True  # render rigid objects' cleaned visible surfaces (scene/cleaning.py)
     integrator: str = "direct"
     path: PathSettings = field(default_factory=PathSettings)
-    grad: bool = False  # a backward pass may follow (the path tracer then keeps each sample's radiance)
     cache: list = field(default_factory=list)
     aov_out: dict = field(default_factory=dict)
     sample_memo: dict | None = None  # (i0, i1[, subset]) -> samples, kept while a caller replays the chunks many times
@@ -236,7 +235,7 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
             else:
                 pix = torch.arange(i0, i1) // job.spp if pix is None else pix
                 img.index_add_(0, pix, L / job.spp)
-            job.cache.append((*cached, L) if job.integrator == "path" and job.grad else cached)
+            job.cache.append(cached)
             if job.aovs:
                 _aov_accumulate(job, world, acc, pix, cached[0].to(torch.int64), cached[1], surfaces, i)
     shape = (world.B, world.H, world.W)
@@ -277,12 +276,15 @@ def forward_record(scene: Scene, spp: int = 16, seed: int = 0, backend: str = "a
 
 
 def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate) -> None:
-    """Path Replay Backpropagation of a path-traced render (render/path.py): every chunk's paths replayed with
-    the forward pass's random numbers against its radiance record, g [B H W, 3] the image's gradient."""
-    for (i0, i1), cached in zip(job.chunks(world), job.cache):
+    """Path Replay Backpropagation of a path-traced render (render/path.py), chunk by chunk: the paths' radiance
+    estimates L (a pass without a graph), then the replay of the same paths, with the forward pass's random
+    numbers, that backpropagates each step. g [B H W, 3]: the image's gradient."""
+    for i0, i1 in job.chunks(world):
         i, b, pix, px = job.samples(world, i0, i1)
         o, d = camera_rays(world, b, px)
-        trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(cached[3], g[pix] / job.spp, accumulate))
+        with torch.no_grad():
+            L = trace_paths(world, b, o, d, i, job.seed, job.path)[0]
+        trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(L, g[pix] / job.spp, accumulate))
 
 
 class _Render(torch.autograd.Function):
@@ -366,9 +368,9 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
                                  f"{name!r} (geometry, poses, cameras and light positions move visibility, whose "
                                  "boundary terms the path tracer does not estimate yet): use integrator='direct', "
                                  "or render under torch.no_grad()")
-    check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size, path=integrator == "path")
+    check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size)
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
-                     boundary_samples, bool(clean), integrator, path, grad)
+                     boundary_samples, bool(clean), integrator, path)
 
 
 def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),

@@ -143,7 +143,6 @@ def _short(value: object, limit: int = 60) -> str:
 # development machine, within 10 % of this model:
 RECORD_BYTES_PER_SAMPLE = 5        # replay record: object (int8) and primitive (int32) of each sample ...
 RECORD_BYTES_PER_LIGHT = 1         # ... and one visibility flag (bool) per light
-PATH_RADIANCE_BYTES = 12           # the path tracer's record for its replay: each sample's radiance estimate
 IMAGE_BYTES_PER_PIXEL = 12         # the float32 RGB image (its gradient as much again in a backward pass)
 AOV_BYTES_PER_PIXEL = {"depth": 4, "mask": 4, "normal": 12, "albedo": 12, "triangle_id": 8}
 CHUNK_BYTES_PER_SAMPLE = 64        # a forward chunk's rays, hits and radiance
@@ -182,38 +181,35 @@ def available_memory_bytes(meminfo: str | Path = "/proc/meminfo", cgroup: str | 
 
 
 def render_memory_bytes(views: int, height: int, width: int, spp: int, lights: int = 1,
-                        aovs: Sequence[str] = (), grad: bool = False, chunk: int = 1 << 20,
-                        path: bool = False) -> int:
+                        aovs: Sequence[str] = (), grad: bool = False, chunk: int = 1 << 20) -> int:
     """Estimated peak bytes of ir.render for `views` images of height x width pixels at `spp` samples per pixel
-    with `lights` lights and the AOVs `aovs`; `grad`: a backward pass follows; `path`: the path tracer, whose
-    backward pass also keeps each sample's radiance (12 bytes). The model (constants above): record
-    S (5 + lights (+ 12)) + pixels (12 (1 + grad) + AOVs) + min(S, C) (64 or 1100 with grad) + memo, where
+    with `lights` lights and the AOVs `aovs`; `grad`: a backward pass follows. The model (constants above):
+    record S (5 + lights) + pixels (12 (1 + grad) + AOVs) + min(S, C) (64 or 1100 with grad) + memo, where
     S = views height width spp samples and C = `chunk`."""
     pixels = views * height * width
     samples = pixels * spp
-    record = RECORD_BYTES_PER_SAMPLE + RECORD_BYTES_PER_LIGHT * lights + (PATH_RADIANCE_BYTES if path and grad else 0)
     per_pixel = IMAGE_BYTES_PER_PIXEL * (2 if grad else 1)
     per_pixel += sum(AOV_BYTES_PER_PIXEL.get(a, 12) for a in set(aovs) | ({"mask"} if "depth" in aovs else set()))
     working = min(samples, chunk) * (REPLAY_CHUNK_BYTES_PER_SAMPLE if grad else CHUNK_BYTES_PER_SAMPLE)
     memo = MEMO_BYTES_PER_SAMPLE * samples if grad and samples <= MEMO_CHUNKS * chunk else 0
-    return (samples * record + pixels * per_pixel
+    return (samples * (RECORD_BYTES_PER_SAMPLE + RECORD_BYTES_PER_LIGHT * lights) + pixels * per_pixel
             + working + memo)
 
 
 def check_render_memory(scene, spp: int, aovs: Sequence[str] = (), grad: bool = False, chunk: int = 1 << 20,
-                        available: int | None = None, path: bool = False) -> int:
+                        available: int | None = None) -> int:
     """Refuse (ValueError) a render of `scene` (an ir.Scene) at `spp` that needs more memory than is available;
     -> the estimated bytes. The message names the camera, or spp when one sample per pixel would fit, and gives
     both figures. available: bytes (default available_memory_bytes()); INVRENDER_MEMORY_CHECK=0 skips the check."""
     cam = scene.cameras[0]
     views = scene.batch_size
-    need = render_memory_bytes(views, cam.height, cam.width, spp, len(scene.lights), aovs, grad, chunk, path)
+    need = render_memory_bytes(views, cam.height, cam.width, spp, len(scene.lights), aovs, grad, chunk)
     if os.environ.get("INVRENDER_MEMORY_CHECK", "1") == "0":
         return need
     available = available_memory_bytes() if available is None else available
     if available is None or need <= available:
         return need
-    one_spp = render_memory_bytes(views, cam.height, cam.width, 1, len(scene.lights), aovs, grad, chunk, path)
+    one_spp = render_memory_bytes(views, cam.height, cam.width, 1, len(scene.lights), aovs, grad, chunk)
     field = "spp" if one_spp <= available else "camera"
     what = f"{cam.width}x{cam.height} pixels" + (f" x {views} views" if views > 1 else "")
     raise ValueError(f"{field}: {what} at {spp} spp needs ~{_gib(need)} GiB, more than the "
