@@ -3,7 +3,7 @@ with any renderer."""
 
 from .memory import keep_freed_memory
 from .scene.camera import Camera
-from .scene.light import DirectionalLight, EnvironmentLight, PointLight
+from .scene.light import AreaLight, DirectionalLight, EnvironmentLight, PointLight
 from .scene.material import Diffuse, Microfacet
 from .scene.mesh import Mesh, load_mesh
 from .scene.pose import Pose, Rotation
@@ -13,7 +13,7 @@ __version__ = "0.1.0"
 
 keep_freed_memory()
 
-__all__ = ["Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
+__all__ = ["AreaLight", "Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
            "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]
 
 from .diagnostics.gradcheck import gradcheck  # noqa: E402

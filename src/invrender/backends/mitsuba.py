@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..scene.camera import Camera
-from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
+from ..scene.light import AreaLight, DirectionalLight, EnvironmentLight, PointLight
 from ..scene.material import Diffuse, Microfacet
 from ..scene.pose import Pose
 from ..scene.scene import Object, Scene
@@ -142,9 +142,10 @@ def _view(pose: Pose, index: int) -> tuple[torch.Tensor, torch.Tensor]:
     return views[index] if len(views) > 1 else views[0]
 
 
-def _mesh(mi, obj: Object, name: str, index: int):
+def _mesh(mi, obj: Object, name: str, index: int, emitter: dict | None = None):
     """An mi.Mesh holding the object's triangles in world coordinates (pose applied), with vertex normals
-    only for smooth shading (Mitsuba then shades flat meshes with their face normals)."""
+    only for smooth shading (Mitsuba then shades flat meshes with their face normals); `emitter`: the dict of
+    an `area` emitter that the shape carries."""
     mesh = obj.mesh
     R, t = _view(obj.pose, index)
     V = _np(mesh.vertices) @ R.numpy().T + t.numpy()
@@ -154,6 +155,8 @@ def _mesh(mi, obj: Object, name: str, index: int):
         raise ValueError(f"{name}: a textured material needs a mesh with uv coordinates")
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(_bsdf(mi, obj.material))
+    if emitter is not None:
+        props["emitter"] = mi.load_dict(emitter)
     m = mi.Mesh(name, V.shape[0], mesh.num_faces, props=props, has_vertex_normals=smooth,
                 has_vertex_texcoords=mesh.uv is not None)
     params = mi.traverse(m)
@@ -239,7 +242,11 @@ def scene_dict(scene: Scene, spp: int, integrator: str = "direct", camera_index:
         far = max(far, float(np.linalg.norm(corners - _np(camera.center), axis=1).max()))
     out["sensor"] = _sensor(mi, camera, spp, far_clip=4 * far)
     for i, light in enumerate(scene.lights):
-        out[f"light_{i}"] = _emitter(mi, light)
+        if isinstance(light, AreaLight):  # a black shape that carries an `area` emitter
+            out[f"light_{i}"] = _mesh(mi, Object(light.mesh, Diffuse(0.0), light.pose), f"light_{i}", 0,
+                                      {"type": "area", "radiance": _rgb(light.radiance)})
+        else:
+            out[f"light_{i}"] = _emitter(mi, light)
     return out
 
 

@@ -2,6 +2,8 @@
 
 Point light: L_i = I / |p - x|^2, wi = (p - x)/|p - x|. Directional: L_i = E, wi = -direction.
 Environment: one cosine-weighted direction per sample, estimator f cos / pdf * L_env(wi) V (pdf = cos / pi).
+Area light: one point y per sample, uniform over its area (render/emitters.AreaSampler), estimator
+f cos L_e V / p(wi) with p(wi) = |y - x|^2 / (A cos(theta_y)); the light's own faces show L_e from the front.
 Visibility V is a query (no gradient); its derivative is the boundary term (boundary.py).
 """
 
@@ -17,6 +19,7 @@ from .sampling import frame, square_to_cosine_hemisphere, uniform
 from .world import World, occluded
 
 DIM_ENV = 2  # random dimensions 2, 3: the environment direction
+DIM_AREA = 4  # random dimensions 4 + 3 l, 5 + 3 l, 6 + 3 l: the point on area light l
 
 
 def shadow_ray(world: World, S: Surface, kind: str, params: dict[str, torch.Tensor]
@@ -30,6 +33,20 @@ def shadow_ray(world: World, S: Surface, kind: str, params: dict[str, torch.Tens
     direction = params["direction"]
     wi = (-direction / direction.norm()).expand_as(S.x)
     return wi, params["irradiance"].expand_as(S.x), torch.full_like(S.x[:, 0], float("inf"))
+
+
+def area_ray(world: World, l_idx: int, S: Surface, u0: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Towards a point y drawn on area light l_idx from random numbers u0, u1, u2 [N]: the direction wi [N, 3],
+    the distance [N] and the solid-angle density p(wi) = p_A |y - x|^2 / cos(theta_y) [N] (0 where x lies on
+    the light's dark side), differentiable in the shading points x (the area form of the integrand)."""
+    y, n_y, p_A = world.area_sampler(l_idx).sample(u0, u1, u2)
+    v = y - S.x
+    dist = torch.sqrt(dot(v, v)).clamp_min(1e-12)
+    wi = v / dist[:, None]
+    cos_y = -dot(n_y, wi)
+    p = torch.where(cos_y > 0, p_A * dist * dist / cos_y.clamp_min(1e-12), torch.zeros_like(dist))
+    return wi, dist, p
 
 
 def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
@@ -72,6 +89,12 @@ def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tenso
             pdf = local[:, 2:].clamp_min(1e-6) / math.pi
             Li = src.eval(wi, params["radiance"])
             L = L + material.eval(S.uv, S.ns, wi, wo, mparams) / pdf * Li * v[:, None]
+        elif kind == "area":
+            wi, dist, p = area_ray(world, l_idx, S, *(uniform(seed, counter, DIM_AREA + 3 * l_idx + c)
+                                                      for c in range(3)))
+            v = visible(world, b, S, wi, dist) & (p > 0) if vis is None else vis[:, l_idx]
+            scale = torch.where(v, 1 / p.clamp_min(1e-30), torch.zeros_like(p))[:, None]
+            L = L + material.eval(S.uv, S.ns, wi, wo, mparams) * params["radiance"] * scale
         else:
             wi, Li, dist = shadow_ray(world, S, kind, params)
             v = visible(world, b, S, wi, dist) if vis is None else vis[:, l_idx]
@@ -79,6 +102,9 @@ def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tenso
         bits.append(v)
     if not material.two_sided:
         L = torch.where(S.back[:, None], torch.zeros_like(L), L)
+    emission = world.objects[j].emission
+    if emission is not None:  # an area light's face, seen from the front
+        L = L + emission * (~S.back)[:, None]
     vis_out = torch.stack(bits, -1) if bits else torch.zeros(S.x.shape[0], 0, dtype=torch.bool)
     return L, vis_out, S
 

@@ -70,3 +70,29 @@ class EnvironmentSampler:
         col = (u * self.W).long().clamp(0, self.W - 1)
         row = (v * (self.H - 1)).long().clamp(0, self.H - 2)
         return self.density[row * self.W + col]
+
+
+class AreaSampler:
+    """Points on an area light, uniformly by area: a face drawn with probability A_f / A, a point uniformly in
+    it (u, v -> barycentrics (1 - sqrt u, sqrt u (1 - v), sqrt u v)). Density p_A = 1 / A over the surface;
+    seen from x, p(w) = p_A |y - x|^2 / cos(theta_y) in solid angle (cos(theta_y) = n_y . (x - y) / |x - y|,
+    n_y the face's unit winding normal, the side that emits). No gradient: the replays take the same points."""
+
+    def __init__(self, triangles: torch.Tensor):
+        tri = triangles.detach().double()  # [F, 3, 3] world
+        cross = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        area = cross.norm(dim=-1)
+        self.triangles = tri
+        self.normals = (cross / area.clamp_min(1e-300)[:, None]).float()
+        self.area = float(area.sum() / 2)
+        self.cdf = torch.cumsum(area / area.sum(), 0)
+
+    def sample(self, u0: torch.Tensor, u1: torch.Tensor, u2: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """Points y [N, 3] and their faces' unit normals [N, 3] from random numbers [N] -> (y, n_y, p_A = 1/A)."""
+        f = torch.searchsorted(self.cdf, u0.double().clamp_max(float(self.cdf[-1]) * (1 - 1e-12)), right=True)
+        f = f.clamp_max(self.cdf.numel() - 1)
+        r = torch.sqrt(u1.double())
+        w = torch.stack([1 - r, r * (1 - u2.double()), r * u2.double()], -1)
+        y = (self.triangles[f] * w[..., None]).sum(1)
+        return y.float(), self.normals[f], 1.0 / self.area

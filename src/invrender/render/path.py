@@ -5,10 +5,12 @@ The radiance along a camera ray is estimated by a random walk x_0, x_1, ... (the
 
     L = sum_k beta_k E_k,    beta_0 = 1,    beta_{k+1} = beta_k f_k(w_k) cos / (p_k(w_k) q_k),
 
-where E_k is what the walk collects at step k: the environment's radiance if the ray of step k escapes (weighted
-by the power heuristic w = p_bsdf^2 / (p_bsdf^2 + p_env^2) against the environment's own sampling; 1 for camera
-rays), else the next-event estimates at x_k of every light (point and directional lights: their one direction;
-the environment: one luminance-sampled direction, weighted w = p_env^2 / (p_env^2 + p_bsdf^2)). w_k is drawn
+where E_k is what the walk collects at step k: the radiance of the sky if the ray of step k escapes, or of an
+area light's front if it hits one (weighted by the power heuristic w = p_bsdf^2 / (p_bsdf^2 + p_light^2)
+against the light's own sampling; 1 for camera rays; the walk ends on a light), else the next-event estimates
+at x_k of every light (point and directional lights: their one direction; the environment: one
+luminance-sampled direction; an area light: one point uniform over its area, p_light = |y - x|^2 / (A cos);
+the last two weighted w = p_light^2 / (p_light^2 + p_bsdf^2)). w_k is drawn
 from the BRDF (render/bsdf.py), q_k is Russian roulette's survival probability (min(max beta, 0.95) from
 `rr_depth` segments on). Depths count segments, the camera ray included, as Mitsuba's `max_depth` does: 1 sees
 the sky only, 2 is direct light.
@@ -22,8 +24,8 @@ densities and MIS weights detached: an unbiased estimator of the integral's deri
 estimates each path's L again (no graph), then replays every path with the same random numbers, step by step,
 and backpropagates each step's terms before the next: memory does not grow with the path's depth.
 
-Random dimensions: the camera's pixel samples use 0 and 1; step k uses DIM_PATH + DIMS_PER_STEP k + (0, 1, 2:
-environment sample; 3, 4, 5: BRDF lobe and direction; 6: Russian roulette).
+Random dimensions: the camera's pixel samples use 0 and 1; step k uses DIM_PATH + k (4 + 3 n_lights) + (0, 1, 2:
+the BRDF lobe and direction; 3: Russian roulette; 4 + 3 l, 5 + 3 l, 6 + 3 l: the sample of light l).
 """
 
 from __future__ import annotations
@@ -34,14 +36,13 @@ import torch
 
 from ..vecmath import dot
 from . import bsdf
-from .direct import shadow_ray, visible
+from .direct import area_ray, shadow_ray, visible
 from .emitters import EnvironmentSampler
 from .interaction import surface
 from .sampling import uniform
 from .world import World, trace
 
 DIM_PATH = 4
-DIMS_PER_STEP = 8
 RR_MAX_SURVIVAL = 0.95
 
 
@@ -96,6 +97,8 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
     first_obj = torch.full((N,), -1, dtype=torch.int8)
     first_prim = torch.full((N,), -1, dtype=torch.int32)
     surfaces = {}
+    dims_per_step = 4 + 3 * len(world.lights)
+    light_of = {j: l_idx for l_idx, j in world.emitters.items()}
     for k in range(settings.max_depth):
         loss = torch.zeros(())
         s, obj, prim, b12 = trace(world, ba, o, d, barycentrics=True)
@@ -111,6 +114,23 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             if adjoint is not None:
                 collected.index_add_(0, am, e.detach())
                 loss = loss + (adjoint.g[am] * e).sum()
+        for j, l_idx in light_of.items():  # E_k of a ray that meets an area light: its front's radiance
+            idx = (obj == j).nonzero()[:, 0]
+            if idx.numel() == 0:
+                continue
+            S = surface(world, j, ba[idx], o[idx], d[idx], prim[idx], (s[idx], b12[idx]))
+            if k == 0:
+                surfaces[j] = (alive[idx], S)
+            w = 1.0
+            if p_prev is not None:
+                cos_y = dot(S.ng, -d[idx])  # S.ng faces the ray
+                p_light = s[idx] ** 2 / (world.area_sampler(l_idx).area * cos_y.clamp_min(1e-12))
+                w = power_heuristic(p_prev[idx], p_light)[:, None]
+            e = beta[idx] * w * world.objects[j].emission * (~S.back)[:, None]
+            L.index_add_(0, alive[idx], e.detach())
+            if adjoint is not None:
+                collected.index_add_(0, alive[idx], e.detach())
+                loss = loss + (adjoint.g[alive[idx]] * e).sum()
         if k + 2 > settings.max_depth:  # no segment left for a light or a bounce
             if adjoint is not None:
                 adjoint.accumulate(loss)
@@ -118,26 +138,34 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
         nxt = []
         for j in range(len(world.objects)):
             idx = (obj == j).nonzero()[:, 0]
-            if idx.numel() == 0:
+            if idx.numel() == 0 or j in light_of:  # a walk ends on a light
                 continue
             a, bj, cj = alive[idx], ba[idx], ca[idx]
             S = surface(world, j, bj, o[idx], d[idx], prim[idx], (s[idx], b12[idx]))
             if k == 0:
                 surfaces[j] = (a, S)
+            dim = DIM_PATH + dims_per_step * k
             material = world.objects[j].source.material
             mp = world.material_params[j]
             mp = {name: mp[name] for name in material.parameters()}
             wo = -d[idx]
-            dim = DIM_PATH + DIMS_PER_STEP * k
             front = torch.ones_like(S.back) if material.two_sided else ~S.back
             nee = torch.zeros(idx.numel(), 3)
-            for kind, params, src in world.lights:  # next-event estimation: E_k at x_k
-                if kind == "environment":
-                    wi, p_env = sampler.sample(*(uniform(seed, cj, dim + c) for c in range(3)))
-                    v = visible(world, bj, S, wi, torch.full_like(p_env, float("inf")))
-                    w = power_heuristic(p_env, bsdf.pdf(material, S.uv, S.ns, wi, wo, mp))
-                    scale = torch.where(v, w / p_env.clamp_min(1e-30), torch.zeros_like(w))[:, None]
-                    nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * src.eval(wi, params["radiance"]) * scale
+            for l_idx, (kind, params, src) in enumerate(world.lights):  # next-event estimation: E_k at x_k
+                u = [uniform(seed, cj, dim + 4 + 3 * l_idx + c) for c in range(3)]
+                if kind in ("environment", "area"):
+                    if kind == "environment":
+                        wi, p_light = sampler.sample(*u)
+                        dist = torch.full_like(p_light, float("inf"))
+                        Le = src.eval(wi, params["radiance"])
+                    else:
+                        wi, dist, p_light = area_ray(world, l_idx, S, *u)
+                        wi, dist, p_light = wi.detach(), dist.detach(), p_light.detach()
+                        Le = params["radiance"]
+                    v = visible(world, bj, S, wi, dist) & (p_light > 0)
+                    w = power_heuristic(p_light, bsdf.pdf(material, S.uv, S.ns, wi, wo, mp))
+                    scale = torch.where(v, w / p_light.clamp_min(1e-30), torch.zeros_like(w))[:, None]
+                    nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * Le * scale
                 else:
                     wi, Li, dist = shadow_ray(world, S, kind, params)
                     v = visible(world, bj, S, wi, dist)
@@ -145,13 +173,13 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             e = beta[idx] * nee * front[:, None]
             L.index_add_(0, a, e.detach())
             # the next direction w_k ~ p_k, the throughput beta_{k+1}, Russian roulette
-            wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in (3, 4, 5)), mp)
+            wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in range(3)), mp)
             f = material.eval(S.uv, S.ns, wi, wo, mp)
             beta_next = beta[idx] * f.detach() / p.clamp_min(1e-30)[:, None]
             go = front & (p > 0) & (dot(S.ng, wi) > 0) & (beta_next.amax(-1) > 0)
             if k + 1 >= settings.rr_depth:
                 q = beta_next.amax(-1).clamp_max(RR_MAX_SURVIVAL)
-                go &= uniform(seed, cj, dim + 6) < q
+                go &= uniform(seed, cj, dim + 3) < q
                 beta_next = beta_next / q.clamp_min(1e-30)[:, None]
             if adjoint is not None:
                 collected.index_add_(0, a, e.detach())

@@ -11,6 +11,7 @@ import torch
 
 from ..parallel import torch_serial
 from ..scene.checks import check_render_memory
+from ..scene.light import AreaLight
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from . import grouping, raster
@@ -359,15 +360,21 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name}: expected a positive integer (segments, the camera ray included), got {value!r}")
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in scene.parameters().values())
-    if grad and integrator == "path":
+    area = any(isinstance(light, AreaLight) for light in scene.lights)
+    if grad and (integrator == "path" or area):
         for name, t in scene.parameters().items():
             kind, _, key = (name.split(".") + ["", ""])[:3]
-            if t.requires_grad and not (kind == "objects" and key == "material" or
-                                        kind == "lights" and key in PATH_LIGHT_PARAMETERS):
+            if not t.requires_grad or (kind == "objects" and key == "material"
+                                       or kind == "lights" and key in PATH_LIGHT_PARAMETERS):
+                continue
+            if integrator == "path":
                 raise ValueError(f"integrator: 'path' differentiates material values and light intensities, not "
                                  f"{name!r} (geometry, poses, cameras and light positions move visibility, whose "
                                  "boundary terms the path tracer does not estimate yet): use integrator='direct', "
                                  "or render under torch.no_grad()")
+            raise ValueError(f"{name}: the soft shadows of area lights have no boundary term yet, so a scene with "
+                             "an ir.AreaLight differentiates material values and light intensities only; use "
+                             "point, directional or environment lights for geometry, pose and camera gradients")
     check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size)
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
                      boundary_samples, bool(clean), integrator, path)

@@ -7,18 +7,20 @@ B is the number of views: cameras [B] and object poses [B] or [1] (broadcast).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from ..accel import RayAccel, make_accel
 from ..scene.camera import Camera
 from ..scene.cleaning import clean_mesh, warn_uncleaned
-from ..scene.light import DirectionalLight, EnvironmentLight, PointLight
+from ..scene.light import AreaLight, DirectionalLight, EnvironmentLight, PointLight
+from ..scene.material import Diffuse
 from ..scene.mesh import Mesh
 from ..scene.pose import Rotation
 from ..scene.scene import Object, Scene
 from ..vecmath import normalize
+from .emitters import AreaSampler
 
 
 @dataclass
@@ -35,6 +37,7 @@ class ObjectWorld:
     accel: RayAccel
     world_vertices: torch.Tensor  # [Bp, V, 3], X = R X_o + t
     _face_normals: torch.Tensor | None = None  # [F, 3] object frame, e1 x e2 (not unit), made on first use
+    emission: torch.Tensor | None = None  # an area light's radiance [3] from its faces' front sides, else None
 
     def view(self, b: torch.Tensor) -> torch.Tensor:
         """Index of the pose used by views b [N]."""
@@ -93,6 +96,8 @@ class World:
     extent: float  # scene size (m), for ray offsets
     material_params: list[dict[str, torch.Tensor]]  # per object, from P
     merged: tuple[RayAccel, torch.Tensor] | None = None  # one world-space BVH over all objects, face offsets [n+1]
+    emitters: dict[int, int] = field(default_factory=dict)  # area light index -> its object's index in objects
+    _area_samplers: dict = field(default_factory=dict)
 
     @property
     def centers(self) -> torch.Tensor:
@@ -102,6 +107,13 @@ class World:
     @property
     def ray_eps(self) -> float:
         return 2e-5 * self.extent
+
+    def area_sampler(self, l_idx: int) -> AreaSampler:
+        """The point sampler of area light l_idx (made on first use)."""
+        if l_idx not in self._area_samplers:
+            ow = self.objects[self.emitters[l_idx]]
+            self._area_samplers[l_idx] = AreaSampler(ow.world_vertices[0][ow.faces])
+        return self._area_samplers[l_idx]
 
     def environment(self) -> EnvironmentLight | None:
         envs = [src for kind, _, src in self.lights if kind == "environment"]
@@ -148,18 +160,32 @@ def build_world(scene: Scene, P: dict[str, torch.Tensor], backend: str = "auto",
         accel = make_accel(V, mesh.faces, backend)
         Vw = V[None] @ R.transpose(-1, -2) + t[:, None, :]
         objects.append(ObjectWorld(o, mesh, R, t, V, vn, mesh.faces, accel, Vw))
-        lo.append(Vw.detach().amin((0, 1)))
-        hi.append(Vw.detach().amax((0, 1)))
+    emitters = {}
+    for i, light in enumerate(scene.lights):  # area lights: black, opaque objects that emit from their front
+        if isinstance(light, AreaLight):
+            R = Rotation(light.pose.rotation.kind, P[f"lights.{i}.pose.rotation"]).matrix.reshape(1, 3, 3)
+            t = P[f"lights.{i}.pose.translation"].reshape(1, 3)
+            V = P[f"lights.{i}.mesh.vertices"]
+            Vw = V[None] @ R.transpose(-1, -2) + t[:, None, :]
+            emitters[i] = len(objects)
+            objects.append(ObjectWorld(Object(light.mesh, Diffuse(0.0), light.pose), light.mesh, R, t, V, None,
+                                       light.mesh.faces, make_accel(V, light.mesh.faces, backend), Vw,
+                                       emission=P[f"lights.{i}.radiance"]))
+    for ow in objects:
+        lo.append(ow.world_vertices.detach().amin((0, 1)))
+        hi.append(ow.world_vertices.detach().amax((0, 1)))
     extent = float((torch.stack(hi).amax(0) - torch.stack(lo).amin(0)).norm()) or 1.0
     lights = []
     for i, light in enumerate(scene.lights):
-        kind = {PointLight: "point", DirectionalLight: "directional", EnvironmentLight: "environment"}[type(light)]
+        kind = {PointLight: "point", DirectionalLight: "directional", EnvironmentLight: "environment",
+                AreaLight: "area"}[type(light)]
         params = {k: P[f"lights.{i}.{k}"] for k in light.parameters()}
         lights.append((kind, params, light))
     material_params = [{k: P[f"objects.{i}.material.{k}"] for k in o.material.parameters()}
-                       for i, o in enumerate(scene.objects)]
+                       for i, o in enumerate(scene.objects)] + [{"albedo": torch.zeros(3)} for _ in emitters]
     return World(B, cams[0].height, cams[0].width, stack("fx"), stack("fy"), stack("cx"), stack("cy"),
-                 E[:, :3, :3], E[:, :3, 3], objects, lights, extent, material_params, _merged(objects, backend))
+                 E[:, :3, :3], E[:, :3, 3], objects, lights, extent, material_params, _merged(objects, backend),
+                 emitters)
 
 
 def _merged(objects: list[ObjectWorld], backend: str) -> tuple[RayAccel, torch.Tensor] | None:

@@ -7,6 +7,8 @@ import math
 import torch
 
 from .checks import TensorLike, as_rgb, as_tensor
+from .mesh import Mesh
+from .pose import Pose
 
 
 class PointLight:
@@ -82,3 +84,29 @@ def _latlong_lookup(L: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
 
     return ((1 - fy) * ((1 - fx) * at(yi, xi) + fx * at(yi, xi + 1))
             + fy * ((1 - fx) * at(yi + 1, xi) + fx * at(yi + 1, xi + 1)))
+
+
+class AreaLight:
+    """An emissive mesh: every face emits `radiance` (W m^-2 sr^-1, a number or RGB [3]) from its front side,
+    the side its winding normal (v1 - v0) x (v2 - v0) points to, and is black and opaque otherwise (as
+    Mitsuba's `area` emitter on a shape with a black BSDF). mesh: an ir.Mesh (metres, its own frame); pose: an
+    ir.Pose placing it (default identity, one pose: area lights are not batched)."""
+
+    def __init__(self, mesh: Mesh, radiance: TensorLike = 1.0, pose: Pose | None = None):
+        if not isinstance(mesh, Mesh):
+            raise ValueError(f"mesh: expected an ir.Mesh, got {type(mesh).__name__}")
+        pose = Pose() if pose is None else pose
+        if not isinstance(pose, Pose):
+            raise ValueError(f"pose: expected an ir.Pose, got {type(pose).__name__}")
+        if pose.batch_size is not None:
+            raise ValueError(f"pose: an area light takes one pose, got a batch of {pose.batch_size}")
+        tri = mesh.vertices.detach().double()[mesh.faces]
+        area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=-1).sum() / 2
+        if not float(area) > 0:
+            raise ValueError("mesh: an area light needs faces of non-zero area, got a total area of 0")
+        self.mesh, self.pose = mesh, pose
+        self.radiance = as_rgb(radiance, "radiance", texture=False)
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        return {"radiance": self.radiance, "mesh.vertices": self.mesh.vertices,
+                "pose.rotation": self.pose.rotation.param, "pose.translation": self.pose.translation}

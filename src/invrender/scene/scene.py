@@ -9,12 +9,12 @@ import torch
 
 from .camera import Camera
 from .checks import SceneWarning, box_corners, boxes_in_view, winding_number
-from .light import DirectionalLight, EnvironmentLight, PointLight
+from .light import AreaLight, DirectionalLight, EnvironmentLight, PointLight
 from .material import Diffuse, Microfacet
 from .mesh import Mesh
 from .pose import Pose
 
-Light = PointLight | DirectionalLight | EnvironmentLight
+Light = PointLight | DirectionalLight | EnvironmentLight | AreaLight
 Material = Diffuse | Microfacet
 INSIDE_WINDING = 0.75  # |winding number| above which a point counts as inside a mesh (1 inside a closed one)
 
@@ -62,7 +62,7 @@ class Scene:
             raise ValueError("objects: expected a non-empty list of ir.Object")
         self.lights = _as_list(lights, "lights")
         for i, light in enumerate(self.lights):
-            if not isinstance(light, (PointLight, DirectionalLight, EnvironmentLight)):
+            if not isinstance(light, (PointLight, DirectionalLight, EnvironmentLight, AreaLight)):
                 raise ValueError(f"lights[{i}]: expected an ir light, got {type(light).__name__}")
         cams = [camera] if isinstance(camera, Camera) else _as_list(camera, "camera")
         if not cams or not all(isinstance(c, Camera) for c in cams):
