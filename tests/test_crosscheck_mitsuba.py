@@ -24,7 +24,7 @@ import torch
 import invrender as ir
 from invrender.backends.mitsuba import MitsubaUnavailable, load_mitsuba, render_mitsuba
 from invrender.models import backdrop, box, icosphere
-from invrender.models.scenes import satellite_on_backdrop, sphere_in_a_corner, sphere_on_backdrop
+from invrender.models.scenes import ceiling_panel, satellite_on_backdrop, sphere_in_a_corner, sphere_on_backdrop
 
 try:
     load_mitsuba()
@@ -242,6 +242,25 @@ PATH_CASES = {
     "p3-corner-metal-sphere-sky-map": (lambda: sphere_in_a_corner(24, 24, sky=_sky_map(), sphere_material=ir.Microfacet(
         (0.9, 0.6, 0.3), roughness=0.35, metallic=1.0)), 3, 2048),
 }
+
+
+def _panel_lit(size: int, extra=()) -> ir.Scene:
+    """The corner lit by a ceiling panel (an area light, 6 W m^-2 sr^-1), seen from higher up."""
+    scene = sphere_in_a_corner(size, size, lights=[ir.AreaLight(ceiling_panel(), (6.0, 5.0, 4.0)), *extra])
+    scene.camera = ir.Camera.look_at(eye=(2.5, 2.9, 3.5), target=(0, 0.9, 0), up=(0, 1, 0), fov_y_deg=55.0,
+                                     width=size, height=size)
+    return scene
+
+
+PATH_CASES.update({
+    "p4-panel-light-depth-2": (lambda: _panel_lit(32), 2, 512),
+    "p5-panel-and-point-light-depth-4": (lambda: _panel_lit(32, [ir.PointLight((1.0, 2.5, 1.0), 4.0)]), 4, 512),
+})
+
+
+def test_area_light_direct_matches_mitsuba():
+    rel, max_abs = crosscheck("10-panel-light-direct", _panel_lit(32), 512)
+    assert rel < TOLERANCE, f"rel RMSE {rel:.4f} >= {TOLERANCE} (max |diff| {max_abs:.4f})"
 
 
 @pytest.mark.parametrize("name", list(PATH_CASES))

@@ -11,8 +11,8 @@ import torch
 
 import invrender as ir
 from invrender.diagnostics.gradcheck import gradcheck
-from invrender.models import icosphere
-from invrender.models.scenes import sphere_in_a_corner
+from invrender.models import box, icosphere
+from invrender.models.scenes import ceiling_panel, sphere_in_a_corner
 from invrender.render import bsdf
 from invrender.render.emitters import EnvironmentSampler
 from invrender.render.sampling import uniform
@@ -196,3 +196,66 @@ def test_path_tracer_refuses_gradients_it_does_not_estimate():
         ir.render(corner(), integrator="path", spp=1, rr_depth=0)
     with pytest.raises(ValueError, match="out"):
         gradcheck(corner(), "lights.0.intensity", integrator="path", out="/tmp/unused")
+
+
+# ---- area lights ------------------------------------------------------------------------------------------------
+
+def _panel_scene(size: int = 24, radiance=6.0, extra=()) -> ir.Scene:
+    scene = sphere_in_a_corner(size, size, lights=[ir.AreaLight(ceiling_panel(), radiance), *extra])
+    scene.camera = ir.Camera.look_at(eye=(2.5, 2.9, 3.5), target=(0, 0.9, 0), up=(0, 1, 0), fov_y_deg=55.0,
+                                     width=size, height=size)
+    return scene
+
+
+def test_area_light_seen_from_its_front_only():
+    """Camera rays that meet the panel's front see its radiance; from above, its back is black."""
+    panel = ceiling_panel()
+    camera = ir.Camera.look_at(eye=(0, 0.5, 0.01), target=(0, 2.8, 0), up=(0, 0, -1), fov_y_deg=30.0, width=16,
+                               height=16)
+    floor = ir.Object(box((4, 0.1, 4), (0, -0.05, 0)), material=ir.Diffuse(0.5))
+    scene = ir.Scene([floor], [ir.AreaLight(panel, (2.0, 3.0, 4.0))], camera)
+    for integrator in ("direct", "path"):
+        img = ir.render(scene, integrator=integrator, spp=4)
+        assert torch.allclose(img[8, 8], torch.tensor([2.0, 3.0, 4.0]))
+    above = ir.Camera.look_at(eye=(0, 5, 0.01), target=(0, 2.8, 0), up=(0, 0, -1), fov_y_deg=30.0, width=16,
+                              height=16)
+    img = ir.render(ir.Scene([floor], [ir.AreaLight(panel, 2.0)], above), integrator="path", spp=4)
+    assert float(img[8, 8].abs().max()) == 0
+
+
+def test_area_light_direct_and_path_at_depth_two_agree():
+    """The direct integrator samples the panel by area only; the path tracer combines that with BRDF hits by
+    MIS: two unbiased estimates of the same direct light."""
+    scene = _panel_scene(radiance=(5.0, 4.0, 3.0))
+    a = ir.render(scene, integrator="path", spp=128, max_depth=2)
+    b = ir.render(scene, spp=128)
+    assert abs(float(a.mean()) / float(b.mean()) - 1) < 0.01
+    assert float((a - b).norm() / b.norm()) < 0.05
+
+
+def test_area_light_radiance_gradient_path_and_direct():
+    scene = _panel_scene(extra=[ir.PointLight((1.0, 2.5, 1.0), 3.0)])
+    r = _path_check(scene, "lights.0.radiance")
+    assert bool((torch.tensor(r.relative_error) < 0.01).all()), str(r)
+    r = gradcheck(scene, "lights.0.radiance", spp=16, seeds=3, step=1e-2)
+    assert r.passed and bool((torch.tensor(r.relative_error) < 0.01).all()), str(r)
+    r = _path_check(scene, "objects.0.material.albedo")  # the floor, lit by the panel directly and by bounces
+    assert bool((torch.tensor(r.relative_error) < 0.01).all()), str(r)
+
+
+def test_area_light_geometry_gradients_refused():
+    scene = _panel_scene()
+    scene.objects[3].pose.translation.requires_grad_(True)
+    with pytest.raises(ValueError, match="area light"):
+        ir.render(scene, spp=1)
+    scene.objects[3].pose.translation.requires_grad_(False)
+    scene.lights[0].pose.translation.requires_grad_(True)
+    with pytest.raises(ValueError, match="lights.0.pose.translation"):
+        ir.render(scene, spp=1)
+    with pytest.raises(ValueError, match="mesh"):
+        ir.AreaLight("panel.obj", 1.0)
+    with pytest.raises(ValueError, match="radiance"):
+        ir.AreaLight(ceiling_panel(), -1.0)
+    batch = ir.Pose(translation=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="pose"):
+        ir.AreaLight(ceiling_panel(), 1.0, batch)

@@ -68,3 +68,11 @@ def sphere_in_a_corner(width: int = 64, height: int = 64, sky=None, sphere_mater
     if sky is not None:
         lights.append(EnvironmentLight(sky))
     return Scene(objects, lights, camera)
+
+
+def ceiling_panel(size: float = 1.2, height: float = 2.8) -> Mesh:
+    """A square quad of side `size` (m) at y = `height`, centred on the y axis and facing down (-y): an area
+    light's mesh for sphere_in_a_corner."""
+    h = size / 2
+    V = torch.tensor([[-h, height, -h], [h, height, -h], [h, height, h], [-h, height, h]])
+    return Mesh(V, torch.tensor([[0, 1, 2], [0, 2, 3]]))

@@ -100,10 +100,6 @@ class AreaLight:
             raise ValueError(f"pose: expected an ir.Pose, got {type(pose).__name__}")
         if pose.batch_size is not None:
             raise ValueError(f"pose: an area light takes one pose, got a batch of {pose.batch_size}")
-        tri = mesh.vertices.detach().double()[mesh.faces]
-        area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=-1).sum() / 2
-        if not float(area) > 0:
-            raise ValueError("mesh: an area light needs faces of non-zero area, got a total area of 0")
         self.mesh, self.pose = mesh, pose
         self.radiance = as_rgb(radiance, "radiance", texture=False)
 

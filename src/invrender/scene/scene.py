@@ -79,9 +79,9 @@ class Scene:
     def warnings(self) -> list[str]:
         """What makes this scene's image probably not the one meant, one line each naming the culprit:
         - "lights": no light at all (the image is black; AOVs are unaffected);
-        - "camera" / "cameras": a view in which no object's bounding box reaches the image (behind the camera
-          or beside the field of view: the image shows only the background), or a camera centre inside an
-          object (|winding number| > INSIDE_WINDING: it sees the object's inside);
+        - "camera" / "cameras": a view in which no object's (or area light's) bounding box reaches the image
+          (behind the camera or beside the field of view: the image shows only the background), or a camera
+          centre inside an object (|winding number| > INSIDE_WINDING: it sees the object's inside);
         - "lights[j]": a point light inside an object (its light reaches none of the object's outside).
         Inside-ness uses the generalised winding number, so a closed mesh is tested exactly and an open one
         (a sheet, a panel) never counts; a shell whose every face is repeated with the opposite winding sums
@@ -96,6 +96,10 @@ class Scene:
         lo_hi = [box_corners(o.mesh.vertices)[[0, 7]] for o in self.objects]      # object-frame boxes
         Rs, ts = zip(*[_pose_per_view(o.pose, B) for o in self.objects])           # [B, 3, 3], [B, 3]
         boxes = [box_corners(lh) @ R.transpose(-1, -2) + t[:, None] for lh, R, t in zip(lo_hi, Rs, ts)]
+        for light in self.lights:  # an area light's own faces are something to see
+            if isinstance(light, AreaLight):
+                R, t = _pose_per_view(light.pose, B)
+                boxes.append(box_corners(light.mesh.vertices) @ R.transpose(-1, -2) + t[:, None])
         blind = [b for b in range(B) if not any(bool(boxes_in_view(cams[b], X[b:b + 1])[0]) for X in boxes)]
         if blind:
             what = f"views {blind[:6]}{' ...' if len(blind) > 6 else ''} of {B} see" if B > 1 else "sees"
