@@ -8,13 +8,14 @@ from .scene.material import Diffuse, Microfacet
 from .scene.mesh import Mesh, load_mesh
 from .scene.pose import Pose, Rotation
 from .scene.scene import Object, Scene
+from .scene.scene_file import load_scene
 
 __version__ = "0.1.0"
 
 keep_freed_memory()
 
 __all__ = ["AreaLight", "Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
-           "PointLight", "Pose", "Rotation", "Scene", "load_mesh"]
+           "PointLight", "Pose", "Rotation", "Scene", "load_mesh", "load_scene"]
 
 from .diagnostics.gradcheck import gradcheck  # noqa: E402
 from .diagnostics.inspect import inspect_mesh  # noqa: E402

@@ -12,15 +12,16 @@ import torch
 from . import __version__
 from .diagnostics.gradcheck import gradcheck
 from .diagnostics.inspect import add_inspect_arguments, run_inspect
-from .imageio_utils import check_out_dir, write_json, write_npy, write_png
+from .imageio_utils import check_out_dir, write_exr, write_json, write_npy, write_png
 from .models.scenes import satellite_on_backdrop, sphere_on_backdrop
-from .render.render import AOVS, render
+from .render.render import AOVS, INTEGRATORS, render
 from .scene.camera import Camera
 from .scene.checks import check_render_memory, one_line
 from .scene.material import Diffuse
 from .scene.mesh import load_mesh
 from .scene.pose import Pose
 from .scene.scene import Object, Scene
+from .scene.scene_file import load_scene
 from .tasks.demo import add_demo_arguments, run_demo
 from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, parse_light, run_pose, warnings_on_one_line
 
@@ -36,18 +37,27 @@ def _scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--light", help="light JSON (with --mesh)")
     p.add_argument("--pose", help="object pose JSON {R, t} (with --mesh; default identity)")
     p.add_argument("--albedo", default="0.7", help="diffuse albedo, a number or r,g,b (with --mesh)")
-    p.add_argument("--spp", type=int, default=16, help="samples per pixel")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--spp", type=int, default=None, help="samples per pixel (default 16, or the scene file's)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0, or the scene file's)")
     p.add_argument("--out", required=True, help="output folder")
 
 
 def scene_from_args(args: argparse.Namespace) -> Scene:
-    """A built-in scene, or the one the --mesh/--camera/--light/--pose/--albedo files describe; bad input raises
-    ValueError naming the option."""
+    """A scene file (`render SCENE`), a built-in scene, or the one the --mesh/--camera/--light/--pose/--albedo
+    files describe; bad input raises ValueError naming the option. Sets args.spp and args.seed where not given
+    (the scene file's, else 16 and 0)."""
+    settings = {"spp": 16, "seed": 0}
+    scene = _scene_file(args) if getattr(args, "scene_file", None) else None
+    if scene is not None:
+        settings.update(scene.render_settings)
+    args.spp = settings["spp"] if args.spp is None else args.spp
+    args.seed = settings["seed"] if args.seed is None else args.seed
     if args.spp < 1:
         raise ValueError(f"spp: expected a positive integer, got {args.spp}")
     if args.seed < 0:
         raise ValueError(f"seed: expected a non-negative integer, got {args.seed}")
+    if scene is not None:
+        return scene
     if args.mesh is None:
         if args.scene not in BUILTIN:
             raise ValueError(f"scene: expected one of {sorted(BUILTIN)}, got {args.scene!r}")
@@ -67,12 +77,37 @@ def scene_from_args(args: argparse.Namespace) -> Scene:
     return Scene([Object(mesh, Diffuse(albedo), pose)], lights, camera)
 
 
+def _scene_file(args: argparse.Namespace) -> Scene:
+    """The scene file of `render SCENE` (invrender TOML / JSON, or Mitsuba XML), with $name values from --param."""
+    params = {}
+    for item in args.param or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"param: expected NAME=VALUE, got {item!r}")
+        params[name] = value
+    return load_scene(args.scene_file, allow_outside=args.allow_outside, **params)
+
+
+def _integrator_settings(args: argparse.Namespace, scene: Scene) -> dict:
+    """integrator, max_depth, rr_depth: the options' where given, else the scene file's, else the defaults."""
+    out = {"integrator": "direct", "max_depth": 6, "rr_depth": 5}
+    out.update({k: v for k, v in getattr(scene, "render_settings", {}).items() if k in out})
+    for key in out:
+        if getattr(args, key, None) is not None:
+            out[key] = getattr(args, key)
+    return out
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     scene = scene_from_args(args)
     aovs = tuple(a for a in str(args.aovs).split(",") if a)
     check_render_memory(scene, args.spp, aovs or ("mask",))
+    settings = _integrator_settings(args, scene)
+    cam = scene.cameras[0]
+    chunk = min(1 << 20, max(1 << 16, scene.batch_size * cam.width * cam.height * args.spp // 20))
     t0 = time.perf_counter()
-    out = render(scene, spp=args.spp, seed=args.seed, aovs=aovs or ("mask",))
+    out = render(scene, spp=args.spp, seed=args.seed, aovs=aovs or ("mask",), progress=True, chunk_size=chunk,
+                 **settings)
     seconds = time.perf_counter() - t0
     folder = Path(args.out)
     img = out["image"]
@@ -82,6 +117,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         suffix = "" if img.shape[0] == 1 else f"_{b}"
         write_png(folder / f"image{suffix}.png", img[b])
         write_npy(folder / f"image{suffix}.npy", img[b])
+        write_exr(folder / f"image{suffix}.exr", img[b])
         for k in aovs:
             a = out[k] if out[k].dim() == 4 else out[k][None]
             a = a[b].to(torch.float32)
@@ -90,7 +126,7 @@ def cmd_render(args: argparse.Namespace) -> int:
             elif k in ("depth", "triangle_id"):
                 a = a / a.max().clamp_min(1e-12)
             write_png(folder / f"{k}{suffix}.png", a.clamp(0, 1).expand(*a.shape[:2], 3))
-    write_json(folder / "render.json", {"seconds": seconds, "spp": args.spp, "seed": args.seed,
+    write_json(folder / "render.json", {"seconds": seconds, "spp": args.spp, "seed": args.seed, **settings,
                                         "shape": list(out["image"].shape), "aovs": list(aovs)})
     print(f"rendered {list(out['image'].shape)} in {seconds:.3f} s -> {folder}")
     return 0
@@ -131,9 +167,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job on built-in procedural scenes (what `make demo` runs)")
     add_demo_arguments(p)
     p.set_defaults(func=cmd_demo)
-    p = sub.add_parser("render", help="render a scene to PNG/NPY (and AOVs)")
+    p = sub.add_parser("render", help="render a scene file or a built-in scene to EXR/NPY (linear) and PNG (sRGB)")
+    p.add_argument("scene_file", nargs="?", help="a scene file: invrender TOML / JSON, or Mitsuba 3 XML")
     _scene_arguments(p)
     p.add_argument("--aovs", default="", help=f"comma-separated AOVs from {AOVS}")
+    p.add_argument("--integrator", choices=INTEGRATORS, default=None, help="default: direct, or the scene file's")
+    p.add_argument("--max-depth", dest="max_depth", type=int, default=None, help="path length (segments), path")
+    p.add_argument("--rr-depth", dest="rr_depth", type=int, default=None, help="Russian roulette from here, path")
+    p.add_argument("--param", action="append", help="NAME=VALUE for a Mitsuba XML file's $NAME (repeatable)")
+    p.add_argument("--allow-outside", action="store_true", help="let the scene file name files outside its folder")
     p.set_defaults(func=cmd_render)
     p = sub.add_parser("gradcheck", help="autodiff vs finite differences for one scene parameter")
     _scene_arguments(p)

@@ -8,6 +8,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import torch
+from tqdm.auto import tqdm
 
 from ..parallel import torch_serial
 from ..scene.checks import check_render_memory
@@ -53,6 +54,7 @@ class RenderJob:
     clean: bool = True  # render rigid objects' cleaned visible surfaces (scene/cleaning.py)
     integrator: str = "direct"
     path: PathSettings = field(default_factory=PathSettings)
+    progress: bool = False  # a progress bar over the forward pass's chunks
     cache: list = field(default_factory=list)
     aov_out: dict = field(default_factory=dict)
     sample_memo: dict | None = None  # (i0, i1[, subset]) -> samples, kept while a caller replays the chunks many times
@@ -224,8 +226,10 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
     job.cache = []
     serial = (job.integrator == "direct" and raster.available(world) and world.environment() is None
               and not job.aovs and all(supported(world, j) for j in range(len(world.objects))))  # compiled: torch idle
+    chunks = list(job.chunks(world))
     with torch.no_grad(), (torch_serial() if serial else nullcontext()):
-        for i0, i1 in job.chunks(world):
+        for i0, i1 in tqdm(chunks, desc=f"render ({job.integrator})", unit="chunk", disable=not job.progress,
+                           leave=False):
             i, b, pix, px, o, d = job.forward_samples(world, i0, i1, ids=not serial)
             L, cached, surfaces = job.radiance(world, i, b, px, first=i0, rays=(o, d))
             if i0 % job.spp == 0 and (i1 - i0) % job.spp == 0:  # whole pixels, in order: sum each one's samples
@@ -383,7 +387,7 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
 def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 0, aovs: tuple[str, ...] = (),
            boundary: bool = True, backend: str = "auto", chunk_size: int = 1 << 20,
            boundary_samples: int | None = None, clean: bool = True, max_depth: int = 6,
-           rr_depth: int = 5) -> torch.Tensor | RenderOutput:
+           rr_depth: int = 5, progress: bool = False) -> torch.Tensor | RenderOutput:
     """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
 
     Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
@@ -404,10 +408,12 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     with next-event estimation and MIS, render/path.py; `max_depth` segments at most, camera ray included, as
     Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates material
     values (textures too) and light intensities, irradiances and sky radiance by path replay; gradients of
-    geometry, poses, cameras and light positions are the direct integrator's.
+    geometry, poses, cameras and light positions are the direct integrator's. `progress`: a progress bar over
+    the forward pass's chunks of `chunk_size` samples.
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean,
                    PathSettings(max_depth, rr_depth))
+    job.progress = bool(progress)
     P = scene.parameters()
     if torch.is_grad_enabled() and any(t.requires_grad for t in P.values()):
         job.keep_samples()  # the backward pass replays the forward's samples
