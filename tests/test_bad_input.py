@@ -486,7 +486,7 @@ def test_json_unknown_keys_warn_and_are_ignored():
         ir.Camera.from_json({**GOOD_CAMERA, "distortion": [0.1, 0.0]})
     with pytest.warns(UserWarning, match=r"^init: ignoring unknown keys \['q'\]"):
         ir.Pose.from_json({"R": EYE3, "t": [0, 0, 1], "q": 1}, "init")
-    from invrender.tasks.pose_cli import parse_light
+    from invrender.scene.light import parse_light
 
     with pytest.warns(UserWarning, match=r"^light: ignoring unknown keys \['intensty'\]"):
         parse_light({"type": "point", "position": [0, 0, 1], "intensty": 3})
@@ -510,7 +510,7 @@ def test_pose_json_must_be_one_pose():
     ({"type": "environment", "radiance": -1}, r"^light\.radiance: must be >= 0"),
 ], ids=["type-list", "nested-list", "second-light", "intensity-texture", "direction-tiny", "radiance-negative"])
 def test_light_json_rejects(data, match):
-    from invrender.tasks.pose_cli import parse_light
+    from invrender.scene.light import parse_light
 
     with pytest.raises(ValueError, match=match):
         parse_light(data)

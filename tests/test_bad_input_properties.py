@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 import invrender as ir
 import invrender.cli as cli
 from invrender.scene import checks
-from invrender.tasks.pose_cli import parse_light
+from invrender.scene.light import parse_light
 
 FAST = settings(max_examples=40, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])

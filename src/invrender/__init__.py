@@ -8,7 +8,7 @@ from .scene.material import Diffuse, Microfacet
 from .scene.mesh import Mesh, load_mesh
 from .scene.pose import Pose, Rotation
 from .scene.scene import Object, Scene
-from .scene.scene_file import load_scene
+from .scenefiles import load_scene
 
 __version__ = "0.1.0"
 

@@ -17,13 +17,14 @@ from .models.scenes import satellite_on_backdrop, sphere_on_backdrop
 from .render.render import AOVS, INTEGRATORS, render
 from .scene.camera import Camera
 from .scene.checks import check_render_memory, one_line
+from .scene.light import parse_light
 from .scene.material import Diffuse
 from .scene.mesh import load_mesh
 from .scene.pose import Pose
 from .scene.scene import Object, Scene
-from .scene.scene_file import load_scene
+from .scenefiles import load_scene
 from .tasks.demo import add_demo_arguments, run_demo
-from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, parse_light, run_pose, warnings_on_one_line
+from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, run_pose, warnings_on_one_line
 
 BUILTIN = {"sphere": sphere_on_backdrop, "satellite": satellite_on_backdrop}
 

@@ -171,3 +171,14 @@ def backdrop(size: Sequence[float] | float = 10.0, z: float = 0.0) -> Mesh:
         raise ValueError(f"z: expected a finite depth, got {z!r}")
     V = np.array([[-sx, -sy, z], [sx, -sy, z], [sx, sy, z], [-sx, sy, z]], dtype=np.float64)
     return to_mesh((V, np.array([[0, 1, 2], [0, 2, 3]])), "flat")
+
+
+def rectangle() -> Mesh:
+    """Mitsuba's `rectangle`: the flat quad [-1, 1]^2 in the plane z = 0, facing +z (2 triangles wound
+    counter-clockwise seen from +z). uv follow Mitsuba's layout, u = (x + 1)/2 and Mitsuba's v = (y + 1)/2 counted
+    down the image, stored in ir's v-up convention: uv = ((x + 1)/2, (1 - y)/2), so a bitmap lands where Mitsuba
+    puts it (its top row along y = -1)."""
+    V = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], dtype=np.float64)
+    mesh = to_mesh((V, np.array([[0, 1, 2], [0, 2, 3]])), "flat")
+    mesh.uv = torch.from_numpy(np.stack([(V[:, 0] + 1) / 2, (1 - V[:, 1]) / 2], -1).astype(np.float32))
+    return mesh

@@ -228,8 +228,8 @@ def forward_pass(job: RenderJob, P: dict[str, torch.Tensor]) -> torch.Tensor:
               and not job.aovs and all(supported(world, j) for j in range(len(world.objects))))  # compiled: torch idle
     chunks = list(job.chunks(world))
     with torch.no_grad(), (torch_serial() if serial else nullcontext()):
-        for i0, i1 in tqdm(chunks, desc=f"render ({job.integrator})", unit="chunk", disable=not job.progress,
-                           leave=False):
+        for i0, i1 in tqdm(chunks, desc=f"render ({job.integrator})", unit="chunk",
+                           disable=None if job.progress else True, leave=False):  # None: on a terminal only
             i, b, pix, px, o, d = job.forward_samples(world, i0, i1, ids=not serial)
             L, cached, surfaces = job.radiance(world, i, b, px, first=i0, rays=(o, d))
             if i0 % job.spp == 0 and (i1 - i0) % job.spp == 0:  # whole pixels, in order: sum each one's samples
@@ -409,7 +409,7 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates material
     values (textures too) and light intensities, irradiances and sky radiance by path replay; gradients of
     geometry, poses, cameras and light positions are the direct integrator's. `progress`: a progress bar over
-    the forward pass's chunks of `chunk_size` samples.
+    the forward pass's chunks of `chunk_size` samples, on a terminal.
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean,
                    PathSettings(max_depth, rr_depth))

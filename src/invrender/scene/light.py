@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from .checks import TensorLike, as_rgb, as_tensor
+from .checks import TensorLike, as_rgb, as_tensor, warn_unknown_keys
 from .mesh import Mesh
 from .pose import Pose
 
@@ -106,3 +106,37 @@ class AreaLight:
     def parameters(self) -> dict[str, torch.Tensor]:
         return {"radiance": self.radiance, "mesh.vertices": self.mesh.vertices,
                 "pose.rotation": self.pose.rotation.param, "pose.translation": self.pose.translation}
+
+
+LIGHT_KEYS = {"directional": ("direction", "irradiance"), "point": ("position", "intensity"),
+              "environment": ("radiance",)}  # per type: the required key, then the optional one
+
+
+def parse_light(data, name: str = "light") -> list:
+    """Light JSON (DESIGN): {"type": "directional", "direction": [3], "irradiance": E}, {"type": "point",
+    "position": [3], "intensity": I}, {"type": "environment", "radiance": L}, or a list of these -> a list of
+    lights. Bad values raise ValueError naming the field ("light[1].intensity: ..."); unknown keys are ignored
+    with a warning."""
+    if isinstance(data, list):
+        if not data:
+            raise ValueError(f"{name}: expected at least one light")
+        if any(isinstance(d, list) for d in data):
+            raise ValueError(f"{name}: expected a list of light objects, got a list inside the list")
+        return [light for i, d in enumerate(data) for light in parse_light(d, f"{name}[{i}]")]
+    if not isinstance(data, dict) or "type" not in data:
+        raise ValueError(f"{name}: expected a JSON object with a 'type' (directional, point, environment)")
+    kind = data["type"]
+    if not isinstance(kind, str) or kind not in LIGHT_KEYS:
+        raise ValueError(f"{name}.type: expected one of {sorted(LIGHT_KEYS)}, got {kind!r:.60}")
+    missing = [k for k in LIGHT_KEYS[kind][:1] if k not in data]
+    if missing:
+        raise ValueError(f"{name}: a {kind} light needs {missing}")
+    warn_unknown_keys(data, ("type", *LIGHT_KEYS[kind]), name)
+    try:
+        if kind == "directional":
+            return [DirectionalLight(data["direction"], data.get("irradiance", 1.0))]
+        if kind == "point":
+            return [PointLight(data["position"], data.get("intensity", 1.0))]
+        return [EnvironmentLight(data["radiance"])]
+    except ValueError as exc:
+        raise ValueError(f"{name}.{exc}") from None

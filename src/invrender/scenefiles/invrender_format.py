@@ -1,8 +1,7 @@
-"""Scene files: `load_scene(path)` reads invrender's own format (TOML or JSON, one structure, below) or the
-subset of Mitsuba 3's XML format in scene/mitsuba_xml.py, and returns an ir.Scene whose `render_settings`
+"""invrender's own scene files (TOML or JSON, one structure), read into an ir.Scene whose `render_settings`
 (integrator, spp, seed, max_depth, rr_depth) ir.render takes as keywords.
 
-The own format, every table optional but `camera` and `objects` (lengths in metres, angles in degrees):
+The format, every table optional but `camera` and `objects` (lengths in metres, angles in degrees):
 
     [render]     integrator = "path" | "direct", spp, seed, max_depth, rr_depth
     [camera]     eye, target, up (default [0, 1, 0]), fov_y_deg, width, height      (a look-at camera)
@@ -18,7 +17,7 @@ The own format, every table optional but `camera` and `objects` (lengths in metr
                  direction, irradiance}, {type = "environment", radiance: a number, RGB or an image file}) or
                  {type = "area", mesh | shape, radiance, pose}
 
-Files resolve inside the scene file's folder unless `allow_outside` (scene/paths.py). Every problem raises a
+Files resolve inside the scene file's folder unless `allow_outside` (scenefiles/paths.py). Every problem raises a
 ValueError that starts with the file's name and the field, e.g. "room.toml: objects[1].material.albedo: ...".
 """
 
@@ -31,13 +30,13 @@ import torch
 
 from ..imageio_utils import read_image
 from ..models.primitives import backdrop, box, icosphere
-from .camera import Camera
-from .light import AreaLight, EnvironmentLight
-from .material import Diffuse, Microfacet
-from .mesh import Mesh, load_mesh
+from ..scene.camera import Camera
+from ..scene.light import AreaLight, EnvironmentLight, parse_light
+from ..scene.material import Diffuse, Microfacet
+from ..scene.mesh import Mesh, load_mesh
+from ..scene.pose import Pose, Rotation
+from ..scene.scene import Object, Scene
 from .paths import resolve_inside
-from .pose import Pose, Rotation
-from .scene import Object, Scene
 
 try:
     import tomllib
@@ -51,18 +50,10 @@ MATERIAL_KEYS = {"diffuse": ("albedo", "two_sided"),
 CHANNELS = {"albedo": 3, "base_color": 3, "roughness": 1, "metallic": 1, "specular": 1}
 
 
-def load_scene(path: str | Path, allow_outside: bool = False, **params) -> Scene:
-    """Read the scene file at `path` (.toml / .json: invrender's format; .xml: Mitsuba 3's subset) -> an ir.Scene
-    with `render_settings`. params: for the own format, values replacing those of its [render] table (spp=4);
-    for Mitsuba XML, the values of its `$name` parameters. allow_outside: let the file name files outside its
-    folder."""
+def load_invrender_scene(path: Path, allow_outside: bool = False, **params) -> Scene:
+    """Read an invrender scene file (.toml or .json, the structure above) -> an ir.Scene with
+    `render_settings`; params replace values of its [render] table (spp=4)."""
     p = Path(path)
-    if p.suffix.lower() == ".xml":
-        from .mitsuba_xml import load_mitsuba_xml
-
-        return load_mitsuba_xml(p, allow_outside=allow_outside, **params)
-    if p.suffix.lower() not in (".toml", ".json"):
-        raise ValueError(f"path: expected a .toml, .json or .xml scene file, got {str(p)!r}")
     if not p.is_file():
         raise ValueError(f"path: no such scene file {str(p)!r}")
     try:
@@ -209,8 +200,6 @@ def _object(data, name: str, base: Path, allow_outside: bool) -> Object:
 
 
 def _light(data, name: str, base: Path, allow_outside: bool) -> list:
-    from ..tasks.pose_cli import parse_light  # the commands' light JSON (imported late: tasks import scene)
-
     if isinstance(data, dict) and data.get("type") == "area":
         _table(data, name, ("type", "mesh", "shape", "normals", "scale", "radiance", "pose"))
         mesh = _mesh(data, name, base, allow_outside)
