@@ -24,7 +24,13 @@ import torch
 import invrender as ir
 from invrender.backends.mitsuba import MitsubaUnavailable, load_mitsuba, render_mitsuba
 from invrender.models import backdrop, box, icosphere
-from invrender.models.scenes import ceiling_panel, satellite_on_backdrop, sphere_in_a_corner, sphere_on_backdrop
+from invrender.models.scenes import (
+    ceiling_panel,
+    cornell_box,
+    satellite_on_backdrop,
+    sphere_in_a_corner,
+    sphere_on_backdrop,
+)
 
 try:
     load_mitsuba()
@@ -253,6 +259,7 @@ def _panel_lit(size: int, extra=()) -> ir.Scene:
 
 
 PATH_CASES.update({
+    "p0-cornell-box-depth-6": (lambda: cornell_box(32, 32), 6, 512),
     "p4-panel-light-depth-2": (lambda: _panel_lit(32), 2, 512),
     "p5-panel-and-point-light-depth-4": (lambda: _panel_lit(32, [ir.PointLight((1.0, 2.5, 1.0), 4.0)]), 4, 512),
 })

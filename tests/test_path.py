@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import invrender as ir
-from invrender.diagnostics.gradcheck import gradcheck
+from invrender.diagnostics.gradcheck import gradcheck, smooth_weights
 from invrender.models import box, icosphere
 from invrender.models.scenes import ceiling_panel, sphere_in_a_corner
 from invrender.render import bsdf
@@ -259,3 +259,38 @@ def test_area_light_geometry_gradients_refused():
     batch = ir.Pose(translation=torch.zeros(2, 3))
     with pytest.raises(ValueError, match="pose"):
         ir.AreaLight(ceiling_panel(), 1.0, batch)
+
+
+def test_path_replay_equals_plain_autodiff_of_the_whole_walk():
+    """PRB's gradient is the gradient of the same estimate, not an approximation of it: on a small scene it
+    equals plain autodiff through the whole walk (the graph kept across all bounces) to float rounding."""
+    from invrender.render.path import PathSettings, trace_paths
+    from invrender.render.render import make_job
+    from invrender.render.world import camera_rays
+
+    scene = _panel_scene(12, extra=[ir.PointLight((1.0, 2.5, 1.0), 3.0), ir.EnvironmentLight(0.2)])
+    scene.objects[3].material = ir.Microfacet((0.5, 0.6, 0.8), roughness=0.4, metallic=0.3)
+    names = ["objects.1.material.albedo", "objects.3.material.roughness", "lights.0.radiance", "lights.2.radiance"]
+    P = scene.parameters()
+    leaves = {n: P[n].detach().clone().requires_grad_(True) for n in names}
+    g = smooth_weights((12, 12, 3))
+    prb = torch.autograd.grad((ir.render(_with(scene, leaves), integrator="path", spp=4, max_depth=5, rr_depth=3)
+                               * g).sum(), list(leaves.values()))
+    job = make_job(scene, "path", 4, 0, (), False, "auto", 1 << 20, None, True, PathSettings(5, 3))
+    world = job.world({**{n: t.detach() for n, t in P.items()}, **leaves})
+    i, b, pix, px = job.samples(world, 0, 12 * 12 * 4)
+    o, d = camera_rays(world, b, px)
+    L = trace_paths(world, b, o, d, i, 0, job.path, graph=True)[0]
+    plain = torch.autograd.grad((L * g.reshape(-1, 3)[pix]).sum() / 4, list(leaves.values()))
+    for name, a, c in zip(names, prb, plain):
+        assert torch.allclose(a, c, rtol=1e-4, atol=1e-4 * float(c.abs().max())), (name, a, c)
+        assert float(c.abs().max()) > 0, name
+
+
+def _with(scene: ir.Scene, leaves: dict) -> ir.Scene:
+    """The scene with the named material / light tensors replaced by `leaves` (same structure)."""
+    for name, t in leaves.items():
+        kind, i, *rest = name.split(".")
+        owner = scene.objects[int(i)].material if kind == "objects" else scene.lights[int(i)]
+        setattr(owner, rest[-1], t)
+    return scene

@@ -137,3 +137,13 @@ def test_render_command_writes_exr_npy_png_and_settings(folder, capsys):
     assert json.loads((out / "render.json").read_text())["integrator"] == "direct"
     assert main(["render", str(folder / "nothing.toml"), "--out", str(out)]) == 2
     assert "no such scene file" in capsys.readouterr().err
+
+
+def test_gradcheck_command_on_a_path_traced_scene_file(folder, capsys):
+    out = folder / "gc"
+    code = main(["gradcheck", str(folder / "room.toml"), "--parameter", "objects.2.material.albedo", "--spp", "2",
+                 "--seeds", "2", "--out", str(out)])
+    assert code == 0, capsys.readouterr().out
+    report = json.loads((out / "gradcheck.json").read_text())
+    assert report["passed"] and not (out / "gradcheck.png").exists()
+    assert "PASS" in capsys.readouterr().out

@@ -43,6 +43,17 @@ def _scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder")
 
 
+def _scene_file_arguments(p: argparse.ArgumentParser) -> None:
+    """A scene file (positional) with its integrator options, and the built-in / --mesh scene options."""
+    p.add_argument("scene_file", nargs="?", help="a scene file: invrender TOML / JSON, or Mitsuba 3 XML")
+    _scene_arguments(p)
+    p.add_argument("--integrator", choices=INTEGRATORS, default=None, help="default: direct, or the scene file's")
+    p.add_argument("--max-depth", dest="max_depth", type=int, default=None, help="path length (segments), path")
+    p.add_argument("--rr-depth", dest="rr_depth", type=int, default=None, help="Russian roulette from here, path")
+    p.add_argument("--param", action="append", help="NAME=VALUE for a Mitsuba XML file's $NAME (repeatable)")
+    p.add_argument("--allow-outside", action="store_true", help="let the scene file name files outside its folder")
+
+
 def scene_from_args(args: argparse.Namespace) -> Scene:
     """A scene file (`render SCENE`), a built-in scene, or the one the --mesh/--camera/--light/--pose/--albedo
     files describe; bad input raises ValueError naming the option. Sets args.spp and args.seed where not given
@@ -136,9 +147,14 @@ def cmd_render(args: argparse.Namespace) -> int:
 def cmd_gradcheck(args: argparse.Namespace) -> int:
     scene = scene_from_args(args)
     check_render_memory(scene, args.spp, grad=True)
-    result = gradcheck(scene, args.parameter, spp=args.spp, seeds=args.seeds, step=args.step, out=args.out)
+    settings = _integrator_settings(args, scene)
+    direct = settings["integrator"] == "direct"  # the derivative images are drawn in forward mode: direct only
+    result = gradcheck(scene, args.parameter, spp=args.spp, seeds=args.seeds, step=args.step,
+                       out=args.out if direct else None, **settings)
+    if not direct:
+        write_json(Path(args.out) / "gradcheck.json", result.to_json())
     print(result)
-    print(f"report: {args.out}/gradcheck.json, {args.out}/gradcheck.png")
+    print(f"report: {args.out}/gradcheck.json" + (f", {args.out}/gradcheck.png" if direct else ""))
     return 0 if result.passed else 1
 
 
@@ -169,17 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_demo_arguments(p)
     p.set_defaults(func=cmd_demo)
     p = sub.add_parser("render", help="render a scene file or a built-in scene to EXR/NPY (linear) and PNG (sRGB)")
-    p.add_argument("scene_file", nargs="?", help="a scene file: invrender TOML / JSON, or Mitsuba 3 XML")
-    _scene_arguments(p)
+    _scene_file_arguments(p)
     p.add_argument("--aovs", default="", help=f"comma-separated AOVs from {AOVS}")
-    p.add_argument("--integrator", choices=INTEGRATORS, default=None, help="default: direct, or the scene file's")
-    p.add_argument("--max-depth", dest="max_depth", type=int, default=None, help="path length (segments), path")
-    p.add_argument("--rr-depth", dest="rr_depth", type=int, default=None, help="Russian roulette from here, path")
-    p.add_argument("--param", action="append", help="NAME=VALUE for a Mitsuba XML file's $NAME (repeatable)")
-    p.add_argument("--allow-outside", action="store_true", help="let the scene file name files outside its folder")
     p.set_defaults(func=cmd_render)
     p = sub.add_parser("gradcheck", help="autodiff vs finite differences for one scene parameter")
-    _scene_arguments(p)
+    _scene_file_arguments(p)
     p.add_argument("--parameter", default="objects.0.pose.translation", help="a name of Scene.parameters()")
     p.add_argument("--seeds", type=int, default=4, help="independent seeds for the standard errors")
     p.add_argument("--step", type=float, default=None, help="finite-difference step (parameter units)")

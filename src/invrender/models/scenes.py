@@ -14,7 +14,7 @@ import math
 import torch
 
 from ..scene.camera import Camera
-from ..scene.light import EnvironmentLight, PointLight
+from ..scene.light import AreaLight, EnvironmentLight, PointLight
 from ..scene.material import Diffuse
 from ..scene.mesh import Mesh
 from ..scene.pose import Pose, Rotation
@@ -76,3 +76,30 @@ def ceiling_panel(size: float = 1.2, height: float = 2.8) -> Mesh:
     h = size / 2
     V = torch.tensor([[-h, height, -h], [h, height, -h], [h, height, h], [-h, height, h]])
     return Mesh(V, torch.tensor([[0, 1, 2], [0, 2, 3]]))
+
+
+def _quad(corners) -> Mesh:
+    """Two triangles over four corners [4, 3] given in order around the quad."""
+    return Mesh(torch.tensor(corners, dtype=torch.float32), torch.tensor([[0, 1, 2], [0, 2, 3]]))
+
+
+def cornell_box(width: int = 256, height: int = 256) -> Scene:
+    """The Cornell box: a 2 m room (x in [-1, 1], y in [0, 2], z in [-1, 1], open towards +z) with a white floor,
+    ceiling and back wall (objects 0-2), a red left wall (3) and a green right wall (4), a tall and a short
+    white box (5, 6), lit by a 0.5 m square area light under the ceiling facing down (radiance (17, 12, 4) W
+    m^-2 sr^-1); the camera looks in from 3.9 m in front (40 degrees vertical fov). The reflectances are the
+    classic ones' RGB values; light reaches most of the room only by bouncing."""
+    white, red, green = Diffuse((0.73, 0.73, 0.73)), Diffuse((0.63, 0.065, 0.05)), Diffuse((0.14, 0.45, 0.091))
+    walls = [([[-1, 0, 1], [1, 0, 1], [1, 0, -1], [-1, 0, -1]], white),       # floor, facing +y
+             ([[-1, 2, -1], [1, 2, -1], [1, 2, 1], [-1, 2, 1]], white),       # ceiling, facing -y
+             ([[-1, 0, -1], [1, 0, -1], [1, 2, -1], [-1, 2, -1]], white),     # back wall, facing +z
+             ([[-1, 0, 1], [-1, 0, -1], [-1, 2, -1], [-1, 2, 1]], red),       # left wall, facing +x
+             ([[1, 0, -1], [1, 0, 1], [1, 2, 1], [1, 2, -1]], green)]         # right wall, facing -x
+    objects = [Object(_quad(c), m) for c, m in walls]
+    for size, turn, place in (((0.6, 1.2, 0.6), 0.3, (-0.35, 0.0, -0.3)), ((0.6, 0.6, 0.6), -0.3, (0.35, 0.0, 0.35))):
+        pose = Pose(Rotation.from_axis_angle(torch.tensor([0.0, turn, 0.0])), torch.tensor(place))
+        objects.append(Object(box(size, (0, size[1] / 2, 0)), Diffuse((0.73, 0.73, 0.73)), pose))
+    panel = _quad([[-0.25, 1.98, -0.25], [0.25, 1.98, -0.25], [0.25, 1.98, 0.25], [-0.25, 1.98, 0.25]])
+    camera = Camera.look_at(eye=(0, 1, 3.9), target=(0, 1, 0), up=(0, 1, 0), fov_y_deg=40.0, width=width,
+                            height=height)
+    return Scene(objects, [AreaLight(panel, (17.0, 12.0, 4.0))], camera)

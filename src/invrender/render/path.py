@@ -80,12 +80,19 @@ def _ratio(f: torch.Tensor) -> torch.Tensor:
 
 
 def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, counter: torch.Tensor, seed: int,
-                settings: PathSettings, adjoint: Adjoint | None = None):
+                settings: PathSettings, adjoint: Adjoint | None = None, graph: bool = False):
     """Radiance [N, 3] along camera rays (o, d) [N, 3] of views b [N], the paths' random numbers keyed by
     (seed, counter [N], dimension). Returns (L, first, surfaces): first = (object [N] int8, primitive [N] int32,
     an empty visibility record) of the camera rays' hits, surfaces = {object: (indices, Surface)} of those hits
-    (for AOVs). With `adjoint`, replays the paths and backpropagates every step (see the module docstring)."""
+    (for AOVs). With `adjoint`, replays the paths and backpropagates every step (see the module docstring). With
+    `graph`, L keeps the autograd graph of the whole walk instead (plain autodiff, whose memory grows with the
+    path length: the reference PRB is tested against)."""
     N = o.shape[0]
+    kept = (lambda t: t) if graph else (lambda t: t.detach())
+
+    def add(L: torch.Tensor, rows: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+        return L.index_add(0, rows, e) if graph else L.index_add_(0, rows, e.detach())
+
     env = next(((params, src) for kind, params, src in world.lights if kind == "environment"), None)
     sampler = EnvironmentSampler(env[1], env[0]["radiance"]) if env is not None else None
     L = torch.zeros(N, 3)
@@ -110,7 +117,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             w = 1.0 if p_prev is None else power_heuristic(p_prev[miss], sampler.pdf(dm))[:, None]
             e = beta[miss] * w * env[1].eval(dm, env[0]["radiance"])
             am = alive[miss]
-            L.index_add_(0, am, e.detach())
+            L = add(L, am, e)
             if adjoint is not None:
                 collected.index_add_(0, am, e.detach())
                 loss = loss + (adjoint.g[am] * e).sum()
@@ -127,7 +134,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                 p_light = s[idx] ** 2 / (world.area_sampler(l_idx).area * cos_y.clamp_min(1e-12))
                 w = power_heuristic(p_prev[idx], p_light)[:, None]
             e = beta[idx] * w * world.objects[j].emission * (~S.back)[:, None]
-            L.index_add_(0, alive[idx], e.detach())
+            L = add(L, alive[idx], e)
             if adjoint is not None:
                 collected.index_add_(0, alive[idx], e.detach())
                 loss = loss + (adjoint.g[alive[idx]] * e).sum()
@@ -171,14 +178,14 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                     v = visible(world, bj, S, wi, dist)
                     nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * Li * v[:, None]
             e = beta[idx] * nee * front[:, None]
-            L.index_add_(0, a, e.detach())
+            L = add(L, a, e)
             # the next direction w_k ~ p_k, the throughput beta_{k+1}, Russian roulette
             wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in range(3)), mp)
             f = material.eval(S.uv, S.ns, wi, wo, mp)
-            beta_next = beta[idx] * f.detach() / p.clamp_min(1e-30)[:, None]
-            go = front & (p > 0) & (dot(S.ng, wi) > 0) & (beta_next.amax(-1) > 0)
+            beta_next = beta[idx] * kept(f) / p.clamp_min(1e-30)[:, None]
+            go = front & (p > 0) & (dot(S.ng, wi) > 0) & (beta_next.detach().amax(-1) > 0)
             if k + 1 >= settings.rr_depth:
-                q = beta_next.amax(-1).clamp_max(RR_MAX_SURVIVAL)
+                q = beta_next.detach().amax(-1).clamp_max(RR_MAX_SURVIVAL)
                 go &= uniform(seed, cj, dim + 3) < q
                 beta_next = beta_next / q.clamp_min(1e-30)[:, None]
             if adjoint is not None:
