@@ -294,3 +294,61 @@ def _with(scene: ir.Scene, leaves: dict) -> ir.Scene:
         owner = scene.objects[int(i)].material if kind == "objects" else scene.lights[int(i)]
         setattr(owner, rest[-1], t)
     return scene
+
+
+# ---- the compiled forward loop ------------------------------------------------------------------------------------
+
+def _torch_only(monkeypatch):
+    from invrender.render import path_fused
+
+    monkeypatch.setattr(path_fused, "supported", lambda *a, **k: False)
+
+
+@pytest.mark.parametrize("case", ["sky", "panel+point+sun", "metal+sky map", "one-sided+roulette", "two views"])
+def test_compiled_paths_equal_the_torch_paths(case, monkeypatch):
+    """render/path_fused.py walks the same paths as render/path.py (same random numbers, samples, weights):
+    the images agree to float rounding, light by light and material by material."""
+    sky = torch.rand(6, 12, 3, generator=torch.Generator().manual_seed(4)) * 0.5
+    sky[1:3, 2:4] = 4.0
+    if case == "sky":
+        scene, depth = corner(env=0.3), 5
+    elif case == "panel+point+sun":
+        scene, depth = _panel_scene(extra=[ir.PointLight((1.0, 2.5, 1.0), 3.0),
+                                           ir.DirectionalLight((0.3, -1, -0.4), 0.5)]), 4
+    elif case == "metal+sky map":
+        scene, depth = corner(env=sky, sphere_material=ir.Microfacet((0.9, 0.6, 0.3), 0.35, metallic=1.0)), 3
+        scene.objects[0].material = ir.Microfacet((0.6, 0.6, 0.6), roughness=0.6, metallic=0.0, specular=0.8)
+    elif case == "one-sided+roulette":
+        scene, depth = corner(env=0.2), 8
+        scene.objects[2].material = ir.Diffuse((0.2, 0.8, 0.2), two_sided=False)
+    else:
+        scene, depth = corner(env=sky), 4
+        other = ir.Camera.look_at(eye=(-1.5, 2.0, 3.5), target=(0, 0.6, 0), up=(0, 1, 0), fov_y_deg=45.0,
+                                  width=24, height=24)
+        scene = ir.Scene(scene.objects, scene.lights, [scene.camera, other])
+    from invrender.render import path_fused
+    from invrender.render.render import make_job
+
+    job = make_job(scene, "path", 1, 0, (), False, "auto", 1 << 20, None)
+    assert path_fused.supported(job.world(scene.parameters()), torch.arange(4))  # the compiled loop runs
+    kw = dict(integrator="path", spp=8, max_depth=depth, rr_depth=3)
+    compiled = ir.render(scene, **kw)
+    _torch_only(monkeypatch)
+    reference = ir.render(scene, **kw)
+    assert float(reference.mean()) > 0
+    assert torch.allclose(compiled, reference, rtol=1e-4, atol=1e-5), float((compiled - reference).abs().max())
+
+
+def test_compiled_paths_leave_textured_materials_to_torch():
+    from invrender.render import path_fused
+    from invrender.render.render import make_job
+
+    V = torch.tensor([[-2.0, 0, 2], [2, 0, 2], [2, 0, -2], [-2, 0, -2]])
+    floor = ir.Object(ir.Mesh(V, torch.tensor([[0, 1, 2], [0, 2, 3]]), uv=V[:, [0, 2]] / 4 + 0.5),
+                      ir.Diffuse(torch.rand(4, 4, 3, generator=torch.Generator().manual_seed(0))))
+    scene = corner()
+    textured = ir.Scene([floor, *scene.objects[1:]], scene.lights, scene.camera)
+    for s, expected in ((scene, True), (textured, False)):
+        job = make_job(s, "path", 1, 0, (), False, "auto", 1 << 20, None)
+        assert path_fused.supported(job.world(s.parameters()), torch.arange(4)) is expected
+    assert float(ir.render(textured, integrator="path", spp=2, max_depth=3).mean()) > 0

@@ -15,7 +15,7 @@ from ..scene.checks import check_render_memory
 from ..scene.light import AreaLight
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
-from . import grouping, raster
+from . import grouping, path_fused, raster
 from .direct import background, shade
 from .fused import shade_fused, supported
 from .interaction import surface
@@ -138,6 +138,11 @@ class RenderJob:
         `rays`: the rays (o, d) through px, if known."""
         o, d = camera_rays(world, b, px) if rays is None else rays
         if self.integrator == "path":
+            if not self.aovs and path_fused.supported(world, i):  # a forward pass: the compiled loop
+                N = o.shape[0]
+                record = (torch.full((N,), -1, dtype=torch.int8), torch.full((N,), -1, dtype=torch.int32),
+                          torch.zeros(N, 0, dtype=torch.bool))
+                return path_fused.trace_paths_fused(world, o, d, i, self.seed, self.path), record, {}
             return trace_paths(world, b, o, d, i, self.seed, self.path)
         hits = None
         if cached is None and first is not None and raster.available(world):
@@ -287,8 +292,9 @@ def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate) -> N
     for i0, i1 in job.chunks(world):
         i, b, pix, px = job.samples(world, i0, i1)
         o, d = camera_rays(world, b, px)
-        with torch.no_grad():
-            L = trace_paths(world, b, o, d, i, job.seed, job.path)[0]
+        with torch.no_grad():  # the compiled loop where it applies: the same paths as the replay's, to rounding
+            L = (path_fused.trace_paths_fused(world, o, d, i, job.seed, job.path) if path_fused.supported(world, i)
+                 else trace_paths(world, b, o, d, i, job.seed, job.path)[0])
         trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(L, g[pix] / job.spp, accumulate))
 
 
