@@ -174,29 +174,46 @@ def _gradient_check(ir_loss, mi_loss, seeds: int, h: float = 0.01) -> dict:
     return {"gradient_check": out}
 
 
+MEMORY_RUN = """
+import torch, invrender as ir
+from invrender.models.scenes import cornell_box
+from invrender.render.path import PathSettings, trace_paths
+from invrender.render.render import make_job
+from invrender.render.world import camera_rays
+
+def status(key):  # kB
+    return int(next(line for line in open("/proc/self/status") if line.startswith(key)).split()[1])
+
+def run(size, spp, depth, plain):
+    s = cornell_box(size, size)
+    a = s.objects[3].material.albedo
+    a.requires_grad_(True)
+    if not plain:
+        ir.render(s, integrator="path", spp=spp, max_depth=depth, rr_depth=depth).sum().backward()
+        return
+    job = make_job(s, "path", spp, 0, (), False, "auto", 1 << 30, None, True, PathSettings(depth, depth))
+    w = job.world(s.parameters())
+    i, b, pix, px = job.samples(w, 0, size * size * spp)
+    o, d = camera_rays(w, b, px)
+    L = trace_paths(w, b, o, d, i, 0, job.path, graph=True)[0]
+    if L.requires_grad:  # depth 1: only the light is seen, nothing depends on the albedo
+        L.sum().backward()
+
+run(8, 1, DEPTH, PLAIN)  # compile and warm up
+open("/proc/self/clear_refs", "w").write("5")  # reset the peak resident size (VmHWM)
+before = status("VmRSS:")
+run(SIZE, SPP, DEPTH, PLAIN)
+print((status("VmHWM:") - before) / 1024)
+"""
+
+
 def peak_memory(depth: int, size: int, spp: int, plain: bool) -> float:
-    """Peak RSS (MiB) of one forward + backward (the Cornell box's red-wall albedo gradient) at max_depth =
-    rr_depth = depth, in a fresh process (ru_maxrss only grows): by path replay, or (`plain`) by autodiff of the
-    whole walk (render/path.trace_paths(graph=True))."""
-    code = ["import resource, torch, invrender as ir",
-            "from invrender.models.scenes import cornell_box",
-            f"s = cornell_box({size}, {size})",
-            "a = s.objects[3].material.albedo; a.requires_grad_(True)"]
-    if plain:
-        code += ["from invrender.render.path import PathSettings, trace_paths",
-                 "from invrender.render.render import make_job",
-                 "from invrender.render.world import camera_rays",
-                 f"job = make_job(s, 'path', {spp}, 0, (), False, 'auto', 1 << 30, None, True, "
-                 f"PathSettings({depth}, {depth}))",
-                 "w = job.world(s.parameters())",
-                 f"i, b, pix, px = job.samples(w, 0, {size * size * spp})",
-                 "o, d = camera_rays(w, b, px)",
-                 "L = trace_paths(w, b, o, d, i, 0, job.path, graph=True)[0]",
-                 "L.sum().backward() if L.requires_grad else None  # depth 1: lights seen directly, no albedo"]
-    else:
-        code += [f"ir.render(s, integrator='path', spp={spp}, max_depth={depth}, rr_depth={depth}).sum().backward()"]
-    code += ["print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"]
-    out = subprocess.run([sys.executable, "-c", "\n".join(code)], check=True, capture_output=True, text=True)
+    """The peak resident size (MiB) that one forward + backward (the Cornell box's red-wall albedo gradient) at
+    max_depth = rr_depth = depth adds to its process, warmed up beforehand (Linux: VmHWM reset through
+    /proc/self/clear_refs): by path replay, or (`plain`) by autodiff of the whole walk (trace_paths(graph=True))."""
+    code = (MEMORY_RUN.replace("DEPTH", str(depth)).replace("PLAIN", str(plain)).replace("SIZE", str(size))
+            .replace("SPP", str(spp)))
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
@@ -206,14 +223,18 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--fd-seeds", type=int, default=4, help="seeds of the Cornell box's gradient check (0: none)")
-    ap.add_argument("--memory-size", type=int, default=64, help="image side of the memory runs (plain autodiff "
-                    "keeps every bounce's graph: about 1 GiB per 10^5 paths at depth 16)")
+    ap.add_argument("--memory-size", type=int, default=256, help="image side of the memory runs")
+    ap.add_argument("--memory-only", action="store_true", help="redo the memory runs only (the rest from the last "
+                    "results/bench_path.json)")
     args = ap.parse_args()
-    rows = [bench_scene(name, args.size, args.spp, args.repeats, args.fd_seeds if k == 0 else 0)
-            for k, name in enumerate(SCENES)]
+    if args.memory_only:
+        rows = json.loads((RESULTS / "bench_path.json").read_text())["rows"]
+    else:
+        rows = [bench_scene(name, args.size, args.spp, args.repeats, args.fd_seeds if k == 0 else 0)
+                for k, name in enumerate(SCENES)]
     depths = (1, 4, 8, 16)
-    memory = {kind: {d: peak_memory(d, args.memory_size, 16, kind == "autodiff") for d in depths}
-              for kind in ("path replay", "autodiff")}
+    memory = {kind: {d: peak_memory(d, args.memory_size, 16, kind == "plain autodiff") for d in depths}
+              for kind in ("path replay", "plain autodiff")}
     meta = {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "torch": torch.__version__}
     RESULTS.mkdir(exist_ok=True)
@@ -245,8 +266,9 @@ def main() -> None:
         for name, c in check.items():
             lines.append(f"| {name} | {fmt(c['autodiff'])} +- {fmt(c['autodiff_se'])} | {fmt(c['fd'])} +- "
                          f"{fmt(c['fd_se'])} | {100 * c['rel_error']:.2f} % |")
-    lines += ["", f"Peak RSS (MiB) of a {args.memory_size}x{args.memory_size}, 16 spp forward + backward of the "
-              "Cornell box (albedo gradient, no Russian roulette) against the path length:", "",
+    lines += ["", f"Memory (MiB) a {args.memory_size}x{args.memory_size}, 16 spp forward + backward of the Cornell box "
+              "adds to its warmed-up process at its peak (albedo gradient, no Russian roulette), against the path "
+              "length:", "",
               "| max_depth | " + " | ".join(str(d) for d in depths) + " |", "|---|" + "---|" * len(depths)]
     lines += [f"| {kind} | " + " | ".join(f"{m[d]:.0f}" for d in depths) + " |" for kind, m in memory.items()]
     (RESULTS / "bench_path.md").write_text("\n".join(lines) + "\n")

@@ -26,7 +26,7 @@ from .bsdf import SPECULAR_SHARE
 from .emitters import EnvironmentSampler
 from .fused import _f_cos
 from .path import DIM_PATH, RR_MAX_SURVIVAL, PathSettings
-from .sampling import dim_key, seed_key
+from .sampling import dim_key, seed_key, uniform_scalar
 from .world import World
 
 POINT, DIRECTIONAL, ENV_CONSTANT, ENV_MAP, AREA = 0, 1, 2, 3, 4
@@ -137,22 +137,6 @@ def trace_paths_fused(world: World, o: torch.Tensor, d: torch.Tensor, counter: t
                               emitter, kinds, lvec, lpow, tris, cdfs, lnormals, first, areas, sky, sky_cdf,
                               sky_density, sky_cos, L[r]), N)
     return torch.from_numpy(L)
-
-
-@compiled
-def _uniform(key, counter, dim):  # pragma: no cover - compiled
-    """sampling.uniform_scalar, inlined here (the same hash, to the bit)."""
-    h = _mix(_mix(_mix(counter ^ key) ^ dim))
-    return np.float32(h >> 8) * np.float32(1.0 / (1 << 24))
-
-
-@compiled
-def _mix(x):  # pragma: no cover - compiled
-    x = x ^ (x >> 16)
-    x = (x * 0x21F0AAAD) & 0xFFFFFFFF
-    x = x ^ (x >> 15)
-    x = (x * 0x735A2D97) & 0xFFFFFFFF
-    return x ^ (x >> 15)
 
 
 @compiled
@@ -432,9 +416,9 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                     if not alive[k]:
                         continue
                     cj = counter[start + k]
-                    u0 = _uniform(key, cj, dims[step, 4 + 3 * lt])
-                    u1 = _uniform(key, cj, dims[step, 5 + 3 * lt])
-                    u2 = _uniform(key, cj, dims[step, 6 + 3 * lt])
+                    u0 = uniform_scalar(key, cj, dims[step, 4 + 3 * lt])
+                    u1 = uniform_scalar(key, cj, dims[step, 5 + 3 * lt])
+                    u2 = uniform_scalar(key, cj, dims[step, 6 + 3 * lt])
                     kl = kinds[lt]
                     if kl == POINT:
                         w0, w1, w2 = lvec[lt, 0] - X[0, k], lvec[lt, 1] - X[1, k], lvec[lt, 2] - X[2, k]
@@ -503,9 +487,10 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                 j = obj_of[k]
                 cj = counter[start + k]
                 o0, o1, o2 = -D[0, k], -D[1, k], -D[2, k]
+                u_lobe, u1, u2 = (uniform_scalar(key, cj, dims[step, 0]), uniform_scalar(key, cj, dims[step, 1]),
+                                  uniform_scalar(key, cj, dims[step, 2]))
                 w0, w1, w2, p = _bsdf_sample(kind[j], base[j], rough[j], metal[j], spec[j], Ns[0, k], Ns[1, k],
-                                             Ns[2, k], o0, o1, o2, _uniform(key, cj, dims[step, 0]),
-                                             _uniform(key, cj, dims[step, 1]), _uniform(key, cj, dims[step, 2]))
+                                             Ns[2, k], o0, o1, o2, u_lobe, u1, u2)
                 f0, f1, f2 = _f(kind[j], base[j], rough[j], metal[j], spec[j], Ns[0, k], Ns[1, k], Ns[2, k],
                                 w0, w1, w2, o0, o1, o2)
                 ip = 1.0 / max(p, 1e-30)
@@ -514,7 +499,7 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                 go = front[k] and p > 0 and G[0, k] * w0 + G[1, k] * w1 + G[2, k] * w2 > 0 and bmax > 0
                 if step + 1 >= rr_depth:
                     q = min(bmax, RR_MAX_SURVIVAL)
-                    go = go and _uniform(key, cj, dims[step, 3]) < q
+                    go = go and uniform_scalar(key, cj, dims[step, 3]) < q
                     iq = 1.0 / max(q, 1e-30)
                     b0, b1, b2 = b0 * iq, b1 * iq, b2 * iq
                 alive[k] = go
