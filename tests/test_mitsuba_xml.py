@@ -460,3 +460,50 @@ def test_undefined_and_unused_names_are_named(tmp_path):
     with pytest.raises(ValueError, match=r"^scene.xml: params: \$sise not used by the file \(it uses \$size\)"):
         load_mitsuba_xml(path, size=2, sise=3)  # Mitsuba too refuses parameters the file does not use
     assert float(load_mitsuba_xml(path, size=2.0).objects[0].mesh.vertices.norm(dim=1).max()) == pytest.approx(2.0)
+
+
+def test_xml_scene_renders_as_the_equivalent_python_scene(tmp_path):
+    """The same scene written as Mitsuba XML and built with the Python API gives the same image (the loader's
+    meshes carry their to_world in the vertices, the Python objects in their poses: equal to float rounding)."""
+    xml = write(tmp_path, f"""
+        <scene version="3.0.0">
+            <default name="spp" value="8"/>
+            <default name="res" value="20"/>
+            <integrator type="path"><integer name="max_depth" value="4"/></integrator>
+            {SENSOR}
+            <shape type="cube">
+                <transform name="to_world"><scale value="0.4"/><translate x="0.3" y="0.4" z="0"/></transform>
+                <bsdf type="twosided"><bsdf type="diffuse"><rgb name="reflectance" value="0.7, 0.5, 0.3"/></bsdf></bsdf>
+            </shape>
+            <shape type="rectangle">
+                <transform name="to_world"><scale value="3"/><rotate x="1" angle="-90"/></transform>
+                <bsdf type="twosided"><bsdf type="diffuse"><rgb name="reflectance" value="0.6"/></bsdf></bsdf>
+            </shape>
+            <shape type="rectangle">
+                <transform name="to_world"><scale value="0.5"/><rotate x="1" angle="90"/>
+                    <translate y="2.5"/></transform>
+                <emitter type="area"><rgb name="radiance" value="8, 7, 6"/></emitter>
+            </shape>
+            <emitter type="point"><point name="position" x="-1.5" y="2" z="1.5"/>
+                <rgb name="intensity" value="5"/></emitter>
+            <emitter type="constant"><rgb name="radiance" value="0.1"/></emitter>
+        </scene>""")
+    loaded = ir.load_scene(xml)
+    assert loaded.render_settings["integrator"] == "path" and loaded.render_settings["max_depth"] == 4
+    camera = ir.Camera.look_at(eye=(0, 1.5, 5), target=(0, 0.4, 0), up=(0, 1, 0), fov_y_deg=45.0, width=20,
+                               height=20)
+    box = ir.models.box(0.8)  # Mitsuba's cube is [-1, 1]^3, scaled by 0.4
+    quad = ir.Mesh(torch.tensor([[-1.0, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]),
+                   torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    face_up = ir.Rotation.from_axis_angle(torch.tensor([-math.pi / 2, 0, 0]))  # the quad's +z turned to +y
+    face_down = ir.Rotation.from_axis_angle(torch.tensor([math.pi / 2, 0, 0]))  # ... and to -y
+    floor = ir.Mesh(quad.vertices * 3, quad.faces)
+    panel = ir.Mesh(quad.vertices * 0.5, quad.faces)
+    scene = ir.Scene([ir.Object(box, ir.Diffuse((0.7, 0.5, 0.3)), ir.Pose(translation=torch.tensor([0.3, 0.4, 0.0]))),
+                      ir.Object(floor, ir.Diffuse(0.6), ir.Pose(face_up))],
+                     [ir.AreaLight(panel, (8.0, 7.0, 6.0), ir.Pose(face_down, torch.tensor([0.0, 2.5, 0.0]))),
+                      ir.PointLight((-1.5, 2.0, 1.5), 5.0), ir.EnvironmentLight(0.1)], camera)
+    a = ir.render(loaded, **loaded.render_settings)
+    b = ir.render(scene, **loaded.render_settings)
+    assert float(b.mean()) > 0.01
+    assert float((a - b).norm() / b.norm()) < 1e-3, float((a - b).norm() / b.norm())
