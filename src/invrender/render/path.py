@@ -13,7 +13,7 @@ luminance-sampled direction; an area light: one point uniform over its area, p_l
 the last two weighted w = p_light^2 / (p_light^2 + p_bsdf^2)). w_k is drawn
 from the BRDF (render/bsdf.py), q_k is Russian roulette's survival probability (min(max beta, 0.95) from
 `rr_depth` segments on). Depths count segments, the camera ray included, as Mitsuba's `max_depth` does: 1 sees
-the sky only, 2 is direct light.
+the lights directly (the sky, area lights) and nothing lit, 2 is direct light.
 
 PRB: the derivative of one path's estimate with respect to a material or light parameter theta is
 
@@ -21,8 +21,9 @@ PRB: the derivative of one path's estimate with respect to a material or light p
 
 R_k the radiance the path gathers after x_k's next-event estimate (the sampled directions held fixed and the
 densities and MIS weights detached: an unbiased estimator of the integral's derivative). The backward pass
-estimates each path's L again (no graph), then replays every path with the same random numbers, step by step,
-and backpropagates each step's terms before the next: memory does not grow with the path's depth.
+estimates each path's L again (no graph; render/path_fused.py's compiled loop where it applies), then replays
+every path with the same random numbers, step by step, and backpropagates each step's terms before the next:
+memory does not grow with the path's depth.
 
 Random dimensions: the camera's pixel samples use 0 and 1; step k uses DIM_PATH + k (4 + 3 n_lights) + (0, 1, 2:
 the BRDF lobe and direction; 3: Russian roulette; 4 + 3 l, 5 + 3 l, 6 + 3 l: the sample of light l).
