@@ -4,6 +4,7 @@ with the file's name, the line and the element."""
 
 from __future__ import annotations
 
+import json
 import math
 import textwrap
 from pathlib import Path
@@ -507,3 +508,24 @@ def test_xml_scene_renders_as_the_equivalent_python_scene(tmp_path):
     b = ir.render(scene, **loaded.render_settings)
     assert float(b.mean()) > 0.01
     assert float((a - b).norm() / b.norm()) < 1e-3, float((a - b).norm() / b.norm())
+
+
+def test_render_command_takes_an_xml_file_and_its_params(tmp_path):
+    from invrender.cli import main
+
+    xml = write(tmp_path, f"""
+        <scene version="3.0.0">
+            <default name="spp" value="2"/>
+            <default name="res" value="12"/>
+            <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+            {SENSOR}
+            <shape type="sphere"><float name="radius" value="0.5"/><point name="center" x="0" y="0.4" z="0"/>
+                <bsdf type="diffuse"/></shape>
+            <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>
+        </scene>""")
+    out = tmp_path / "out"
+    assert main(["render", str(xml), "--param", "res=16", "--out", str(out)]) == 0
+    info = json.loads((out / "render.json").read_text())
+    assert info["shape"] == [16, 16, 3] and info["integrator"] == "path" and info["max_depth"] == 3
+    assert info["spp"] == 2 and (out / "image.exr").stat().st_size > 0
+    assert main(["render", str(xml), "--param", "res", "--out", str(out)]) == 2  # not NAME=VALUE
