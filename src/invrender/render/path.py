@@ -38,7 +38,6 @@ import torch
 from ..vecmath import dot
 from . import bsdf
 from .direct import area_ray, shadow_ray, visible
-from .emitters import EnvironmentSampler
 from .interaction import surface
 from .sampling import uniform
 from .world import World, trace
@@ -90,14 +89,21 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
     path length: the reference PRB is tested against)."""
     N = o.shape[0]
     kept = (lambda t: t) if graph else (lambda t: t.detach())
-
-    def add(L: torch.Tensor, rows: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-        return L.index_add(0, rows, e) if graph else L.index_add_(0, rows, e.detach())
-
     env = next(((params, src) for kind, params, src in world.lights if kind == "environment"), None)
-    sampler = EnvironmentSampler(env[1], env[0]["radiance"]) if env is not None else None
+    sampler = world.environment_sampler()
     L = torch.zeros(N, 3)
     collected = torch.zeros(N, 3) if adjoint is not None else None
+    loss = torch.zeros(())
+
+    def gather(rows: torch.Tensor, e: torch.Tensor) -> None:
+        """beta_k E_k [n, 3] of the paths `rows`: into L, and for a replay into what they have collected and into
+        this step's loss (its beta_k dE_k/dtheta term)."""
+        nonlocal L, loss
+        L = L.index_add(0, rows, e) if graph else L.index_add_(0, rows, e.detach())
+        if adjoint is not None:
+            collected.index_add_(0, rows, e.detach())
+            loss = loss + (adjoint.g[rows] * e).sum()
+
     alive = torch.arange(N)  # the paths still walking, and their views, counters, rays and throughputs:
     ba, ca = b, counter
     beta = torch.ones(N, 3)
@@ -108,7 +114,6 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
     dims_per_step = 4 + 3 * len(world.lights)
     light_of = {j: l_idx for l_idx, j in world.emitters.items()}
     for k in range(settings.max_depth):
-        loss = torch.zeros(())
         s, obj, prim, b12 = trace(world, ba, o, d, barycentrics=True)
         if k == 0:
             first_obj[:], first_prim[:] = obj.to(torch.int8), prim.to(torch.int32)
@@ -116,12 +121,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
         if env is not None and miss.numel():  # E_k of an escaping ray: the sky, MIS-weighted
             dm = d[miss]
             w = 1.0 if p_prev is None else power_heuristic(p_prev[miss], sampler.pdf(dm))[:, None]
-            e = beta[miss] * w * env[1].eval(dm, env[0]["radiance"])
-            am = alive[miss]
-            L = add(L, am, e)
-            if adjoint is not None:
-                collected.index_add_(0, am, e.detach())
-                loss = loss + (adjoint.g[am] * e).sum()
+            gather(alive[miss], beta[miss] * w * env[1].eval(dm, env[0]["radiance"]))
         for j, l_idx in light_of.items():  # E_k of a ray that meets an area light: its front's radiance
             idx = (obj == j).nonzero()[:, 0]
             if idx.numel() == 0:
@@ -134,11 +134,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                 cos_y = dot(S.ng, -d[idx])  # S.ng faces the ray
                 p_light = s[idx] ** 2 / (world.area_sampler(l_idx).area * cos_y.clamp_min(1e-12))
                 w = power_heuristic(p_prev[idx], p_light)[:, None]
-            e = beta[idx] * w * world.objects[j].emission * (~S.back)[:, None]
-            L = add(L, alive[idx], e)
-            if adjoint is not None:
-                collected.index_add_(0, alive[idx], e.detach())
-                loss = loss + (adjoint.g[alive[idx]] * e).sum()
+            gather(alive[idx], beta[idx] * w * world.objects[j].emission * (~S.back)[:, None])
         if k + 2 > settings.max_depth:  # no segment left for a light or a bounce
             if adjoint is not None:
                 adjoint.accumulate(loss)
@@ -168,7 +164,6 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                         Le = src.eval(wi, params["radiance"])
                     else:
                         wi, dist, p_light = area_ray(world, l_idx, S, *u)
-                        wi, dist, p_light = wi.detach(), dist.detach(), p_light.detach()
                         Le = params["radiance"]
                     v = visible(world, bj, S, wi, dist) & (p_light > 0)
                     w = power_heuristic(p_light, bsdf.pdf(material, S.uv, S.ns, wi, wo, mp))
@@ -178,8 +173,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                     wi, Li, dist = shadow_ray(world, S, kind, params)
                     v = visible(world, bj, S, wi, dist)
                     nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * Li * v[:, None]
-            e = beta[idx] * nee * front[:, None]
-            L = add(L, a, e)
+            gather(a, beta[idx] * nee * front[:, None])
             # the next direction w_k ~ p_k, the throughput beta_{k+1}, Russian roulette
             wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in range(3)), mp)
             f = material.eval(S.uv, S.ns, wi, wo, mp)
@@ -190,14 +184,14 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                 go &= uniform(seed, cj, dim + 3) < q
                 beta_next = beta_next / q.clamp_min(1e-30)[:, None]
             if adjoint is not None:
-                collected.index_add_(0, a, e.detach())
                 R = (adjoint.L[a] - collected[a]) * go[:, None]  # R_k: what the path gathers after x_k
-                loss = loss + (adjoint.g[a] * e).sum() + (adjoint.g[a] * R * _ratio(f)).sum()
+                loss = loss + (adjoint.g[a] * R * _ratio(f)).sum()
             keep = go.nonzero()[:, 0]
             nxt.append((a[keep], bj[keep], cj[keep], (S.x + S.ng * world.ray_eps)[keep].detach(), wi[keep],
                         beta_next[keep], p[keep]))
         if adjoint is not None:
             adjoint.accumulate(loss)
+            loss = torch.zeros(())
         if not nxt:
             break
         alive, ba, ca, o, d, beta, p_prev = (torch.cat(parts) for parts in zip(*nxt))

@@ -23,7 +23,6 @@ from ..parallel import map_rows
 from ..scene.material import F0_PER_SPECULAR, Diffuse, Microfacet
 from ..vecmath import normalize
 from .bsdf import SPECULAR_SHARE
-from .emitters import EnvironmentSampler
 from .fused import _f_cos
 from .path import DIM_PATH, RR_MAX_SURVIVAL, PathSettings
 from .sampling import dim_key, seed_key, uniform_scalar
@@ -47,6 +46,20 @@ def supported(world: World, counter: torch.Tensor) -> bool:
         if any(v.dim() >= 3 for v in world.material_params[j].values()):
             return False
     return True
+
+
+def _geometry(world: World):
+    """All objects' triangles as the merged world-space BVH numbers them: corner vertex indices [F, 3] into the
+    concatenated vertices, owner object [F], unit winding normals [F, 3] (world), whether each object is smooth
+    [n], and its vertex normals in the world frame [V, 3] (zeros for flat objects)."""
+    first_vertex = np.cumsum([0] + [ow.world_vertices.shape[1] for ow in world.objects])
+    faces = np.concatenate([ow.faces.numpy() + first_vertex[j] for j, ow in enumerate(world.objects)])
+    owner = np.concatenate([np.full(ow.faces.shape[0], j, np.int64) for j, ow in enumerate(world.objects)])
+    n_g = np.concatenate([as_f32(normalize(ow.object_face_normals @ ow.cofactor[0])) for ow in world.objects])
+    smooth = np.array([ow.vertex_normals is not None for ow in world.objects])
+    vn = np.concatenate([as_f32(ow.vertex_normals @ ow.R[0].detach().T) if ow.vertex_normals is not None
+                         else np.zeros((ow.world_vertices.shape[1], 3), np.float32) for ow in world.objects])
+    return faces, owner, n_g, smooth, vn
 
 
 def _materials(world: World):
@@ -77,7 +90,7 @@ def _lights(world: World):
     kinds, lvec, lpow = np.zeros(nl, np.int64), np.zeros((nl, 3), np.float32), np.zeros((nl, 3), np.float32)
     tris, cdfs, normals, first, areas = [], [], [], [0], np.zeros(nl)
     sky = (np.zeros((1, 1, 3), np.float32), np.zeros(1), np.zeros(1, np.float32), np.zeros(2))
-    for l_idx, (kind, params, src) in enumerate(world.lights):
+    for l_idx, (kind, params, _) in enumerate(world.lights):
         if kind == "point":
             kinds[l_idx], lvec[l_idx], lpow[l_idx] = POINT, as_f32(params["position"]), as_f32(params["intensity"])
         elif kind == "directional":
@@ -85,7 +98,7 @@ def _lights(world: World):
             kinds[l_idx], lvec[l_idx] = DIRECTIONAL, as_f32(-d / d.norm())
             lpow[l_idx] = as_f32(params["irradiance"])
         elif kind == "environment":
-            sampler = EnvironmentSampler(src, params["radiance"])
+            sampler = world.environment_sampler()
             radiance = params["radiance"]
             if radiance.dim() == 1:
                 kinds[l_idx], lpow[l_idx] = ENV_CONSTANT, as_f32(radiance)
@@ -113,16 +126,11 @@ def trace_paths_fused(world: World, o: torch.Tensor, d: torch.Tensor, counter: t
                       settings: PathSettings) -> torch.Tensor:
     """Radiance [N, 3] along camera rays (o, d) [N, 3] with counters [N]: what render/path.trace_paths returns as
     its first value, from the compiled loop (`supported` must hold)."""
-    accel, offsets = world.merged
-    faces = torch.cat([ow.faces + sum(x.world_vertices.shape[1] for x in world.objects[:j])
-                       for j, ow in enumerate(world.objects)]).numpy()
-    owner = np.concatenate([np.full(ow.faces.shape[0], j, np.int64) for j, ow in enumerate(world.objects)])
-    n_g = np.concatenate([as_f32(normalize(ow.object_face_normals @ ow.cofactor[0])) for ow in world.objects])
-    smooth = np.array([ow.vertex_normals is not None for ow in world.objects])
-    vn = np.concatenate([as_f32(ow.vertex_normals @ ow.R[0].detach().T) if ow.vertex_normals is not None
-                         else np.zeros((ow.world_vertices.shape[1], 3), np.float32) for ow in world.objects])
-    kind, base, rough, metal, spec, two_sided, emission, emitter = _materials(world)
-    kinds, lvec, lpow, tris, cdfs, lnormals, first, areas, (sky, sky_cdf, sky_density, sky_cos) = _lights(world)
+    accel = world.merged[0]
+    if "path_fused" not in world.memo:  # once per world: every chunk, and the backward pass's estimate, reuse it
+        world.memo["path_fused"] = (*_geometry(world), *_materials(world), *_lights(world))
+    (faces, owner, n_g, smooth, vn, kind, base, rough, metal, spec, two_sided, emission, emitter, kinds, lvec, lpow,
+     tris, cdfs, lnormals, first, areas, (sky, sky_cdf, sky_density, sky_cos)) = world.memo["path_fused"]
     dims = np.array([dim_key(DIM_PATH + k * (4 + 3 * len(world.lights)) + c)
                      for k in range(settings.max_depth) for c in range(4 + 3 * len(world.lights))],
                     np.int64).reshape(settings.max_depth, -1)

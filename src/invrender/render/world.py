@@ -20,7 +20,7 @@ from ..scene.mesh import Mesh
 from ..scene.pose import Rotation
 from ..scene.scene import Object, Scene
 from ..vecmath import normalize
-from .emitters import AreaSampler
+from .emitters import AreaSampler, EnvironmentSampler
 
 
 @dataclass
@@ -97,7 +97,7 @@ class World:
     material_params: list[dict[str, torch.Tensor]]  # per object, from P
     merged: tuple[RayAccel, torch.Tensor] | None = None  # one world-space BVH over all objects, face offsets [n+1]
     emitters: dict[int, int] = field(default_factory=dict)  # area light index -> its object's index in objects
-    _area_samplers: dict = field(default_factory=dict)
+    memo: dict = field(default_factory=dict)  # what the integrators derive from this world once: light samplers, ...
 
     @property
     def centers(self) -> torch.Tensor:
@@ -110,10 +110,17 @@ class World:
 
     def area_sampler(self, l_idx: int) -> AreaSampler:
         """The point sampler of area light l_idx (made on first use)."""
-        if l_idx not in self._area_samplers:
+        if ("area", l_idx) not in self.memo:
             ow = self.objects[self.emitters[l_idx]]
-            self._area_samplers[l_idx] = AreaSampler(ow.world_vertices[0][ow.faces])
-        return self._area_samplers[l_idx]
+            self.memo["area", l_idx] = AreaSampler(ow.world_vertices[0][ow.faces])
+        return self.memo["area", l_idx]
+
+    def environment_sampler(self) -> EnvironmentSampler | None:
+        """The direction sampler of the environment light (made on first use), or None without one."""
+        if "environment" not in self.memo:
+            env = next(((params, src) for kind, params, src in self.lights if kind == "environment"), None)
+            self.memo["environment"] = None if env is None else EnvironmentSampler(env[1], env[0]["radiance"])
+        return self.memo["environment"]
 
     def environment(self) -> EnvironmentLight | None:
         envs = [src for kind, _, src in self.lights if kind == "environment"]
