@@ -463,15 +463,22 @@ def test_undefined_and_unused_names_are_named(tmp_path):
     assert float(load_mitsuba_xml(path, size=2.0).objects[0].mesh.vertices.norm(dim=1).max()) == pytest.approx(2.0)
 
 
+def _path_scene(folder: Path, spp: int, res: int, depth: int, body: str) -> Path:
+    """scene.xml: SENSOR with defaults spp and res, the path integrator at max_depth `depth`, then `body`."""
+    return write(folder, f"""
+        <scene version="3.0.0">
+            <default name="spp" value="{spp}"/>
+            <default name="res" value="{res}"/>
+            <integrator type="path"><integer name="max_depth" value="{depth}"/></integrator>
+            {SENSOR}
+            {body.strip()}
+        </scene>""")
+
+
 def test_xml_scene_renders_as_the_equivalent_python_scene(tmp_path):
     """The same scene written as Mitsuba XML and built with the Python API gives the same image (the loader's
     meshes carry their to_world in the vertices, the Python objects in their poses: equal to float rounding)."""
-    xml = write(tmp_path, f"""
-        <scene version="3.0.0">
-            <default name="spp" value="8"/>
-            <default name="res" value="20"/>
-            <integrator type="path"><integer name="max_depth" value="4"/></integrator>
-            {SENSOR}
+    xml = _path_scene(tmp_path, 8, 20, 4, """
             <shape type="cube">
                 <transform name="to_world"><scale value="0.4"/><translate x="0.3" y="0.4" z="0"/></transform>
                 <bsdf type="twosided"><bsdf type="diffuse"><rgb name="reflectance" value="0.7, 0.5, 0.3"/></bsdf></bsdf>
@@ -487,8 +494,7 @@ def test_xml_scene_renders_as_the_equivalent_python_scene(tmp_path):
             </shape>
             <emitter type="point"><point name="position" x="-1.5" y="2" z="1.5"/>
                 <rgb name="intensity" value="5"/></emitter>
-            <emitter type="constant"><rgb name="radiance" value="0.1"/></emitter>
-        </scene>""")
+            <emitter type="constant"><rgb name="radiance" value="0.1"/></emitter>""")
     loaded = ir.load_scene(xml)
     assert loaded.render_settings["integrator"] == "path" and loaded.render_settings["max_depth"] == 4
     camera = ir.Camera.look_at(eye=(0, 1.5, 5), target=(0, 0.4, 0), up=(0, 1, 0), fov_y_deg=45.0, width=20,
@@ -513,16 +519,10 @@ def test_xml_scene_renders_as_the_equivalent_python_scene(tmp_path):
 def test_render_command_takes_an_xml_file_and_its_params(tmp_path):
     from invrender.cli import main
 
-    xml = write(tmp_path, f"""
-        <scene version="3.0.0">
-            <default name="spp" value="2"/>
-            <default name="res" value="12"/>
-            <integrator type="path"><integer name="max_depth" value="3"/></integrator>
-            {SENSOR}
+    xml = _path_scene(tmp_path, 2, 12, 3, """
             <shape type="sphere"><float name="radius" value="0.5"/><point name="center" x="0" y="0.4" z="0"/>
                 <bsdf type="diffuse"/></shape>
-            <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>
-        </scene>""")
+            <emitter type="constant"><rgb name="radiance" value="0.5"/></emitter>""")
     out = tmp_path / "out"
     assert main(["render", str(xml), "--param", "res=16", "--out", str(out)]) == 0
     info = json.loads((out / "render.json").read_text())

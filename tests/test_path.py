@@ -140,11 +140,20 @@ def _path_check(scene, name, spp=16, seeds=3, step=1e-2):
 
 def test_path_replay_gradient_of_an_albedo_seen_only_through_bounces():
     """The red wall's albedo reaches the pixels of the floor and the sphere through the bounces: the gradient's
-    indirect part must be there (the depth-2 gradient, direct light only, is much smaller on those pixels)."""
+    indirect part must be there (it is a fifth of the gradient or more beyond the depth-2, direct-light one)."""
     scene = corner()
     r = _path_check(scene, "objects.1.material.albedo")
     rel = torch.tensor(r.relative_error)
     assert bool((rel < 0.01).all()), str(r)
+    albedo = scene.objects[1].material.albedo
+    albedo.requires_grad_(True)
+    weights = smooth_weights((24, 24, 3))
+    (ir.render(scene, integrator="path", spp=16, seed=0, max_depth=2) * weights).sum().backward()
+    direct_only = albedo.grad.clone()
+    albedo.requires_grad_(False)
+    albedo.grad = None
+    full = torch.tensor(r.autodiff)
+    assert bool((full > 1.2 * direct_only).all()), (full, direct_only)
 
 
 def test_path_replay_gradients_of_lights_and_sky():
