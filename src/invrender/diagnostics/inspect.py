@@ -32,9 +32,8 @@ import torch
 
 from ..accel import make_accel
 from ..imageio_utils import check_out_dir, save_figure, write_json
-from ..render.edges import third_vertex, view_vertices
+from ..render.edges import candidate_edges, third_vertex, view_vertices
 from ..render.intersections import self_intersections
-from ..render.primary_edges import _primary_candidates
 from ..render.world import World, build_world, project, trace
 from ..scene.camera import Camera
 from ..scene.checks import check_render_memory, read_json
@@ -429,10 +428,25 @@ class ViewEdges:
     segments: torch.Tensor
 
 
+def _segments(world: World, j: int, b: int, eye: torch.Tensor):
+    """Object j's mesh edges that bound a discontinuity seen from `eye` in view b (creases included) and its
+    self-intersection curves -> end points P0, P1 [E, 3], adjacent faces [E, K] (-1 pads), intersection curve [E]."""
+    ow = world.objects[j]
+    E, F = candidate_edges(world, j, b, eye=eye, creases=True)
+    V = view_vertices(world, j, b)
+    cuts = self_intersections(ow.mesh, ow.vertices, ow.accel)
+    Q0, Q1 = cuts.endpoints(V, ow.faces)
+    implicit = torch.cat([torch.zeros(E.shape[0], dtype=torch.bool), torch.ones(Q0.shape[0], dtype=torch.bool)])
+    pad = torch.full((cuts.faces.shape[0], F.shape[1] - 2), -1, dtype=torch.int64)
+    return (torch.cat([V[E[:, 0]], Q0]), torch.cat([V[E[:, 1]], Q1]),
+            torch.cat([F, torch.cat([cuts.faces, pad], 1)]), implicit)
+
+
 def view_edges(world: World, j: int = 0, b: int = 0, piece_px: float = 4.0, max_pieces: int = 2_000_000
                ) -> ViewEdges:
-    """The candidate segments of object j in view b (mesh edges and self-intersection curves, as
-    `_primary_candidates` gives them to the camera's boundary term), each classified: an intersection curve; an
+    """The segments of object j in view b where its image can change abruptly (mesh edges and self-intersection
+    curves; the camera's boundary term samples the silhouettes, open boundaries and non-manifold edges among
+    them, the others move with the surfaces on both sides), each classified: an intersection curve; an
     open boundary (one face); non-manifold (more than two faces); a silhouette (its two faces lie on the same
     side of the plane through it and the eye, the fold test of render/edges.py); else a crease (flat shading's
     normal jump, smooth shading's seams and light terminators). Each segment is cut into pieces of about
@@ -441,7 +455,7 @@ def view_edges(world: World, j: int = 0, b: int = 0, piece_px: float = 4.0, max_
     own faces."""
     ow = world.objects[j]
     eye = world.centers[b].detach()
-    P0, P1, F, implicit = (t.detach() for t in _primary_candidates(world, j, b, eye))
+    P0, P1, F, implicit = (t.detach() for t in _segments(world, j, b, eye))
     V = view_vertices(world, j, b).detach()
     count = (F >= 0).sum(-1)
     tri = V[ow.faces[F[:, :2].clamp_min(0)]]                                   # [E, 2, 3, 3]

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 
 from .edges import EdgeSamples
+from .pixel_borders import pixel_border_samples
 from .primary_edges import primary_boundary
 from .shadow_edges import shadow_boundary
 from .world import World
@@ -38,12 +39,17 @@ def boundary_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     return total
 
 
+def border_density(job) -> int:
+    """Samples per unit pixel-border segment of the pixel-border term: a quarter of the pixel samples, at least 1."""
+    return max(1, -(-job.spp // 4))
+
+
 def all_samples(world: World, job) -> list[EdgeSamples]:
     """Every boundary estimator's samples: primary edges, then the shadow edges of each point/directional light."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []
-    out = primary_boundary(world, job, M)
+    out = primary_boundary(world, job, M) + pixel_border_samples(world, job, border_density(job))
     for l_idx, (kind, _, _) in enumerate(world.lights):
         if kind in ("point", "directional"):
             out += shadow_boundary(world, job, M, l_idx)

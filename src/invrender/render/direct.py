@@ -13,8 +13,8 @@ import math
 
 import torch
 
-from ..vecmath import dot
-from .interaction import Surface, surface
+from ..vecmath import dot, normalize
+from .interaction import Surface, pixel_density, surface
 from .sampling import frame, square_to_cosine_hemisphere, uniform
 from .world import World, occluded
 
@@ -67,15 +67,17 @@ def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: t
 
 def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
           counter: torch.Tensor, seed: int, vis: torch.Tensor | None = None,
-          hit: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, Surface]:
+          hit: tuple[torch.Tensor, torch.Tensor] | None = None, attached: bool = False
+          ) -> tuple[torch.Tensor, torch.Tensor, Surface]:
     """Radiance [N, 3] leaving the hits of object j towards the camera, the visibility bits [N, L] it used
     (queried when `vis` is None, replayed otherwise) and the surface interaction (re-evaluated, or the ray
-    query's `hit` as in `surface`)."""
-    S = surface(world, j, b, o, d, prim, hit)
+    query's `hit` as in `surface`). `attached`: the hits re-evaluated in the material form (interaction.py),
+    seen from the camera centres o, the radiance weighted by J / stopgrad(J) of the pixel-area density."""
+    S = surface(world, j, b, o, d, prim, hit, attached)
     obj = world.objects[j].source
     material = obj.material
     mparams = {k: world.material_params[j][k] for k in material.parameters()}
-    wo = -d
+    wo = normalize(o - S.x) if attached else -d
     L = torch.zeros_like(S.x)
     bits = []
     for l_idx, (kind, params, src) in enumerate(world.lights):
@@ -105,6 +107,9 @@ def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tenso
     emission = world.objects[j].emission
     if emission is not None:  # an area light's face, seen from the front
         L = L + emission * (~S.back)[:, None]
+    if attached:
+        J = pixel_density(world, b, world.objects[j].triangles(b, prim), S.x)
+        L = L * (J / J.detach().clamp_min(1e-30))[:, None]
     vis_out = torch.stack(bits, -1) if bits else torch.zeros(S.x.shape[0], 0, dtype=torch.bool)
     return L, vis_out, S
 

@@ -1,5 +1,16 @@
 """Differentiable re-evaluation of ray hits: the visibility query says which triangle; this file recomputes
-where, from the vertex tensors, so that the interior term of dR/dtheta flows through autograd."""
+where, from the vertex tensors, so that the interior term of dR/dtheta flows through autograd.
+
+Two parametrisations of a hit (`surface(attached=...)`):
+- spatial: the point where the fixed camera ray meets the moving triangle (x = o + s d, s from the ray-triangle
+  test on the differentiable vertices). Every curve of the image that moves (silhouettes, creases, the curves where
+  parts cross, shading seams) then carries a boundary term.
+- material (attached): the point with fixed barycentric coordinates on the moving triangle, x = sum_k b_k v_k(theta)
+  (the material form of Zhang et al. 2020, "Path-space differentiable rendering"). The pixel integral changes
+  variables to the surface, I_p = int f(x) |dx_img/dx_0| dx_0, so the sample carries the weight J / stopgrad(J)
+  of the pixel-area density J (`pixel_density`), and only the curves that move *relative to the surfaces on
+  either side* carry boundary terms: occluding contours, shadow edges, and the pixel borders that the attached
+  points cross (boundary.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from ..vecmath import dot, normalize
-from .world import World
+from .world import World, project
 
 
 def ray_triangle(o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor
@@ -44,19 +55,26 @@ class Surface:
 
 
 def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
-            hit: tuple[torch.Tensor, torch.Tensor] | None = None) -> Surface:
+            hit: tuple[torch.Tensor, torch.Tensor] | None = None, attached: bool = False) -> Surface:
     """Re-evaluate the hits of rays (o, d) of views b with primitives prim of object j (differentiable), or,
-    given the ray query's own `hit` (s [N], (b1, b2) [N, 2]), take them as found (a forward pass, no gradient)."""
+    given the ray query's own `hit` (s [N], (b1, b2) [N, 2]), take them as found (a forward pass, no gradient).
+    `attached`: the re-evaluated point keeps its barycentric coordinates (the material form, module docstring)
+    instead of staying on the ray."""
     ow = world.objects[j]
     if hit is None:
         tri = ow.triangles(b, prim)
-        s, b1, b2 = ray_triangle(o, d, tri)
+        if attached:
+            _, b1, b2 = ray_triangle(o.detach(), d.detach(), tri.detach())  # detach: no forward-mode tangents
+            x = tri[:, 0] + b1[:, None] * (tri[:, 1] - tri[:, 0]) + b2[:, None] * (tri[:, 2] - tri[:, 0])
+        else:
+            s, b1, b2 = ray_triangle(o, d, tri)
+            x = o + s[:, None] * d
         ng = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     else:
         s, (b1, b2) = hit[0], hit[1].unbind(-1)
         ng = ow.face_normals(b, prim)
+        x = o + s[:, None] * d
     bary = torch.stack([1 - b1 - b2, b1, b2], -1)
-    x = o + s[:, None] * d
     if ow.vertex_normals is None:
         ns = ng
     else:
@@ -70,3 +88,43 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     if mesh.uv is not None:
         uv = (mesh.uv[ow.faces[prim]] * bary[..., None]).sum(1)
     return Surface(x, ng * flip, ns * flip, uv, back, bary)
+
+
+def attached_points(world: World, b: torch.Tensor, obj: torch.Tensor, prim: torch.Tensor, b12: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points with fixed barycentrics b12 [N, 2] on the triangles prim of objects obj [N] (-1: no surface) in
+    views b, differentiable in the objects' vertices and poses -> (X [N, 3] world, 0 where obj < 0; hit [N] bool)."""
+    X = torch.zeros(obj.shape[0], 3)
+    for r, ow in enumerate(world.objects):
+        k = (obj == r).nonzero()[:, 0]
+        if k.numel():
+            tri = ow.triangles(b[k], prim[k])
+            w1, w2 = b12[k, :1].detach().to(tri.dtype), b12[k, 1:].detach().to(tri.dtype)
+            Xk = tri[:, 0] + w1 * (tri[:, 1] - tri[:, 0]) + w2 * (tri[:, 2] - tri[:, 0])
+            X = X.index_copy(0, k, Xk.to(X.dtype))
+    return X, obj >= 0
+
+
+def attached_motion(world: World, b: torch.Tensor, obj: torch.Tensor, prim: torch.Tensor, b12: torch.Tensor
+                    ) -> torch.Tensor:
+    """x_a(theta) - stopgrad(x_a(theta)) [N, 2]: zero, with the derivative of the image point x_a of the attached
+    surface points (`attached_points`), i.e. the image velocity of the surface there; 0 for the sky (obj < 0),
+    whose image stays put in the spatial parametrisation."""
+    X, hit = attached_points(world, b, obj, prim, b12)
+    x = project(world, b, X)[0]
+    return torch.where(hit[:, None], x - x.detach(), torch.zeros_like(x))
+
+
+def pixel_density(world: World, b: torch.Tensor, tri: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """J [N]: image-plane area (pixels^2) per unit barycentric area at points x [N, 3] of triangles tri [N, 3, 3]
+    (world) in views b: |det dx_img/d(b1, b2)| = fx fy |(R_c (e1 x e2)) . X_c| / z_c^3 for the pinhole
+    projection x_img = (fx X/Z + cx, fy Y/Z + cy), X_c = R_c x + t_c. Differentiable in the triangles and the
+    camera."""
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    if world.B == 1:
+        nc, Xc = n @ world.R_c[0].T, x @ world.R_c[0].T + world.t_c[0]
+    else:
+        nc = (world.R_c[b] @ n[..., None])[..., 0]
+        Xc = (world.R_c[b] @ x[..., None])[..., 0] + world.t_c[b]
+    z = Xc[:, 2].clamp_min(1e-12)
+    return world.fx[b] * world.fy[b] * dot(nc, Xc).abs() / z ** 3

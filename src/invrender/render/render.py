@@ -180,7 +180,7 @@ class RenderJob:
             else:
                 Lj, vj, S = shade(world, j, b[idx], o[idx], d[idx], prim[idx], i[idx], seed,
                                   None if cached is None else cached[2][idx],
-                                  (s[idx], b12[idx]) if cached is None else None)
+                                  (s[idx], b12[idx]) if cached is None else None, attached=cached is not None)
                 interactions[j] = (idx, S)
                 L = L.index_copy(0, idx, Lj.to(L.dtype))
                 vis[idx] = vj

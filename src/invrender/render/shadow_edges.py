@@ -23,6 +23,7 @@ from .edges import (
     turned_normal,
     view_vertices,
 )
+from .interaction import attached_motion, ray_triangle
 from .intersections import self_intersections
 from .world import World, camera_rays, occluded, project, trace
 
@@ -151,7 +152,11 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         thirds = [third_vertex(V[faces[F[k, c].clamp_min(0)]], P0[k].detach(), P1[k].detach()) for c in range(2)]
         dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], j, F[k], thirds, implicit[k],
                           tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
-        out.append(EdgeSamples(bs, x[sub], n, dL * weight[:, None]))
+        # the material form: the shadow edge moves over the receiver, whose attached points move too
+        with torch.no_grad():
+            _, w1, w2 = ray_triangle(origin[sub].detach(), dirn[sub].detach(), tri[sub].detach())
+        motion = attached_motion(world, bs, torch.full_like(bs, r), prim[k], torch.stack([w1, w2], -1))
+        out.append(EdgeSamples(bs, x[sub] - motion, n, dL * weight[:, None]))
     return out
 
 
