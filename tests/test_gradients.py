@@ -1,9 +1,11 @@
 """Autodiff gradients of ir.render against central finite differences with common random numbers.
 
 Every case goes through ir.gradcheck: seed means +- standard errors of both estimates, and a verdict that a
-component passes when z = |AD - FD| / se <= 4 or the relative error is <= 2%. Cases where visibility moves
-(silhouettes, creases, shadows) also check that the interior term alone would fail, so a broken boundary
-estimator cannot pass unnoticed.
+component passes when z = |AD - FD| / se <= 4 or the relative error is <= 2%. Cases where the boundary term
+carries a measurable share (contours over lit surfaces, shadows, surfaces crossing pixel borders) also check that
+the interior term alone would fail, so a broken boundary estimator cannot pass unnoticed. In the material form
+(render/interaction.py) an object on a black sky moves mostly through its interior term, so such cases leave
+that check out.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ def test_flat_box_translation_and_rotation_point_light():
     scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8), ir.Pose(rot, t))], [ir.PointLight((2.0, 2.0, 6.0), 30.0)],
                      _camera())
     _check(scene, "objects.0.pose.translation")
-    _check(scene, "objects.0.pose.rotation", step=0.02)
+    _check(scene, "objects.0.pose.rotation", step=0.02, visibility=False)  # on a black sky: mostly interior
 
 
 def test_cad_like_box_split_vertices_double_sided_shell_inconsistent_winding():
@@ -167,16 +169,25 @@ def test_benchmark_scenes_translation(make):
     _check(scene, "objects.0.pose.translation", spp=16, seeds=4, step=0.05)
 
 
-def test_boundary_false_gives_the_interior_term():
-    t = torch.tensor([0.3, 0.2, 1.5], requires_grad=True)
-    scene = ir.Scene([ir.Object(box(1.5), ir.Diffuse(0.8), ir.Pose(translation=t))],
+def test_a_square_facing_the_camera_moves_by_its_pixel_borders():
+    """The material form's split (render/interaction.py), exactly: a square facing the camera under a light
+    along the view has one radiance f everywhere, so its attached samples keep their radiance, their pixel-area
+    density J = fx fy / depth^2 is the same sideways and grows as it comes closer, and the black sky past its
+    outline carries no contour term. The interior term alone (boundary=False) is therefore (0, 0, 2 sum(I) /
+    depth) to float precision; the sideways motion lies wholly in the pixel-border term, checked against finite
+    differences."""
+    depth = 4.0
+    t = torch.tensor([0.13, -0.07, 6.0 - depth], requires_grad=True)
+    scene = ir.Scene([ir.Object(backdrop(1.5), ir.Diffuse(0.8), ir.Pose(translation=t))],
                      [ir.DirectionalLight((0.0, 0.0, -1.0), 3.0)], _camera())
-    ir.render(scene, spp=8, seed=0, boundary=False).sum().backward()
-    # a flat box under a directional light has constant radiance per face: no interior term at all
-    assert float(t.grad.abs().max()) < 1e-4
-    t.grad = None
-    ir.render(scene, spp=8, seed=0).sum().backward()
-    assert float(t.grad[2].abs()) > 10
+    image = ir.render(scene, spp=8, seed=0, boundary=False)
+    image.sum().backward()
+    expected = torch.tensor([0.0, 0.0, 2 * float(image.sum()) / depth])
+    assert torch.allclose(t.grad, expected, rtol=1e-4, atol=1e-3), (t.grad, expected)
+    t.requires_grad_(False)
+    result = _check(scene, "objects.0.pose.translation", spp=64, seeds=4, step=0.02, visibility=False)
+    se = result.finite_difference_se[0] + result.autodiff_se[0]
+    assert abs(result.autodiff[0] - result.interior[0]) > 4 * se, str(result)
 
 
 def test_batched_views_share_random_numbers_and_gradients():
@@ -298,14 +309,14 @@ def test_two_prisms_crossing_at_a_shallow_angle():
 def test_part_poking_4_mm_out_of_a_plate():
     """A block sunk into a plate up to 4 mm below its top (a mast through a dish, as in the procedural
     satellite): the light, grazing, casts a shadow sliver beside the block's outline, on the plate right at the
-    curve where the parts cross. That curve's faces are shaded just past it, inside the sliver (4 ray epsilons
-    in, past it, x came out -91 against FD +78)."""
+    curve where the parts cross (that curve moves with both parts and carries no term; the sliver's edge on the
+    plate moves with the plate where it touches the block). On a black sky: mostly interior."""
     parts = [box_part((1.6, 1.6, 0.1)), box_part((0.3, 0.3, 0.4), (0.1, 0.05, 0.05 + 0.004 - 0.2))]
     rot = ir.Rotation.from_axis_angle(torch.tensor([0.5, -0.3, 0.1]))
     camera = ir.Camera.look_at((0, 0, 4.0), (0, 0, 0), (0, 1, 0), 35.0, 64, 64)
     scene = ir.Scene([ir.Object(to_mesh(merge(parts), "flat"), ir.Diffuse(0.7), ir.Pose(rot, torch.zeros(3)))],
                      [ir.DirectionalLight((0.3, 1.5, -1.0), 3.0)], camera)
-    _check(scene, "objects.0.pose.translation", seeds=4, step=0.01)
+    _check(scene, "objects.0.pose.translation", seeds=4, step=0.01, visibility=False)
 
 
 # ---- CAD assemblies: the cleaned visible surface (scene/cleaning.py) -------------------------------------------
@@ -378,15 +389,13 @@ def test_open_panels_crossing_at_a_hinge(flap):
     _check(scene, "lights.0.direction", seeds=4, step=0.01, visibility=False)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: false shadow strip beside a crossing curve in a narrow groove (issue 12)")
 def test_open_tube_through_an_open_plate():
     """An open triangular tube (no end caps) through an open plate, seen from the side where the tube's bottom
     and one side face show: the side face meets the plate in a 66-degree groove, where the forward pass's shadow
     rays from the plate start behind the side face (a false dark strip eps cot(alpha) wide beside the crossing
-    curve, whose far edge no estimator samples): y -480 against FD -66 (the ISS's truss members through its
-    plates do this). Shading the curve's sides past the strip fixes this scene (y -72) but moves the ISS's pose x
-    gradient from +71 to -54 against FD +39 (2026-12-19, 8 seeds), so it is not applied to crossing curves yet."""
+    curve; the ISS's truss members through its plates do this). The strip and the curve move with the parts, so
+    in the material form they carry no term; the spatial form's estimator, shading the curve inside the strip,
+    gave y -480 against FD -66."""
     L, w, h, z0 = 1.6, 0.12, 0.14, -0.09
     tri = torch.tensor([[0.0, -w / 2, z0], [0.0, w / 2, z0], [0.0, 0.0, z0 + h]])
     plate = torch.tensor([[-1.0, -0.8, 0.0], [1.0, -0.8, 0.0], [1.0, 0.8, 0.0], [-1.0, 0.8, 0.0]])
