@@ -40,8 +40,10 @@ def boundary_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
 
 
 def border_density(job) -> int:
-    """Samples per unit pixel-border segment of the pixel-border term: a quarter of the pixel samples, at least 1."""
-    return max(1, -(-job.spp // 4))
+    """Samples per unit pixel-border segment of the pixel-border term: one per 32 pixel samples, at least 1 (on
+    the sphere and satellite scenes at 16 spp, 1 to 8 per segment give the same standard error of a pose
+    gradient: the border term's variance is not the estimate's)."""
+    return max(1, -(-job.spp // 32))
 
 
 def all_samples(world: World, job) -> list[EdgeSamples]:

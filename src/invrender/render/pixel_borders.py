@@ -8,7 +8,8 @@ pixels p and q (unit normal n from p to q) contributes
 
 v the image velocity of the surface point seen at x (Reynolds' transport theorem applied to each pixel; the box
 filter's derivative). Sampled by K stratified points on each unit border segment (pdf K per pixel of length),
-each seen along its camera ray; the sky stays in the spatial parametrisation (v = 0) and carries no term.
+each seen along its camera ray; the sky stays in the spatial parametrisation (v = 0) and carries no term, nor
+does a surface that does not move.
 """
 
 from __future__ import annotations
@@ -23,17 +24,13 @@ from .world import World, camera_rays, trace
 STREAM_BORDERS = 0x5EED0003
 
 
-def moves_in_image(world: World) -> bool:
-    """Whether any surface can move in the image: a camera parameter or an object's vertices or pose require
-    gradients (otherwise every attached velocity, and with it this term, is 0)."""
+def moving_objects(world: World) -> list[int]:
+    """The objects whose surface can move in the image: all when a camera parameter requires gradients, else those
+    whose vertices or pose do (every other attached velocity, and with it this term, is 0)."""
     camera = (world.fx, world.fy, world.cx, world.cy, world.R_c, world.t_c)
-    return any(t.requires_grad or _is_dual(t) for t in camera) or any(
-        ow.world_vertices.requires_grad or _is_dual(ow.world_vertices) for ow in world.objects)
-
-
-def _is_dual(t: torch.Tensor) -> bool:
-    import torch.autograd.forward_ad as fwAD
-    return fwAD.unpack_dual(t).tangent is not None
+    if any(t.requires_grad for t in camera):
+        return list(range(len(world.objects)))
+    return [j for j, ow in enumerate(world.objects) if ow.world_vertices.requires_grad]
 
 
 def border_points(H: int, W: int, K: int, seed: int, b: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -59,7 +56,8 @@ def pixel_border_samples(world: World, job, K: int) -> list[EdgeSamples]:
     """Edge samples of the pixel-border term, K per unit border segment in every view: for each point z, one
     sample a quarter pixel inside q (coef L / K) and one inside p (coef -L / K), both moving with the attached
     surface point seen at z."""
-    if K == 0 or not moves_in_image(world):
+    moving = torch.tensor(moving_objects(world), dtype=torch.int64)
+    if K == 0 or moving.numel() == 0:
         return []
     out = []
     for b in range(world.B):
@@ -68,7 +66,7 @@ def pixel_border_samples(world: World, job, K: int) -> list[EdgeSamples]:
         with torch.no_grad():
             o, d = camera_rays(world, bv, z)
             hits = trace(world, bv, o, d, barycentrics=True)
-            k = (hits[1] >= 0).nonzero()[:, 0]
+            k = torch.isin(hits[1], moving).nonzero()[:, 0]
             if k.numel() == 0:
                 continue
             z, n, bv, o, d = z[k], n[k], bv[k], o[k], d[k]
