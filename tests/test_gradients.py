@@ -125,7 +125,7 @@ def test_camera_intrinsics():
                                 ir.Pose(ir.Rotation.from_axis_angle([0.5, 0.6, 0.1]), [0.3, 0.2, 1.5]))],
                      [ir.PointLight((2.0, 2.0, 6.0), 30.0)], _camera())
     _check(scene, "camera.fx", step=0.5)
-    _check(scene, "camera.cx", step=1.0, seeds=6)
+    _check(scene, "camera.cx", spp=128, step=1.0, seeds=6)  # all in the pixel-border term (interior 0)
 
 
 def test_texel_and_light_intensity_interior_terms():

@@ -122,25 +122,23 @@ def _uncovered_sides(world: World, job, b, j, P0, P1, F, x, n, counter, seed):
         k = (ok & ~covered[sigma]).nonzero()[:, 0]
         if k.numel() == 0:
             continue
-        dirs, hits = _beside(world, b[k], o[k], d[k], probe[sigma][k], probe[-sigma][k], X_e[k], s_e[k], j, F[k])
+        dirs, hits = _beside(world, b[k], o[k], d[k], probe[sigma][k], X_e[k], s_e[k], j, F[k])
         L, _, _ = job.radiance_from(world, counter[k] * 2 + int(sigma > 0), b[k], o[k], dirs, seed, hits=hits)
         out.append((sigma, k, L, hits))
     return out
 
 
 def _beside(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, d_side: torch.Tensor,
-            d_across: torch.Tensor, X_e: torch.Tensor, s_e: torch.Tensor, j: int, F: torch.Tensor
+            X_e: torch.Tensor, s_e: torch.Tensor, j: int, F: torch.Tensor
             ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
     """What the camera sees beside an edge point X_e [N, 3] (depth s_e [N] along the ray (o, d) [N, 3] through it)
     on the side where none of the edge's faces F [N, K] of object j lie.
 
-    Where a surface passes through the edge point and goes on across the edge (a part standing on a plate: the
-    plate, hidden behind the part on the other side), that surface, seen along the probe d_side [N, 3] just off
-    the edge: the probes on both sides (d_side, d_across), past the edge's own faces, meet surfaces through the
-    edge point. Anywhere else, the nearest hit along the ray through the edge point from just past it, the edge's
-    faces stepped over: a sliver of another sheet poking out by less than the probe's offset counts, and a
-    surface that ends at the edge (two parts side by side, their boundary edges on one line) does not, so that
-    each edge's jump is its own part against what lies past both and the two add up to the image's one jump.
+    Where a surface passes through the edge point on that side (a part standing on a plate, two parts side by side
+    with their boundary edges on one line), that surface, seen along the probe d_side [N, 3] just off the edge,
+    the edge's faces stepped over: it touches the edge, so it moves with it where both belong to one rigid object.
+    Anywhere else, the nearest hit along the ray through the edge point from just past it, the edge's faces
+    stepped over (a sheet a hair behind the edge counts, where a probe off the edge would pass beside it).
     -> (ray directions [N, 3] from o, their nearest hits (s, obj, prim, b12), s along them from o)."""
     step = DEPTH_TOL * s_e
     start = o + (s_e * (1 + DEPTH_TOL))[:, None] * d  # from just past the surfaces counted as at the edge
@@ -148,11 +146,9 @@ def _beside(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, d_s
     hits = (hits[0] + s_e * (1 + DEPTH_TOL), *hits[1:])
     dirs = d.clone()
     side = trace_past(world, b, o, d_side, j, F, step)
-    k = _through(world, b, side, X_e, s_e).nonzero()[:, 0]
-    on = _through(world, b[k], trace_past(world, b[k], o[k], d_across[k], j, F[k], step[k]), X_e[k], s_e[k])
-    goes_on = k[on]
-    hits = tuple(h.index_copy(0, goes_on, hs[goes_on]) for h, hs in zip(hits, side))
-    dirs[goes_on] = d_side[goes_on]
+    touching = _through(world, b, side, X_e, s_e).nonzero()[:, 0]
+    hits = tuple(h.index_copy(0, touching, hs[touching]) for h, hs in zip(hits, side))
+    dirs[touching] = d_side[touching]
     return dirs, hits
 
 
