@@ -77,24 +77,6 @@ def test_textures_and_environment_light_take_the_torch_path():
         assert not fused.supported(world, 0)
 
 
-def test_shade_crossings_matches_torch_shading():
-    """The boundary term's jump evaluation (rays through chosen triangles) gives the torch path's radiance."""
-    from invrender.render.direct import shade
-
-    objects = [ir.Object(box(1.4), ir.Microfacet((0.8, 0.6, 0.2), roughness=0.4, metallic=0.3),
-                         ir.Pose(ROT, torch.tensor([0.2, 0.1, 0.8]))), ir.Object(backdrop(8.0, -1.0), ir.Diffuse(0.5))]
-    scene = ir.Scene(objects, [ir.PointLight((2.0, 1.5, 4.0), 20.0)], _camera())
-    world, _, obj, _, (b, o, d, prim) = _radiance(scene, False)
-    hit = (obj == 0).nonzero()[:, 0]
-    prim = prim[hit]
-    counter = torch.arange(hit.numel())
-    L_f = fused.shade_crossings(world, 0, b[hit], o[hit], d[hit], prim, counter, 3)
-    L_t = shade(world, 0, b[hit], o[hit], d[hit], prim, counter, 3)[0]
-    assert hit.numel() > 100 and float(L_t.max()) > 0.05
-    torch.testing.assert_close(L_f, L_t, atol=2e-6, rtol=1e-4)
-
-
-
 def test_torch_runs_serially_inside_a_compiled_forward_pass_only():
     """parallel.torch_serial: one torch thread while the compiled loops run, the caller's setting restored
     after, also when the body raises; a render leaves the setting as it found it."""

@@ -29,8 +29,6 @@ from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
 from ..vecmath import normalize
-from .direct import shade
-from .interaction import ray_triangle
 from .world import World
 
 DIFFUSE, MICROFACET = 0, 1
@@ -112,16 +110,6 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
                               kinds, lvec, lpow, world.ray_eps, kind, base, rough, metal, spec, material.two_sided,
                               query, handles, A, t, rows[r], L_n, vis_n), n)
     return L, vis
-
-
-def shade_crossings(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
-                    counter: torch.Tensor, seed: int) -> torch.Tensor:
-    """Radiance [N, 3] leaving object j's triangles prim [N] towards the camera along rays (o, d) [N, 3] of views
-    b, at the rays' crossings with them (no gradient): the compiled loops where `supported`, else direct.shade."""
-    if not supported(world, j):
-        return shade(world, j, b, o, d, prim, counter, seed)[0]
-    s, b1, b2 = ray_triangle(o, d, world.objects[j].triangles(b, prim))
-    return shade_fused(world, j, torch.arange(o.shape[0]), b, o, d, prim, s, torch.stack([b1, b2], -1))[0]
 
 
 @compiled
