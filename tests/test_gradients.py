@@ -182,7 +182,7 @@ def test_a_square_facing_the_camera_moves_by_its_pixel_borders():
                      [ir.DirectionalLight((0.0, 0.0, -1.0), 3.0)], _camera())
     image = ir.render(scene, spp=8, seed=0, boundary=False)
     image.sum().backward()
-    expected = torch.tensor([0.0, 0.0, 2 * float(image.sum()) / depth])
+    expected = torch.tensor([0.0, 0.0, 2 * float(image.detach().sum()) / depth])
     assert torch.allclose(t.grad, expected, rtol=1e-4, atol=1e-3), (t.grad, expected)
     t.requires_grad_(False)
     result = _check(scene, "objects.0.pose.translation", spp=64, seeds=4, step=0.02, visibility=False)

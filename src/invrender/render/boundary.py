@@ -1,20 +1,18 @@
-"""Boundary terms of dR/dtheta by edge sampling (Li, Aittala, Durand, Lehtinen 2018).
+"""Boundary terms of dR/dtheta by edge sampling (Li, Aittala, Durand, Lehtinen 2018), in the material form.
 
-The image integral I_p = int_pixel L(x) dx has discontinuities along curves in the image plane; moving with
-the parameters they contribute  int_curves w(x) (L- - L+) v_n dl  to d(sum_p w_p I_p)/dtheta, where w = dLoss/dI,
-v_n the normal velocity of the curve and L-/L+ the radiance on either side (+ along the curve normal n).
-
-Two families of curves are sampled (primary_edges.py, shadow_edges.py), each by a Monte Carlo estimator over
-points of the curve spread by stratified arc-length sampling (edges.py):
-- primary: projected mesh edges (silhouettes, open-mesh boundaries, creases of flat-shaded faces) and the curves
-  where interpenetrating parts cross (intersections.py). The curve point is x = P0 + a (P1 - P0) with P0, P1 the
-  projected (near-clipped) end points;
-- shadow: shadows cast by the silhouette edges of every point / directional light: a point q on such an edge
-  casts the ray light -> q onto a receiver y, seen at x = pi(y), with the Jacobian |dx/da| converting edge length
-  to image-plane length.
-Both give a scalar whose gradient is the boundary term: sum stopgrad(w . dL / pdf) (n . x(theta)). The jumps dL are
-evaluated exactly on the curve (which face each side shows; whether the light reaches past the edge), so hidden or
-inactive edges give dL = 0 by themselves.
+The interior term follows each sample's surface point (render/interaction.py), so a curve of the image carries a
+term only where it moves relative to the surfaces on its sides: for a curve C between regions A and B (n out of A),
+int_C w [f_A (v_C - v_A) - f_B (v_C - v_B)] . n dl in d(sum_p w_p I_p)/dtheta, w = dLoss/dI. Three families
+of curves are sampled, each by a Monte Carlo estimator over points spread by stratified arc-length sampling
+(edges.py):
+- occluding contours (primary_edges.py): projected silhouettes, open boundaries and non-manifold edges, against
+  the surface seen past them;
+- shadows (shadow_edges.py): shadows cast by the silhouette edges of every point / directional light, moving
+  over their receivers; a point q on such an edge casts the ray light -> q onto a receiver y, seen at x = pi(y),
+  with the Jacobian |dx/da| converting edge length to image-plane length;
+- pixel borders (pixel_borders.py): the box filter's borders, which the attached surface points cross.
+Each gives a scalar whose gradient is the boundary term: sum stopgrad(w . coef) (n . dx(theta)), dx the curve
+point relative to the attached surface point seen there.
 """
 
 from __future__ import annotations
@@ -47,7 +45,8 @@ def border_density(job) -> int:
 
 
 def all_samples(world: World, job) -> list[EdgeSamples]:
-    """Every boundary estimator's samples: primary edges, then the shadow edges of each point/directional light."""
+    """Every boundary estimator's samples: occluding contours, pixel borders, then the shadow edges of each
+    point/directional light."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []

@@ -14,7 +14,7 @@ import math
 import torch
 
 from ..vecmath import dot, normalize
-from .interaction import Surface, pixel_density, surface
+from .interaction import Surface, surface
 from .sampling import frame, square_to_cosine_hemisphere, uniform
 from .world import World, occluded
 
@@ -107,9 +107,8 @@ def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tenso
     emission = world.objects[j].emission
     if emission is not None:  # an area light's face, seen from the front
         L = L + emission * (~S.back)[:, None]
-    if attached:
-        J = pixel_density(world, b, world.objects[j].triangles(b, prim), S.x)
-        L = L * (J / J.detach().clamp_min(1e-30))[:, None]
+    if S.density is not None:  # attached: the sample's weight J / stopgrad(J)
+        L = L * (S.density / S.density.detach().clamp_min(1e-30))[:, None]
     vis_out = torch.stack(bits, -1) if bits else torch.zeros(S.x.shape[0], 0, dtype=torch.bool)
     return L, vis_out, S
 

@@ -136,9 +136,11 @@ def inside_image(world: World, x: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class EdgeSamples:
-    """Boundary samples of one estimator: views b [N], differentiable image points x [N, 2], normals n [N, 2]
-    (detached) and the weighted jumps coef [N, 3] = (L- - L+) / pdf. Their contribution to
-    d(sum_p w_p I_p)/dtheta is sum_k w(x_k) . coef_k (n_k . dx_k/dtheta)."""
+    """Boundary samples of one estimator: views b [N], differentiable image points x [N, 2] (whose value is where
+    the sample lands and whose derivative is the curve's velocity relative to the surface the sample weighs, see
+    boundary.py), normals n [N, 2] (detached) and the weighted radiance coef [N, 3] (a jump or one side's
+    radiance, over the pdf). Their contribution to d(sum_p w_p I_p)/dtheta is sum_k w(x_k) . coef_k
+    (n_k . dx_k/dtheta)."""
 
     b: torch.Tensor
     x: torch.Tensor

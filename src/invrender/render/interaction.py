@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from ..vecmath import dot, normalize
-from .world import World, project
+from .world import World, project, to_camera
 
 
 def ray_triangle(o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor
@@ -52,6 +52,7 @@ class Surface:
     uv: torch.Tensor | None  # [N, 2]
     back: torch.Tensor  # [N] bool: the ray hit the side opposite to the winding normal
     bary: torch.Tensor  # [N, 3]
+    density: torch.Tensor | None = None  # [N] pixel-area density J of an attached hit (`pixel_density`)
 
 
 def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
@@ -61,15 +62,18 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     `attached`: the re-evaluated point keeps its barycentric coordinates (the material form, module docstring)
     instead of staying on the ray."""
     ow = world.objects[j]
+    density = None
     if hit is None:
         tri = ow.triangles(b, prim)
+        n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         if attached:
             _, b1, b2 = ray_triangle(o.detach(), d.detach(), tri.detach())  # detach: no forward-mode tangents
-            x = tri[:, 0] + b1[:, None] * (tri[:, 1] - tri[:, 0]) + b2[:, None] * (tri[:, 2] - tri[:, 0])
+            x = barycentric_point(tri, b1[:, None], b2[:, None])
+            density = pixel_density(world, b, n, x)
         else:
             s, b1, b2 = ray_triangle(o, d, tri)
             x = o + s[:, None] * d
-        ng = normalize(torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        ng = normalize(n)
     else:
         s, (b1, b2) = hit[0], hit[1].unbind(-1)
         ng = ow.face_normals(b, prim)
@@ -87,7 +91,12 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     mesh = ow.mesh
     if mesh.uv is not None:
         uv = (mesh.uv[ow.faces[prim]] * bary[..., None]).sum(1)
-    return Surface(x, ng * flip, ns * flip, uv, back, bary)
+    return Surface(x, ng * flip, ns * flip, uv, back, bary, density)
+
+
+def barycentric_point(tri: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+    """x = v0 + b1 (v1 - v0) + b2 (v2 - v0) [N, 3] of triangles tri [N, 3, 3], barycentrics b1, b2 [N, 1]."""
+    return tri[:, 0] + b1 * (tri[:, 1] - tri[:, 0]) + b2 * (tri[:, 2] - tri[:, 0])
 
 
 def attached_points(world: World, b: torch.Tensor, obj: torch.Tensor, prim: torch.Tensor, b12: torch.Tensor
@@ -100,8 +109,7 @@ def attached_points(world: World, b: torch.Tensor, obj: torch.Tensor, prim: torc
         if k.numel():
             tri = ow.triangles(b[k], prim[k])
             w1, w2 = b12[k, :1].detach().to(tri.dtype), b12[k, 1:].detach().to(tri.dtype)
-            Xk = tri[:, 0] + w1 * (tri[:, 1] - tri[:, 0]) + w2 * (tri[:, 2] - tri[:, 0])
-            X = X.index_copy(0, k, Xk.to(X.dtype))
+            X = X.index_copy(0, k, barycentric_point(tri, w1, w2).to(X.dtype))
     return X, obj >= 0
 
 
@@ -115,16 +123,11 @@ def attached_motion(world: World, b: torch.Tensor, obj: torch.Tensor, prim: torc
     return torch.where(hit[:, None], x - x.detach(), torch.zeros_like(x))
 
 
-def pixel_density(world: World, b: torch.Tensor, tri: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """J [N]: image-plane area (pixels^2) per unit barycentric area at points x [N, 3] of triangles tri [N, 3, 3]
-    (world) in views b: |det dx_img/d(b1, b2)| = fx fy |(R_c (e1 x e2)) . X_c| / z_c^3 for the pinhole
-    projection x_img = (fx X/Z + cx, fy Y/Z + cy), X_c = R_c x + t_c. Differentiable in the triangles and the
-    camera."""
-    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    if world.B == 1:
-        nc, Xc = n @ world.R_c[0].T, x @ world.R_c[0].T + world.t_c[0]
-    else:
-        nc = (world.R_c[b] @ n[..., None])[..., 0]
-        Xc = (world.R_c[b] @ x[..., None])[..., 0] + world.t_c[b]
+def pixel_density(world: World, b: torch.Tensor, n: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """J [N]: image-plane area (pixels^2) per unit barycentric area at points x [N, 3] of triangles with edge cross
+    products n = e1 x e2 [N, 3] (world) in views b: |det dx_img/d(b1, b2)| = fx fy |(R_c n) . X_c| / z_c^3 for the
+    pinhole projection x_img = (fx X/Z + cx, fy Y/Z + cy), X_c = R_c x + t_c. Differentiable in the triangles and
+    the camera."""
+    Xc = to_camera(world, b, x)
     z = Xc[:, 2].clamp_min(1e-12)
-    return world.fx[b] * world.fy[b] * dot(nc, Xc).abs() / z ** 3
+    return world.fx[b] * world.fy[b] * dot(to_camera(world, b, n, translate=False), Xc).abs() / z ** 3

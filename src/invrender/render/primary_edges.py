@@ -107,8 +107,6 @@ def _uncovered_sides(world: World, job, b, j, P0, P1, F, x, n, counter, seed):
     # another face a hair in front still hides it, so the depth tolerance is tight)
     ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - DEPTH_TOL)))
     faces = world.objects[j].faces
-    # probe rays a hundredth of a pixel off the edge on either side
-    probe = {sigma: camera_rays(world, b, x + 1e-2 * sigma * n)[1] for sigma in (-1.0, 1.0)}
     X_e = o + s_e[:, None] * d
     covered = {-1.0: torch.zeros(N, dtype=torch.bool), 1.0: torch.zeros(N, dtype=torch.bool)}
     for c in range(F.shape[1]):  # the side of each adjacent face: that of its third vertex
@@ -122,7 +120,8 @@ def _uncovered_sides(world: World, job, b, j, P0, P1, F, x, n, counter, seed):
         k = (ok & ~covered[sigma]).nonzero()[:, 0]
         if k.numel() == 0:
             continue
-        dirs, hits = _beside(world, b[k], o[k], d[k], probe[sigma][k], X_e[k], s_e[k], j, F[k])
+        probe = camera_rays(world, b[k], x[k] + 1e-2 * sigma * n[k])[1]  # a hundredth of a pixel off the edge
+        dirs, hits = _beside(world, b[k], o[k], d[k], probe, X_e[k], s_e[k], j, F[k])
         L, _, _ = job.radiance_from(world, counter[k] * 2 + int(sigma > 0), b[k], o[k], dirs, seed, hits=hits)
         out.append((sigma, k, L, hits))
     return out

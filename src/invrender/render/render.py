@@ -154,7 +154,8 @@ class RenderJob:
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
         (object, primitive, visibility bits) and the surface interactions by object (of every object shaded in
         torch, and with `surfaces` of all). A forward pass (no `cached`) shades what it can with the compiled
-        loops of fused.py unless `fused` is False. `hits`: the rays' nearest hits (s, obj, prim, b12) if known."""
+        loops of fused.py unless `fused` is False; a replay (`cached`) re-evaluates its hits attached to their
+        triangles (the material form). `hits`: the rays' nearest hits (s, obj, prim, b12) if known."""
         if cached is None:  # a forward pass: shade the query's own hits (the replays re-evaluate them)
             s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True) if hits is None else hits
         else:
@@ -397,8 +398,9 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     """Render `scene` -> linear RGB [H, W, 3] ([B, H, W, 3] for a multi-view or batched-pose scene).
 
     Differentiable in every tensor of scene.parameters() that requires grad: the interior term by autodiff of
-    the re-evaluated hits, the boundary term (silhouettes, creases, shadow edges) by edge sampling when
-    `boundary` (dR/dtheta = int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
+    the re-evaluated hits, attached to their triangles (the material form, render/interaction.py), the boundary
+    term (occluding contours, shadow edges, pixel borders) by edge sampling when `boundary` (dR/dtheta =
+    int df/dtheta + int_dOmega (f- - f+) V, DESIGN). Box pixel filter, `spp` samples
     per pixel from counter-based random numbers keyed by `seed`. `boundary_samples`: edge samples per view and
     estimator (default: 4 spp (H + W), and at least 8 per pixel of the candidate edges' projected length, for
     shadows of the light's silhouette edges as the camera sees them: a spacecraft of many parts has tens of

@@ -224,12 +224,19 @@ def camera_rays(world: World, b: torch.Tensor, px: torch.Tensor) -> tuple[torch.
     return world.centers[b], normalize(d)
 
 
+def to_camera(world: World, b: torch.Tensor, X: torch.Tensor, translate: bool = True) -> torch.Tensor:
+    """World points X [N, 3] in the camera frames of views b [N], R_c X + t_c (without `translate`: vectors,
+    R_c X)."""
+    if world.B == 1:
+        Xc = X @ world.R_c[0].T
+        return Xc + world.t_c[0] if translate else Xc
+    Xc = (world.R_c[b] @ X[..., None])[..., 0]
+    return Xc + world.t_c[b] if translate else Xc
+
+
 def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """World points X [N, 3] seen in views b [N] -> pixels [N, 2], depth [N]."""
-    if world.B == 1:
-        Xc = X @ world.R_c[0].T + world.t_c[0]
-    else:
-        Xc = (world.R_c[b] @ X[..., None])[..., 0] + world.t_c[b]
+    Xc = to_camera(world, b, X)
     z = Xc[:, 2]
     zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
     return torch.stack([world.fx[b] * Xc[:, 0] / zs + world.cx[b], world.fy[b] * Xc[:, 1] / zs + world.cy[b]], -1), z
