@@ -10,6 +10,8 @@ that check out.
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -452,3 +454,18 @@ def test_a_face_seen_exactly_edge_on():
     differences see the mean of the two one-sided derivatives, and autodiff counts the jump of both edges:
     x -56 against FD +8.6 (y, z within 3 %; at x = 0.35 all pass)."""
     _check(_box_before_a_sphere(0.3), "objects.0.pose.translation", seeds=4, step=0.02)
+
+
+def test_shadow_side_where_the_light_grazes_the_receiver():
+    """A sheet leaning towards a sun that grazes the floor (8.5 degrees): the shadow of its top edge falls behind
+    the camera. Which side of the lower edge's shadow is lit is read from the sheet's face cast onto the floor
+    near the edge, not from its far vertex cast (whose projection behind the camera flips: the jump's sign was
+    wrong, AD (-123, -16, -8.7) against FD (5.6, 42, 0.1))."""
+    floor = ir.Object(backdrop((6.0, 14.0)), ir.Diffuse(0.8),
+                      ir.Pose(ir.Rotation.from_axis_angle([-math.pi / 2, 0.0, 0.0]), [0.0, -1.0, -1.0]))
+    V = torch.tensor([[-0.6, -0.85, -2.0], [0.6, -0.85, -2.0], [0.6, 0.5, -2.5], [-0.6, 0.5, -2.5]])
+    sheet = ir.Object(ir.Mesh(V, torch.tensor([[0, 1, 2], [0, 2, 3]])), ir.Diffuse(0.5),
+                      ir.Pose(translation=torch.zeros(3)))
+    camera = ir.Camera.look_at((0, 1.0, 6.0), (0, -1.0, -1.0), (0, 1, 0), 40.0, 48, 48)
+    scene = ir.Scene([sheet, floor], [ir.DirectionalLight((0.0, -0.15, 1.0), 3.0)], camera)
+    _check(scene, "objects.0.pose.translation", step=0.02)

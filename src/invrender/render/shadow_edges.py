@@ -205,12 +205,19 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
     across = normalize(across)
     nr = triangle_normal(tri_r)
 
+    origin = params["position"].detach().expand_as(q) if kind == "point" else q
+    ray = q - origin if kind == "point" else w
+    s_y = ray_plane(origin, ray, tri_r[:, 0], nr)[:, None]
+    y = origin + s_y * ray  # the shadow edge point on the receiver plane
+    sigma = s_y if kind == "point" else torch.ones_like(s_y)
+
     def screen_side(p):
-        """sign of n . (image of p cast from the light onto the receiver plane - x)."""
-        origin = params["position"].detach().expand_as(p) if kind == "point" else p
-        ray = p - origin if kind == "point" else w
-        xp, _ = project(world, b, origin + ray_plane(origin, ray, tri_r[:, 0], nr)[:, None] * ray)
-        return ((xp - x) * n).sum(-1)
+        """n . J_pi(y) dy, dy the displacement on the receiver plane of the shadow of q moved towards p [N, 3]:
+        the side of the shadow edge on which p's shadow falls, taken where the edge is (casting p itself onto
+        a plane the light grazes can throw it behind the camera, where the projection flips)."""
+        e = p - q
+        dy = sigma * (e - dot(nr, e)[:, None] / dot(nr, ray)[:, None] * ray)
+        return (_project_jacobian(world, b, y.to(n.dtype), dy.to(n.dtype)) * n).sum(-1)
 
     o, d = camera_rays(world, b, x)
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
