@@ -469,3 +469,17 @@ def test_shadow_side_where_the_light_grazes_the_receiver():
     camera = ir.Camera.look_at((0, 1.0, 6.0), (0, -1.0, -1.0), (0, 1, 0), 40.0, 48, 48)
     scene = ir.Scene([sheet, floor], [ir.DirectionalLight((0.0, -0.15, 1.0), 3.0)], camera)
     _check(scene, "objects.0.pose.translation", step=0.02)
+
+
+def test_shading_horizon_of_a_backlit_smooth_sphere():
+    """A coarse smooth-shaded sphere lit from behind, 25 degrees off the view: only its rims are lit, and there the
+    view crosses the shading normals' horizon inside the faces, where the shading jumps from n_s to -n_s
+    (shading_horizons.py). Without that curve's term the gradient is a third to nine tenths short (translation
+    (-0.57, 0.49, 0.01), rotation (-0.39, -0.29, -0.26) against FD (-0.85, 0.75, -0.18), (-2.2, -2.6, -0.36))."""
+    s = math.sin(math.radians(25))
+    scene = ir.Scene([ir.Object(icosphere(1), ir.Diffuse(0.8),
+                                ir.Pose(ir.Rotation.from_axis_angle([0.3, 0.2, 0.1]), [0.2, 0.1, 0.0]))],
+                     [ir.DirectionalLight((-0.77 * s, 0.64 * s, math.cos(math.radians(25))), 3.0)],
+                     ir.Camera.look_at((0, 0, 6), (0, 0, 0), (0, 1, 0), 40.0, 48, 48))
+    _check(scene, "objects.0.pose.translation", spp=256, seeds=6, step=0.02)
+    _check(scene, "objects.0.pose.rotation", spp=256, seeds=6, step=0.01)

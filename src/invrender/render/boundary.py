@@ -2,7 +2,7 @@
 
 The interior term follows each sample's surface point (render/interaction.py), so a curve of the image carries a
 term only where it moves relative to the surfaces on its sides: for a curve C between regions A and B (n out of A),
-int_C w [f_A (v_C - v_A) - f_B (v_C - v_B)] . n dl in d(sum_p w_p I_p)/dtheta, w = dLoss/dI. Three families
+int_C w [f_A (v_C - v_A) - f_B (v_C - v_B)] . n dl in d(sum_p w_p I_p)/dtheta, w = dLoss/dI. Four families
 of curves are sampled, each by a Monte Carlo estimator over points spread by stratified arc-length sampling
 (edges.py):
 - occluding contours (primary_edges.py): projected silhouettes, open boundaries and non-manifold edges, against
@@ -10,7 +10,9 @@ of curves are sampled, each by a Monte Carlo estimator over points spread by str
 - shadows (shadow_edges.py): shadows cast by the silhouette edges of every point / directional light, moving
   over their receivers; a point q on such an edge casts the ray light -> q onto a receiver y, seen at x = pi(y),
   with the Jacobian |dx/da| converting edge length to image-plane length;
-- pixel borders (pixel_borders.py): the box filter's borders, which the attached surface points cross.
+- pixel borders (pixel_borders.py): the box filter's borders, which the attached surface points cross;
+- shading horizons (shading_horizons.py): the curves inside smooth-shaded faces where the view crosses the
+  shading normal's horizon, which move over the surface with the camera.
 Each gives a scalar whose gradient is the boundary term: sum stopgrad(w . coef) (n . dx(theta)), dx the curve
 point relative to the attached surface point seen there.
 """
@@ -22,6 +24,7 @@ import torch
 from .edges import EdgeSamples
 from .pixel_borders import pixel_border_samples
 from .primary_edges import primary_boundary
+from .shading_horizons import horizon_samples
 from .shadow_edges import shadow_boundary
 from .world import World
 
@@ -45,12 +48,13 @@ def border_density(job) -> int:
 
 
 def all_samples(world: World, job) -> list[EdgeSamples]:
-    """Every boundary estimator's samples: occluding contours, pixel borders, then the shadow edges of each
-    point/directional light."""
+    """Every boundary estimator's samples: occluding contours, pixel borders, shading horizons, then the shadow
+    edges of each point/directional light."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []
-    out = primary_boundary(world, job, M) + pixel_border_samples(world, job, border_density(job))
+    out = (primary_boundary(world, job, M) + pixel_border_samples(world, job, border_density(job))
+           + horizon_samples(world, job, M))
     for l_idx, (kind, _, _) in enumerate(world.lights):
         if kind in ("point", "directional"):
             out += shadow_boundary(world, job, M, l_idx)

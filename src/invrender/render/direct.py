@@ -67,13 +67,14 @@ def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: t
 
 def shade(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
           counter: torch.Tensor, seed: int, vis: torch.Tensor | None = None,
-          hit: tuple[torch.Tensor, torch.Tensor] | None = None, attached: bool = False
-          ) -> tuple[torch.Tensor, torch.Tensor, Surface]:
+          hit: tuple[torch.Tensor, torch.Tensor] | None = None, attached: bool = False,
+          above: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, Surface]:
     """Radiance [N, 3] leaving the hits of object j towards the camera, the visibility bits [N, L] it used
     (queried when `vis` is None, replayed otherwise) and the surface interaction (re-evaluated, or the ray
     query's `hit` as in `surface`). `attached`: the hits re-evaluated in the material form (interaction.py),
-    seen from the camera centres o, the radiance weighted by J / stopgrad(J) of the pixel-area density."""
-    S = surface(world, j, b, o, d, prim, hit, attached)
+    seen from the camera centres o, the radiance weighted by J / stopgrad(J) of the pixel-area density. `above`:
+    the side of the shading normal the camera is taken to be on (`surface`)."""
+    S = surface(world, j, b, o, d, prim, hit, attached, above)
     obj = world.objects[j].source
     material = obj.material
     mparams = {k: world.material_params[j][k] for k in material.parameters()}

@@ -150,13 +150,14 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                 fa, fb, fc = faces[f, 0], faces[f, 1], faces[f, 2]
                 for c in range(3):
                     Ns[c, lane] = c0 * vn[v, fa, c] + c1 * vn[v, fb, c] + c2 * vn[v, fc, c]
-        for lane in range(16):  # unit n_s; both normals flipped towards the ray (n_g . w_o >= 0)
+        for lane in range(16):  # unit n_s; each normal flipped towards the ray by its own side (n . w_o >= 0)
             n0, n1, n2 = (Ns[0, lane], Ns[1, lane], Ns[2, lane]) if smooth else (G[0, lane], G[1, lane], G[2, lane])
             inv = 1.0 / max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-30) if smooth else 1.0
-            is_back = G[0, lane] * Wo[0, lane] + G[1, lane] * Wo[1, lane] + G[2, lane] * Wo[2, lane] < 0
-            flip = -1.0 if is_back else 1.0
+            flip = -1.0 if G[0, lane] * Wo[0, lane] + G[1, lane] * Wo[1, lane] + G[2, lane] * Wo[2, lane] < 0 else 1.0
+            is_back = n0 * Wo[0, lane] + n1 * Wo[1, lane] + n2 * Wo[2, lane] < 0  # n_s's side: back or two-sided flip
             back[lane] = is_back
-            Ns[0, lane], Ns[1, lane], Ns[2, lane] = n0 * inv * flip, n1 * inv * flip, n2 * inv * flip
+            inv = -inv if is_back else inv
+            Ns[0, lane], Ns[1, lane], Ns[2, lane] = n0 * inv, n1 * inv, n2 * inv
             G[0, lane], G[1, lane], G[2, lane] = G[0, lane] * flip, G[1, lane] * flip, G[2, lane] * flip
         for lt in range(nl):
             if kinds[lt] == POINT:  # w_i = (p - x) / r, L_i = I / r^2

@@ -48,19 +48,27 @@ class Surface:
 
     x: torch.Tensor  # [N, 3] world
     ng: torch.Tensor  # [N, 3] geometric normal, flipped towards the incoming ray
-    ns: torch.Tensor  # [N, 3] shading normal, flipped with ng
+    ns: torch.Tensor  # [N, 3] shading normal, flipped towards the incoming ray (see `surface`)
     uv: torch.Tensor | None  # [N, 2]
-    back: torch.Tensor  # [N] bool: the ray hit the side opposite to the winding normal
+    back: torch.Tensor  # [N] bool: the ray came from below the (unflipped) shading normal
     bary: torch.Tensor  # [N, 3]
     density: torch.Tensor | None = None  # [N] pixel-area density J of an attached hit (`pixel_density`)
 
 
 def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
-            hit: tuple[torch.Tensor, torch.Tensor] | None = None, attached: bool = False) -> Surface:
+            hit: tuple[torch.Tensor, torch.Tensor] | None = None, attached: bool = False,
+            above: torch.Tensor | None = None) -> Surface:
     """Re-evaluate the hits of rays (o, d) of views b with primitives prim of object j (differentiable), or,
     given the ray query's own `hit` (s [N], (b1, b2) [N, 2]), take them as found (a forward pass, no gradient).
     `attached`: the re-evaluated point keeps its barycentric coordinates (the material form, module docstring)
-    instead of staying on the ray."""
+    instead of staying on the ray.
+
+    The geometric normal is turned towards the ray; the shading normal n_s too, by its own side: the hit is seen
+    from the back (`back`: black for a one-sided material, n_s -> -n_s for a two-sided one) where the ray comes
+    from below n_s (Mitsuba 3's convention). With vertex normals that side differs from the geometric one in a
+    band beside silhouettes, and the curve n_s . d = 0 inside the faces is a discontinuity of the image
+    (shading_horizons.py). `above` [N] bool: take the ray to come from above n_s (True) or below it, whatever d
+    says (the two sides of that curve)."""
     ow = world.objects[j]
     density = None
     if hit is None:
@@ -79,19 +87,19 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
         ng = ow.face_normals(b, prim)
         x = o + s[:, None] * d
     bary = torch.stack([1 - b1 - b2, b1, b2], -1)
+    flip = torch.where(dot(ng, d) > 0, -1.0, 1.0)[:, None]
     if ow.vertex_normals is None:
         ns = ng
     else:
-        n_obj = (ow.vertex_normals[ow.faces[prim]] * bary[..., None]).sum(1)
-        ns = ow.rotate(b, n_obj)
-        ns = normalize(ns)
-    back = dot(ng, d) > 0
-    flip = torch.where(back, -1.0, 1.0)[:, None]
+        ns = normalize(ow.rotate(b, (ow.vertex_normals[ow.faces[prim]] * bary[..., None]).sum(1)))
+    if above is None:
+        above = dot(ns, d) <= 0
+    back = ~above
     uv = None
     mesh = ow.mesh
     if mesh.uv is not None:
         uv = (mesh.uv[ow.faces[prim]] * bary[..., None]).sum(1)
-    return Surface(x, ng * flip, ns * flip, uv, back, bary, density)
+    return Surface(x, ng * flip, torch.where(back, -1.0, 1.0)[:, None] * ns, uv, back, bary, density)
 
 
 def barycentric_point(tri: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:

@@ -397,8 +397,9 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                     n0 = c0 * vn[fa, 0] + c1 * vn[fb, 0] + c2 * vn[fc, 0]
                     n1 = c0 * vn[fa, 1] + c1 * vn[fb, 1] + c2 * vn[fc, 1]
                     n2 = c0 * vn[fa, 2] + c1 * vn[fb, 2] + c2 * vn[fc, 2]
-                    inv = 1.0 / max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-30)
-                    Ns[0, k], Ns[1, k], Ns[2, k] = n0 * inv * flip, n1 * inv * flip, n2 * inv * flip
+                    is_back = n0 * D[0, k] + n1 * D[1, k] + n2 * D[2, k] > 0  # the shading normal's side
+                    inv = 1.0 / max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-30) * (-1.0 if is_back else 1.0)
+                    Ns[0, k], Ns[1, k], Ns[2, k] = n0 * inv, n1 * inv, n2 * inv
                 else:
                     Ns[0, k], Ns[1, k], Ns[2, k] = G[0, k] * flip, G[1, k] * flip, G[2, k] * flip
                 for c in range(3):

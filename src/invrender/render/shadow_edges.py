@@ -25,7 +25,7 @@ from .edges import (
 )
 from .interaction import attached_motion, ray_triangle
 from .intersections import self_intersections
-from .world import World, camera_rays, occluded, project, trace
+from .world import World, camera_rays, occluded, project, project_jacobian, trace
 
 STREAM_SHADOW = 0x5EED0002
 
@@ -136,7 +136,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
                 dy = sig * e3 - sig * dot(nr, e3)[:, None] / denom * dd
             else:
                 dy = e3 - dot(nr, e3)[:, None] / denom * dd
-            dx = _project_jacobian(world, bv[ridx], y.detach(), dy)
+            dx = project_jacobian(world, bv[ridx], y.detach(), dy)
             ok = beyond & (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
                                                                                   qd[ridx], r, prim[ridx])
         if not bool(ok.any()):
@@ -217,7 +217,7 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
         a plane the light grazes can throw it behind the camera, where the projection flips)."""
         e = p - q
         dy = sigma * (e - dot(nr, e)[:, None] / dot(nr, ray)[:, None] * ray)
-        return (_project_jacobian(world, b, y.to(n.dtype), dy.to(n.dtype)) * n).sum(-1)
+        return (project_jacobian(world, b, y.to(n.dtype), dy.to(n.dtype)) * n).sum(-1)
 
     o, d = camera_rays(world, b, x)
     bits = torch.zeros(x.shape[0], len(world.lights), dtype=torch.bool)
@@ -270,13 +270,3 @@ def _seen_by_camera(world: World, b: torch.Tensor, y: torch.Tensor, q: torch.Ten
     along = dot(q - C, u)
     miss = (q - C - along[:, None] * u).norm(dim=-1)  # distance of q from the camera ray
     return seen & ~((along > 0) & (along < dist) & (miss < 1e-6 * along))
-
-
-def _project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
-    """d pi(y) = J_pi(y) dy for world points y [N, 3] and displacements dy [N, 3] -> [N, 2] pixels."""
-    Yc = (world.R_c[b] @ y[..., None])[..., 0] + world.t_c[b]
-    dYc = (world.R_c[b] @ dy[..., None])[..., 0]
-    Z = Yc[:, 2]
-    du = world.fx[b] * (dYc[:, 0] / Z - Yc[:, 0] * dYc[:, 2] / Z**2)
-    dv = world.fy[b] * (dYc[:, 1] / Z - Yc[:, 1] * dYc[:, 2] / Z**2)
-    return torch.stack([du, dv], -1).detach()

@@ -242,6 +242,18 @@ def project(world: World, b: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tenso
     return torch.stack([world.fx[b] * Xc[:, 0] / zs + world.cx[b], world.fy[b] * Xc[:, 1] / zs + world.cy[b]], -1), z
 
 
+def project_jacobian(world: World, b: torch.Tensor, y: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
+    """d pi(y) = J_pi(y) dy [N, 2] pixels for world points y [N, 3] and displacements dy [N, 3], the cameras held
+    fixed (differentiable in dy only)."""
+    R_c, t_c = world.R_c.detach()[b], world.t_c.detach()[b]
+    Yc = (R_c @ y.detach()[..., None])[..., 0] + t_c
+    dYc = (R_c @ dy[..., None])[..., 0]
+    Z = Yc[:, 2]
+    fx, fy = world.fx.detach()[b], world.fy.detach()[b]
+    return torch.stack([fx * (dYc[:, 0] / Z - Yc[:, 0] * dYc[:, 2] / Z**2),
+                        fy * (dYc[:, 1] / Z - Yc[:, 1] * dYc[:, 2] / Z**2)], -1)
+
+
 @torch.no_grad()
 def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None,
           barycentrics: bool = False) -> tuple[torch.Tensor, ...]:
