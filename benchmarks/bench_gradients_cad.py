@@ -14,9 +14,12 @@ axis-angle vector in rad), evaluated at w = 0. Each row reports the 3-vectors of
 - Mitsuba 3's `direct_projective` autodiff at --spp (boundary terms included), for reference;
 
 the relative error |g - g_FD| / |g_FD| of each against Mitsuba's FD, and the FD's own noise |se| / |g_FD|.
-Steps: one pixel of image motion per pose axis (tasks.pose.pixel_steps). Seeds: --seeds N fixes them; by default
-they are added until the FD noise of both 3-vectors is under 2 % (at most --max-seeds, and no more once
---fd-budget-s seconds went into one renderer's FD of one row); the output marks rows where it is not.
+Steps: one pixel of image motion per pose axis (tasks.pose.pixel_steps), or half a pixel where invrender's own FD
+at one pixel and at half a pixel disagree beyond their noise (the image is not linear over the step: a shadow on a
+surface the light grazes sweeps many pixels per pixel of motion); then both FDs use the half step.
+Seeds: --seeds N fixes them; by default they are added until the FD noise of both 3-vectors is under 2 % (at most
+--max-seeds, and no more once --fd-budget-s seconds went into one renderer's FD of one row); the output marks rows
+where it is not.
 
 Views (the camera at the origin looking down +z, OpenCV axes; 30 degree field of view):
   sunlit   directional light travelling 35 degrees off the viewing axis (from beside the camera), black sky;
@@ -254,6 +257,18 @@ def _rel(g: np.ndarray, ref: np.ndarray) -> float:
     return float(np.linalg.norm(g - ref) / max(np.linalg.norm(ref), 1e-30))
 
 
+def step_dependent(g: np.ndarray, g_half: np.ndarray) -> bool:
+    """Whether central differences at a step [S, 6] and at half that step [S', 6] disagree beyond their noise
+    (some component over 4 standard errors apart, and the t or rot 3-vector by more than NOISE_TARGET): the image
+    is not linear over the step there (a shadow on a surface the light grazes sweeps many pixels per pixel of
+    motion), and the FD at the longer step is no derivative."""
+    se = lambda x: x.std(0, ddof=1) / math.sqrt(len(x)) if len(x) > 1 else np.full(6, np.inf)  # noqa: E731
+    m, mh = g.mean(0), g_half.mean(0)
+    apart = np.abs(m - mh) > 4 * np.hypot(se(g), se(g_half))
+    rel = [_rel(m[i:i + 3], mh[i:i + 3]) for i in (0, 3)]
+    return bool(apart.any() and max(rel) > NOISE_TARGET)
+
+
 def summarise(samples: np.ndarray) -> dict:
     """Mean and standard error [6] of per-seed gradients [S, 6], split into translation and rotation."""
     m = samples.mean(0)
@@ -290,13 +305,20 @@ def gradient_row(model: str, view: str, scene: ir.Scene, args: argparse.Namespac
     own = seeds_until_quiet(lambda s: central_differences(
         lambda sc, seed: ir.render(sc, spp=args.fd_spp, seed=seed), scene, base, W, s),
         args.seeds, args.max_seeds, args.fd_budget_s)
+    half = base_of(scene, args.step_px / 2)
+    own_half = seeds_until_quiet(lambda s: central_differences(
+        lambda sc, seed: ir.render(sc, spp=args.fd_spp, seed=seed), scene, half, W, s),
+        args.seeds, args.max_seeds, args.fd_budget_s)
     row["seconds_own_fd"] = time.perf_counter() - clock
     row.update(autodiff=summarise(total), interior=summarise(interior), boundary=summarise(total - interior),
-               own_fd=summarise(own))
+               own_fd=summarise(own), own_fd_half=summarise(own_half))
+    row["step_dependent"] = step_dependent(own, own_half)
+    ref_base = half if row["step_dependent"] else base  # a step short enough that the FD is a derivative
+    row["fd_step_px"] = args.step_px / 2 if row["step_dependent"] else args.step_px
     if args.mitsuba_error is None:
         clock = time.perf_counter()
         mfd = seeds_until_quiet(lambda s: central_differences(
-            lambda sc, seed: render_mitsuba(sc, spp=args.fd_spp, seed=seed), scene, base, W, s),
+            lambda sc, seed: render_mitsuba(sc, spp=args.fd_spp, seed=seed), scene, ref_base, W, s),
             args.seeds, args.max_seeds, args.fd_budget_s)
         row["seconds_mitsuba_fd"] = time.perf_counter() - clock
         clock = time.perf_counter()
@@ -307,13 +329,15 @@ def gradient_row(model: str, view: str, scene: ir.Scene, args: argparse.Namespac
         ref = mfd.mean(0)
         row["noise"] = dict(zip(("t", "w"), noise(mfd)))
         row["noise_ok"] = max(row["noise"].values()) < NOISE_TARGET
-        for name, g in (("autodiff", total), ("interior", interior), ("own_fd", own), ("mitsuba_projective", proj)):
+        own_ref = own_half if row["step_dependent"] else own
+        for name, g in (("autodiff", total), ("interior", interior), ("own_fd", own_ref),
+                        ("mitsuba_projective", proj)):
             m = g.mean(0)
             row[f"err_{name}"] = {"t": _rel(m[:3], ref[:3]), "w": _rel(m[3:], ref[3:])}
-    own_ref = own.mean(0)
+    own_ref = (own_half if row["step_dependent"] else own).mean(0)
     row["err_autodiff_vs_own_fd"] = {"t": _rel(total.mean(0)[:3], own_ref[:3]),
                                      "w": _rel(total.mean(0)[3:], own_ref[3:])}
-    row["own_noise"] = dict(zip(("t", "w"), noise(own)))
+    row["own_noise"] = dict(zip(("t", "w"), noise(own_half if row["step_dependent"] else own)))
     return row
 
 
@@ -372,6 +396,14 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
 
 
+def _step(row: dict) -> str:
+    """The reference FDs' step, and the own FD at the step and half of it (rot) where they disagree."""
+    if not row.get("step_dependent"):
+        return f"{row['fd_step_px']:g} px"
+    return (f"{row['fd_step_px']:g} px (rot {_vec(row['own_fd']['w'])} vs {_vec(row['own_fd_half']['w'])}; "
+            f"t {_vec(row['own_fd']['t'])} vs {_vec(row['own_fd_half']['t'])})")
+
+
 def ad_noise(row: dict, q: str) -> float:
     """|se| / |g_FD| of the autodiff 3-vector q ("t" or "w") over its seeds: the error it would show if unbiased."""
     se = np.array(row["autodiff"][q + "_se"])
@@ -385,7 +417,8 @@ def gradient_lines(rows: list[dict]) -> list[str]:
     for r in rows:
         for q, label in (("t", "t"), ("w", "rot")):
             ad = f"{_vec(r['autodiff'][q])} = {_vec(r['interior'][q])} + {_vec(r['boundary'][q])}"
-            own = f"{_vec(r['own_fd'][q])} ({r['own_fd']['seeds']})"
+            o = r["own_fd_half" if r.get("step_dependent") else "own_fd"]
+            own = f"{_vec(o[q])} ({o['seeds']})"
             if "mitsuba_fd" in r:
                 m = r["mitsuba_fd"]
                 mfd = f"{_vec(m[q])} +- {_vec(m[q + '_se'])} ({m['seeds']})"
@@ -410,15 +443,15 @@ def markdown(meta: dict, rows: list[dict], forward: list[dict], jacobian: dict |
              "direct_projective: mean over "
              f"{meta['settings']['ad_seeds']} seeds. Seeds of the FDs in parentheses.", ""]
     lines += gradient_lines(rows)
-    extra = [f"| {r['model']} | {r['view']} | {_pct(r.get('image_rrmse'))} | "
+    extra = [f"| {r['model']} | {r['view']} | {_pct(r.get('image_rrmse'))} | {_step(r)} | "
              f"{_pct(r['err_autodiff_vs_own_fd']['t'])} | {_pct(r['err_autodiff_vs_own_fd']['w'])} | "
              f"{_pct(r['own_noise']['t'])} / {_pct(r['own_noise']['w'])} | "
              f"{r['seconds_autodiff']:.0f} / {r['seconds_own_fd']:.0f} / {r.get('seconds_mitsuba_fd', 0):.0f} |"
              for r in rows]
     lines += ["", "Forward images (FD spp, seed 0, relative RMSE invrender vs Mitsuba, MC noise included), autodiff "
               "against invrender's own FD, the own FD's noise, and the time of each part:", "",
-              "| model | view | image rRMSE | err AD vs own FD (t) | (rot) | own FD noise t / rot | "
-              "seconds AD / own FD / Mitsuba FD |", "|---|---|---|---|---|---|---|"] + extra
+              "| model | view | image rRMSE | FD step (own FD at 1 and 1/2 step) | err AD vs own FD (t) | (rot) | "
+              "own FD noise t / rot | seconds AD / own FD / Mitsuba FD |", "|---|---|---|---|---|---|---|---|"] + extra
     if forward:
         lines += ["", "Forward render time (s), `ir.render(..., clean=...)`, no gradient; medians in alternation after "
                   "the first render of each (which builds the BVH; the first clean render also cleans the mesh):", "",

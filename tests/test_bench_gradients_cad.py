@@ -38,9 +38,10 @@ def test_quick_mode_on_the_cubesat(tmp_path: Path) -> None:
     result = json.loads((tmp_path / "bench_gradients_cad.json").read_text())
     assert [(r["model"], r["view"], r["size"]) for r in result["rows"]] == [("cubesat", "sunlit", 64)]
     row = result["rows"][0]
-    for name in ("autodiff", "interior", "boundary", "own_fd", "mitsuba_fd", "mitsuba_projective"):
+    for name in ("autodiff", "interior", "boundary", "own_fd", "own_fd_half", "mitsuba_fd", "mitsuba_projective"):
         assert all(math.isfinite(x) for x in row[name]["t"] + row[name]["w"]), name
-    assert row["mitsuba_fd"]["seeds"] == row["own_fd"]["seeds"] == 2
+    assert row["mitsuba_fd"]["seeds"] == row["own_fd"]["seeds"] == row["own_fd_half"]["seeds"] == 2
+    assert row["fd_step_px"] in (1.0, 0.5) and isinstance(row["step_dependent"], bool)
     assert all(math.isfinite(row[f"err_{k}"][q]) for k in ("autodiff", "own_fd") for q in ("t", "w"))
     assert result["forward"][0]["model"] == "cubesat" and result["forward"][0]["clean_s"] > 0
     assert result["jacobian"] is None  # the ISS check runs only with the ISS among the models
