@@ -277,15 +277,19 @@ def summarise(samples: np.ndarray) -> dict:
             "seeds": len(samples)}
 
 
-def image_rrmse(scene: ir.Scene, spp: int) -> float:
-    """Relative RMSE ||I_ir - I_mi|| / ||I_mi|| of invrender's and Mitsuba's forward images (seed 0, MC noise
-    of both included)."""
+def image_rrmse(scene: ir.Scene, spp: int) -> tuple[float, float]:
+    """Relative RMSE ||I_ir - I_mi|| / ||I_mi|| of invrender's and Mitsuba's forward images (seed 0, MC noise of
+    both included), and the same with the noise taken out: E||a - b||^2 = ||bias||^2 + E||a - a'||^2 / 2
+    + E||b - b'||^2 / 2, a' and b' the seed-1 images (0 where the noise explains all of it)."""
     from invrender.backends.mitsuba import render_mitsuba
 
     with torch.no_grad():
-        a = ir.render(scene, spp=spp, seed=0).double()
-    b = render_mitsuba(scene, spp=spp, seed=0).double()
-    return float((a - b).norm() / b.norm().clamp_min(1e-30))
+        a, a1 = (ir.render(scene, spp=spp, seed=s).double() for s in (0, 1))
+    b, b1 = (render_mitsuba(scene, spp=spp, seed=s).double() for s in (0, 1))
+    norm = float(b.norm().clamp_min(1e-30))
+    sq = lambda x: float((x * x).sum())  # noqa: E731
+    bias2 = sq(a - b) - 0.5 * (sq(a - a1) + sq(b - b1))
+    return math.sqrt(sq(a - b)) / norm, math.sqrt(max(bias2, 0.0)) / norm
 
 
 def gradient_row(model: str, view: str, scene: ir.Scene, args: argparse.Namespace) -> dict:
@@ -325,7 +329,7 @@ def gradient_row(model: str, view: str, scene: ir.Scene, args: argparse.Namespac
         proj = mitsuba_projective(scene, base, W, spp, args.ad_seeds)
         row["seconds_mitsuba_projective"] = time.perf_counter() - clock
         row.update(mitsuba_fd=summarise(mfd), mitsuba_projective=summarise(proj),
-                   image_rrmse=image_rrmse(scene, args.fd_spp))
+                   **dict(zip(("image_rrmse", "image_bias"), image_rrmse(scene, args.fd_spp))))
         ref = mfd.mean(0)
         row["noise"] = dict(zip(("t", "w"), noise(mfd)))
         row["noise_ok"] = max(row["noise"].values()) < NOISE_TARGET
@@ -443,15 +447,18 @@ def markdown(meta: dict, rows: list[dict], forward: list[dict], jacobian: dict |
              "direct_projective: mean over "
              f"{meta['settings']['ad_seeds']} seeds. Seeds of the FDs in parentheses.", ""]
     lines += gradient_lines(rows)
-    extra = [f"| {r['model']} | {r['view']} | {_pct(r.get('image_rrmse'))} | {_step(r)} | "
+    extra = [f"| {r['model']} | {r['view']} | {_pct(r.get('image_rrmse'))} / {_pct(r.get('image_bias'))} | "
+             f"{_step(r)} | "
              f"{_pct(r['err_autodiff_vs_own_fd']['t'])} | {_pct(r['err_autodiff_vs_own_fd']['w'])} | "
              f"{_pct(r['own_noise']['t'])} / {_pct(r['own_noise']['w'])} | "
              f"{r['seconds_autodiff']:.0f} / {r['seconds_own_fd']:.0f} / {r.get('seconds_mitsuba_fd', 0):.0f} |"
              for r in rows]
-    lines += ["", "Forward images (FD spp, seed 0, relative RMSE invrender vs Mitsuba, MC noise included), autodiff "
-              "against invrender's own FD, the own FD's noise, and the time of each part:", "",
-              "| model | view | image rRMSE | FD step (own FD at 1 and 1/2 step) | err AD vs own FD (t) | (rot) | "
-              "own FD noise t / rot | seconds AD / own FD / Mitsuba FD |", "|---|---|---|---|---|---|---|---|"] + extra
+    lines += ["", "Forward images (FD spp, relative RMSE invrender vs Mitsuba: seed 0 with the MC noise of both, and "
+              "with the noise taken out using seed 1), the FD step, autodiff against invrender's own FD, the own FD's "
+              "noise, and the time of each part:", "",
+              "| model | view | image rRMSE / without noise | FD step (own FD at 1 and 1/2 step) | "
+              "err AD vs own FD (t) | (rot) | own FD noise t / rot | seconds AD / own FD / Mitsuba FD |",
+              "|---|---|---|---|---|---|---|---|"] + extra
     if forward:
         lines += ["", "Forward render time (s), `ir.render(..., clean=...)`, no gradient; medians in alternation after "
                   "the first render of each (which builds the BVH; the first clean render also cleans the mesh):", "",

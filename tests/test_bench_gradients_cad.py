@@ -43,6 +43,7 @@ def test_quick_mode_on_the_cubesat(tmp_path: Path) -> None:
     assert row["mitsuba_fd"]["seeds"] == row["own_fd"]["seeds"] == row["own_fd_half"]["seeds"] == 2
     assert row["fd_step_px"] in (1.0, 0.5) and isinstance(row["step_dependent"], bool)
     assert all(math.isfinite(row[f"err_{k}"][q]) for k in ("autodiff", "own_fd") for q in ("t", "w"))
+    assert 0 <= row["image_bias"] <= row["image_rrmse"] + 1e-12
     assert result["forward"][0]["model"] == "cubesat" and result["forward"][0]["clean_s"] > 0
     assert result["jacobian"] is None  # the ISS check runs only with the ISS among the models
     text = (tmp_path / "bench_gradients_cad.md").read_text()
