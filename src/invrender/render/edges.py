@@ -4,6 +4,8 @@ that the primary (camera) and shadow estimators share."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -191,3 +193,33 @@ def clip_near_and_image(world: World, b: int, X0: torch.Tensor, X1: torch.Tensor
     length = (hi - lo).clamp_min(0) * d.norm(dim=-1)
     keep &= length > 0
     return keep, torch.stack([beta0, beta1], -1)[keep], torch.stack([lo, hi], -1)[keep], length[keep]
+
+
+def spread_over_segments(world: World, job, b: int, M: int, groups: list[tuple[torch.Tensor, torch.Tensor]],
+                         seed: int, offset: int) -> Iterator[tuple[int, torch.Tensor, torch.Tensor, torch.Tensor,
+                                                                   torch.Tensor]]:
+    """Stratified arc-length points (stratified_pick) over the 3D segments of several groups, (P0, P1) [E_k, 3]
+    each, in view b: M of them, and by default (job.boundary_samples None) at least EDGE_DENSITY per pixel of the
+    segments' length in the image. Yields, for each group k that receives points, (k, their segments e, positions
+    u [n] in [0, 1] along them, 1 / pdf = total length / (length_e M_b), counters [n] = offset + point index)."""
+    if not groups:
+        return
+    lengths = torch.cat([(P1 - P0).detach().norm(dim=-1) for P0, P1 in groups])
+    total_len = lengths.sum()
+    if float(total_len) <= 0:
+        return
+    M_b = M
+    if job.boundary_samples is None:
+        with torch.no_grad():
+            dtype = world.fx.dtype
+            seen = sum(float(clip_near_and_image(world, b, P0.detach().to(dtype), P1.detach().to(dtype))[3].sum())
+                       for P0, P1 in groups)
+        M_b = max(M, math.ceil(EDGE_DENSITY * seen))
+    counter = torch.arange(M_b, dtype=torch.int64) + offset
+    pick, u = stratified_pick(lengths, M_b, seed, counter)
+    starts = torch.cumsum(torch.tensor([0] + [P0.shape[0] for P0, _ in groups]), 0)
+    for k in range(len(groups)):
+        sel = (pick >= starts[k]) & (pick < starts[k + 1])
+        if bool(sel.any()):
+            e = pick[sel] - starts[k]
+            yield k, e, u[sel], total_len / (lengths[starts[k] + e] * M_b), counter[sel]

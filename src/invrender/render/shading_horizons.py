@@ -20,12 +20,10 @@ triangle) is not sampled.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from .direct import shade
-from .edges import EDGE_DENSITY, EdgeSamples, clip_near_and_image, stratified_pick, turned_normal, view_vertices
+from .edges import EdgeSamples, spread_over_segments, turned_normal, view_vertices
 from .pixel_borders import moving_objects
 from .world import World, project, project_jacobian, trace
 
@@ -41,28 +39,12 @@ def horizon_samples(world: World, job, M: int) -> list[EdgeSamples]:
         c = world.centers[b].detach().double()
         arcs = [(j, *_arcs(world, j, b, c)) for j in smooth]
         arcs = [a for a in arcs if a[1].shape[0]]
-        if not arcs:
-            continue
-        lengths = torch.cat([(a[3] - a[2]).norm(dim=-1) for a in arcs])
-        total_len = lengths.sum()
-        if float(total_len) <= 0:
-            continue
-        M_b = M
-        if job.boundary_samples is None:  # at least EDGE_DENSITY per pixel of arc in the image
-            with torch.no_grad():
-                seen = sum(float(clip_near_and_image(world, b, a[2].float(), a[3].float())[3].sum()) for a in arcs)
-            M_b = max(M, math.ceil(EDGE_DENSITY * seen))
-        counter = torch.arange(M_b, dtype=torch.int64) + (b << 40)
         seed = job.seed ^ STREAM_HORIZON
-        pick, u = stratified_pick(lengths, M_b, seed, counter)
-        starts = torch.cumsum(torch.tensor([0] + [a[1].shape[0] for a in arcs]), 0)
-        for k, (j, prim, P0, P1, b0, b1) in enumerate(arcs):
-            sel = (pick >= starts[k]) & (pick < starts[k + 1])
-            if bool(sel.any()):
-                e = pick[sel] - starts[k]
-                a = u[sel].double()[:, None]
-                out += _samples(world, b, j, prim[e], b0[e] + a * (b1[e] - b0[e]), P1[e] - P0[e],
-                                total_len / (lengths[starts[k] + e] * M_b), counter[sel], seed)
+        for k, e, u, inv_pdf, counter in spread_over_segments(world, job, b, M, [(a[2], a[3]) for a in arcs], seed,
+                                                              b << 40):
+            j, prim, P0, P1, b0, b1 = arcs[k]
+            a = u.double()[:, None]
+            out += _samples(world, b, j, prim[e], b0[e] + a * (b1[e] - b0[e]), P1[e] - P0[e], inv_pdf, counter, seed)
     return out
 
 

@@ -3,21 +3,17 @@ jump (the light's contribution at the receiver) evaluated exactly (see boundary.
 
 from __future__ import annotations
 
-import math
-
 import torch
 
 from ..vecmath import dot, normalize, ray_plane, triangle_normal
 from .direct import shade
 from .edges import (
     DEPTH_TOL,
-    EDGE_DENSITY,
     EdgeSamples,
     candidate_edges,
-    clip_near_and_image,
     facing,
     own_face,
-    stratified_pick,
+    spread_over_segments,
     third_vertex,
     trace_past,
     turned_normal,
@@ -43,30 +39,14 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
         for j in range(len(world.objects)):
             P0, P1, F, implicit = _light_silhouettes(world, j, b, eye, direction)
             if P0.shape[0]:
-                segs.append((j, P0, P1, F, implicit, (P1 - P0).detach().norm(dim=-1)))
-        if not segs:
-            continue
-        lengths = torch.cat([s[5] for s in segs])
-        total_len = lengths.sum()
-        if float(total_len) <= 0:
-            continue
-        M_b = M  # this view's samples: at least EDGE_DENSITY per pixel of the occluders' outline as the camera sees it
-        if job.boundary_samples is None:
-            with torch.no_grad():
-                seen = sum(float(clip_near_and_image(world, b, s[1].detach(), s[2].detach())[3].sum()) for s in segs)
-            M_b = max(M, math.ceil(EDGE_DENSITY * seen))
-        counter = torch.arange(M_b, dtype=torch.int64) + (l_idx << 32)
+                segs.append((j, P0, P1, F, implicit))
+        # at least EDGE_DENSITY per pixel of the occluders' outline as the camera sees it
         seed = job.seed ^ STREAM_SHADOW
-        pick, u = stratified_pick(lengths, M_b, seed, counter)
-        u = u[:, None]
-        starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, P0, P1, F, implicit, lens) in enumerate(segs):
-            sel = (pick >= starts[k]) & (pick < starts[k + 1])
-            if not bool(sel.any()):
-                continue
-            e = pick[sel] - starts[k]
-            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], u[sel],
-                                   total_len / (lens[e] * M_b), counter[sel], seed)
+        for k, e, u, inv_pdf, counter in spread_over_segments(world, job, b, M, [(s[1], s[2]) for s in segs], seed,
+                                                              l_idx << 32):
+            j, P0, P1, F, implicit = segs[k]
+            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], u[:, None], inv_pdf,
+                                   counter, seed)
     return out
 
 
