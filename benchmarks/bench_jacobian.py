@@ -27,10 +27,11 @@ AXES = ("rx", "ry", "rz", "tx", "ty", "tz")
 
 
 def jacobian_columns(scenario: str = "iss", size: int = 256, level: int = 1, spp: int = 8,
-                     boundary_samples: int | None = None, seed: int = 0) -> dict | None:
+                     boundary_samples: int | None = None, seed: int = 0, step_px: float = 1.0) -> dict | None:
     """Exact (autodiff) against central-difference feature Jacobian on `scenario`'s seed-`seed` pose scene.
 
-    size: image side (px); level: feature pyramid level; spp: samples per pixel of the renders.
+    size: image side (px); level: feature pyramid level; spp: samples per pixel of the renders; step_px: the
+    central differences' step, in pixels of image motion at that level.
     Returns {"axes": AXES, "norm_ratio": [6], "cosine": [6], "angle_deg": [6]} per pose axis (rotation axes in
     rad, translation axes in m, columns of J [features, 6]); None when the scenario's data file is absent.
     """
@@ -46,7 +47,7 @@ def jacobian_columns(scenario: str = "iss", size: int = 256, level: int = 1, spp
     problem = RenderedProblem(backend.render, features, pose_manifold())
     x = truth.retract(torch.tensor([0.002, -0.001, 0.001, 0.05, -0.03, 0.1]) * setup.distance / 190.0)
     f0 = problem.features_at(x, torch.zeros(1, 6))[0]
-    steps = pixel_steps(x, backend.camera, mesh.vertices.double(), 1.0) * 2 ** level
+    steps = pixel_steps(x, backend.camera, mesh.vertices.double(), step_px) * 2 ** level
     J_fd = CentralDifferenceJacobian(steps)(problem, x, f0).J.double()
     J_ad = AutodiffJacobian(backend.scene, features, 0, spp, 0,
                             boundary_samples=boundary_samples)(problem, x, f0).J.double()
@@ -67,12 +68,15 @@ def main() -> None:
     ap.add_argument("--spp", type=int, default=8)
     ap.add_argument("--boundary-samples", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--step-px", type=float, default=1.0, help="FD step: image motion (pixels at --level)")
     args = ap.parse_args()
-    res = jacobian_columns(args.scenario, args.size, args.level, args.spp, args.boundary_samples, args.seed)
+    res = jacobian_columns(args.scenario, args.size, args.level, args.spp, args.boundary_samples, args.seed,
+                           args.step_px)
     if res is None:
         print(f"{args.scenario}: skipped, {DATA / SETUPS[args.scenario].needs} is absent")
         return
-    print(f"{args.scenario}, {args.size}x{args.size}, level {args.level}, {args.spp} spp: exact vs central differences")
+    print(f"{args.scenario}, {args.size}x{args.size}, level {args.level}, {args.spp} spp: exact vs central differences "
+          f"over {args.step_px:g} px")
     for axis, ratio, cos, angle in zip(res["axes"], res["norm_ratio"], res["cosine"], res["angle_deg"]):
         print(f"  {axis}: norm ratio {ratio:.3f}  cosine {cos:.3f}  (angle {angle:.0f} deg)")
 
