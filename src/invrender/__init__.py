@@ -17,10 +17,10 @@ keep_freed_memory()
 __all__ = ["AreaLight", "Camera", "DirectionalLight", "Diffuse", "EnvironmentLight", "Mesh", "Microfacet", "Object",
            "PointLight", "Pose", "Rotation", "Scene", "load_mesh", "load_scene"]
 
-from . import losses  # noqa: E402
+from . import losses, optim  # noqa: E402
 from .diagnostics.gradcheck import gradcheck  # noqa: E402
 from .diagnostics.inspect import inspect_mesh  # noqa: E402
 from .render.derivatives import render_derivatives  # noqa: E402
 from .render.render import forward_record, render  # noqa: E402
 
-__all__ += ["forward_record", "gradcheck", "inspect_mesh", "losses", "render", "render_derivatives"]
+__all__ += ["forward_record", "gradcheck", "inspect_mesh", "losses", "optim", "render", "render_derivatives"]

@@ -1,6 +1,8 @@
 """Gauss-Newton / Levenberg-Marquardt on manifolds for f_ref ≈ f(x), with any renderer and any Jacobian source
-(the JacobianSource interface is defined here; the sources live in invrender.jacobian)."""
+(the JacobianSource interface is defined here; the sources live in invrender.jacobian); Adam and SGD over named
+scene parameters (scene_optimizer)."""
 
+from .gradient import scene_optimizer
 from .jacobian_source import JacobianEstimate, JacobianSource
 from .levels import solve_coarse_to_fine
 from .lm import SolveResult, levenberg_marquardt
@@ -10,4 +12,4 @@ from .robust import cauchy, huber, mad_scale, robust_loss
 
 __all__ = ["JacobianEstimate", "JacobianSource", "LeastSquaresProblem", "Manifold", "RenderedProblem", "SolveResult",
            "cauchy", "huber", "levenberg_marquardt", "mad_scale", "pose_manifold", "robust_loss",
-           "solve_coarse_to_fine", "vector_manifold"]
+           "scene_optimizer", "solve_coarse_to_fine", "vector_manifold"]
