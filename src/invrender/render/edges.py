@@ -215,6 +215,8 @@ def spread_over_segments(world: World, job, b: int, M: int, groups: list[tuple[t
             seen = sum(float(clip_near_and_image(world, b, P0.detach().to(dtype), P1.detach().to(dtype))[3].sum())
                        for P0, P1 in groups)
         M_b = max(M, math.ceil(EDGE_DENSITY * seen))
+    if M_b == 0:
+        return
     counter = torch.arange(M_b, dtype=torch.int64) + offset
     pick, u = stratified_pick(lengths, M_b, seed, counter)
     starts = torch.cumsum(torch.tensor([0] + [P0.shape[0] for P0, _ in groups]), 0)

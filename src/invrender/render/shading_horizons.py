@@ -32,7 +32,8 @@ ROOT_STEPS = 40  # bisection steps for the root of g on a crossed edge (float64:
 
 
 def horizon_samples(world: World, job, M: int) -> list[EdgeSamples]:
-    """Edge samples of the shading horizons of the smooth-shaded objects that move, in every view."""
+    """Edge samples of the shading horizons of the smooth-shaded objects that move, in every view (M of them per
+    view with job.boundary_samples, else EDGE_DENSITY per pixel of arc)."""
     smooth = [j for j in moving_objects(world) if world.objects[j].vertex_normals is not None]
     out = []
     for b in range(world.B):
@@ -40,8 +41,11 @@ def horizon_samples(world: World, job, M: int) -> list[EdgeSamples]:
         arcs = [(j, *_arcs(world, j, b, c)) for j in smooth]
         arcs = [a for a in arcs if a[1].shape[0]]
         seed = job.seed ^ STREAM_HORIZON
-        for k, e, u, inv_pdf, counter in spread_over_segments(world, job, b, M, [(a[2], a[3]) for a in arcs], seed,
-                                                              b << 40):
+        # EDGE_DENSITY points per pixel of arc, without the contours' floor of M: the arcs are short (on the
+        # 256 px sphere 373 px, against M = 32768) and their term's noise is small beside the others'
+        floor = M if job.boundary_samples is not None else 0
+        for k, e, u, inv_pdf, counter in spread_over_segments(world, job, b, floor, [(a[2], a[3]) for a in arcs],
+                                                              seed, b << 40):
             j, prim, P0, P1, b0, b1 = arcs[k]
             a = u.double()[:, None]
             out += _samples(world, b, j, prim[e], b0[e] + a * (b1[e] - b0[e]), P1[e] - P0[e], inv_pdf, counter, seed)
