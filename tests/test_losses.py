@@ -143,7 +143,7 @@ def test_objective_weights_each_term_by_its_schedule_and_logs_all_terms():
     objective = L.Objective({"data": (lambda v: ((v - target) ** 2).sum(), 1.0),
                              "sparse": (lambda v: L.sparsity(v), L.Step(0.0, 2.0, at=1))})
     total = objective(0, x)
-    assert float(total) == pytest.approx(1.25)  # the sparsity weight is 0 at iteration 0
+    assert total.item() == pytest.approx(1.25)  # the sparsity weight is 0 at iteration 0
     total.backward()
     assert x.grad.tolist() == [1.0, -2.0]
     x.grad = None
