@@ -108,11 +108,11 @@ def _samples(world: World, b: int, j: int, prim: torch.Tensor, bary: torch.Tenso
     n_k = ow.rotate(bv.repeat_interleave(3), ow.vertex_normals[ow.faces[prim]].reshape(-1, 3)).reshape(n, 3, 3)
     w = bary.to(tri.dtype)
     x = (w[..., None] * tri).sum(1)
-    c = world.centers[b]
-    g = ((w[..., None] * n_k).sum(1) * (c - x)).sum(-1)  # g(b; theta)
+    ns, r = (w[..., None] * n_k).sum(1), world.centers[b] - x
+    g = (ns * r).sum(-1)  # g(b; theta)
     with torch.no_grad():
         e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-        ns, r = (w[..., None] * n_k).sum(1), c - x
+        c = world.centers[b].detach()
         grad = torch.stack([((n_k[:, 1] - n_k[:, 0]) * r).sum(-1) - (ns * e1).sum(-1),
                             ((n_k[:, 2] - n_k[:, 0]) * r).sum(-1) - (ns * e2).sum(-1)], -1)  # grad_b g [N, 2]
         step = grad / (grad * grad).sum(-1, keepdim=True).clamp_min(1e-30)
@@ -120,15 +120,19 @@ def _samples(world: World, b: int, j: int, prim: torch.Tensor, bary: torch.Tenso
         tangent = project_jacobian(world, bv, X0, chord.to(X0.dtype))  # image tangent per unit chord parameter
         up = project_jacobian(world, bv, X0, step[:, :1] * e1 + step[:, 1:] * e2)  # towards g > 0 (above)
         nrm = turned_normal(tangent)
-        # visible: the camera's first hit towards x is x itself
-        dist = (X0 - c.detach()).norm(dim=-1)
-        d = (X0 - c.detach()) / dist[:, None]
-        o = c.detach().expand_as(d)
-        s, obj, hit_prim, b12 = trace(world, bv, o, d, barycentrics=True)
-        seen = (((obj == j) & (hit_prim == prim)) | ((s - dist).abs() <= 1e-5 * dist)) & (project(world, bv, X0)[1] > 0)
-        hit = (dist, w[:, 1:].to(d.dtype))
-        L_above, _, _ = shade(world, j, bv, o, d, prim, counter, seed, hit=hit, above=torch.ones_like(seen))
-        L_below, _, _ = shade(world, j, bv, o, d, prim, counter, seed, hit=hit, above=torch.zeros_like(seen))
+        # visible: in front of the camera, whose first hit towards x is x itself
+        x0_img, z0 = project(world, bv, X0)
+        dist = (X0 - c).norm(dim=-1)
+        d = (X0 - c) / dist[:, None]
+        o = c.expand_as(d)
+        s, obj, hit_prim = trace(world, bv, o, d)
+        seen = (((obj == j) & (hit_prim == prim)) | ((s - dist).abs() <= 1e-5 * dist)) & (z0 > 0)
+        # both sides in one shading call: the first n rows from above n_s, the others from below
+        two = lambda t: torch.cat([t, t])  # noqa: E731
+        L, _, _ = shade(world, j, two(bv), two(o), two(d), two(prim), two(counter), seed,
+                        hit=(two(dist), two(w[:, 1:].to(d.dtype))),
+                        above=torch.cat([torch.ones_like(seen), torch.zeros_like(seen)]))
+        L_above, L_below = L[:n], L[n:]
         # n out of region A: A is the side below the horizon where n points up, the side above otherwise
         n_up = (nrm * up).sum(-1) > 0
         jump = torch.where(n_up[:, None], L_below - L_above, L_above - L_below)
@@ -136,5 +140,5 @@ def _samples(world: World, b: int, j: int, prim: torch.Tensor, bary: torch.Tenso
     # the curve point relative to the surface: x(b) fixed, moved by db = -dg grad / |grad|^2
     dg = g - g.detach()
     dX = -(dg[:, None] * step[:, :1]) * e1 - (dg[:, None] * step[:, 1:]) * e2
-    x_img = project(world, bv, X0)[0].detach() + project_jacobian(world, bv, X0, dX)
+    x_img = x0_img.detach() + project_jacobian(world, bv, X0, dX)
     return [EdgeSamples(bv, x_img.to(nrm.dtype), nrm, coef.to(nrm.dtype))]
