@@ -1,4 +1,4 @@
-"""The `invrender` command: demo, render, gradcheck, pose. Each writes its results into --out."""
+"""The `invrender` command: demo, render, gradcheck, pose, fit, inspect. Each writes its results into --out."""
 
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from .scene.pose import Pose
 from .scene.scene import Object, Scene
 from .scenefiles import load_scene
 from .tasks.demo import add_demo_arguments, run_demo
+from .tasks.fit_cli import add_fit_arguments, run_fit
 from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, run_pose, warnings_on_one_line
 
 BUILTIN = {"sphere": sphere_on_backdrop, "satellite": satellite_on_backdrop}
@@ -80,7 +81,7 @@ def scene_from_args(args: argparse.Namespace) -> Scene:
         raise ValueError("camera, light: --mesh needs --camera and --light JSON files")
     albedo = parse_albedo(args.albedo)
     camera = Camera.load(args.camera)
-    lights = parse_light(_read_json(args.light, "light"))
+    lights = parse_light(_read_json(args.light, "light"), folder=Path(args.light).parent)
     pose = Pose.from_json(_read_json(args.pose, "pose")) if args.pose else Pose()
     try:
         mesh = load_mesh(args.mesh)
@@ -197,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pose", help="estimate an object's pose from one image (Gauss-Newton / LM)")
     add_pose_arguments(p)
     p.set_defaults(func=run_pose)
+    p = sub.add_parser("fit", help="fit materials, textures and lights of a known object to images (Adam)")
+    add_fit_arguments(p)
+    p.set_defaults(func=run_fit)
     p = sub.add_parser("inspect", help="what a mesh holds (parts, open / closed, duplicate and coplanar faces, "
                        "self-intersections), what cleaning changes, and the edges that carry boundary terms")
     add_inspect_arguments(p)

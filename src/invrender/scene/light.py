@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 
@@ -109,20 +110,21 @@ class AreaLight:
 
 
 LIGHT_KEYS = {"directional": ("direction", "irradiance"), "point": ("position", "intensity"),
-              "environment": ("radiance",)}  # per type: the required key, then the optional one
+              "environment": ("radiance", "map")}  # per type: the required key, then the optional ones
 
 
-def parse_light(data, name: str = "light") -> list:
+def parse_light(data, name: str = "light", folder: str | Path | None = None) -> list:
     """Light JSON (DESIGN): {"type": "directional", "direction": [3], "irradiance": E}, {"type": "point",
-    "position": [3], "intensity": I}, {"type": "environment", "radiance": L}, or a list of these -> a list of
-    lights. Bad values raise ValueError naming the field ("light[1].intensity: ..."); unknown keys are ignored
-    with a warning."""
+    "position": [3], "intensity": I}, {"type": "environment", "radiance": L[, "map": file]}, or a list of these
+    -> a list of lights. An environment's "map" names an equirectangular radiance image (EXR or NPY linear, PNG
+    sRGB; relative to `folder`, the JSON file's folder) that replaces the constant L. Bad values raise ValueError
+    naming the field ("light[1].intensity: ..."); unknown keys are ignored with a warning."""
     if isinstance(data, list):
         if not data:
             raise ValueError(f"{name}: expected at least one light")
         if any(isinstance(d, list) for d in data):
             raise ValueError(f"{name}: expected a list of light objects, got a list inside the list")
-        return [light for i, d in enumerate(data) for light in parse_light(d, f"{name}[{i}]")]
+        return [light for i, d in enumerate(data) for light in parse_light(d, f"{name}[{i}]", folder)]
     if not isinstance(data, dict) or "type" not in data:
         raise ValueError(f"{name}: expected a JSON object with a 'type' (directional, point, environment)")
     kind = data["type"]
@@ -137,6 +139,43 @@ def parse_light(data, name: str = "light") -> list:
             return [DirectionalLight(data["direction"], data.get("irradiance", 1.0))]
         if kind == "point":
             return [PointLight(data["position"], data.get("intensity", 1.0))]
+        if data.get("map") is not None:
+            return [EnvironmentLight(_radiance_map(data["map"], folder))]
         return [EnvironmentLight(data["radiance"])]
     except ValueError as exc:
         raise ValueError(f"{name}.{exc}") from None
+
+
+def _radiance_map(file, folder: str | Path | None) -> torch.Tensor:
+    from ..imageio_utils import read_image
+
+    if not isinstance(file, str) or not file:
+        raise ValueError(f"map: expected the name of an image file, got {file!r:.60}")
+    path = Path(folder or ".") / file
+    try:
+        return read_image(path)
+    except ValueError as exc:
+        raise ValueError(f"map: {exc}") from None
+
+
+def light_to_json(light, map_file: str | None = None) -> dict:
+    """A light as light JSON (the inverse of parse_light): directional, point or environment. An environment
+    with a radiance image [H, W, 3] is written as its mean radiance, with `map_file` (the name of the file the
+    caller saved the image to) under "map"."""
+    def values(t: torch.Tensor):
+        v = t.detach().double().cpu().reshape(-1).tolist()
+        return v[0] if len(v) == 3 and v[0] == v[1] == v[2] else v
+
+    if isinstance(light, DirectionalLight):
+        return {"type": "directional", "direction": light.unit_direction.detach().double().tolist(),
+                "irradiance": values(light.irradiance)}
+    if isinstance(light, PointLight):
+        return {"type": "point", "position": light.position.detach().double().tolist(),
+                "intensity": values(light.intensity)}
+    if isinstance(light, EnvironmentLight):
+        L = light.radiance.detach()
+        if L.dim() == 1:
+            return {"type": "environment", "radiance": values(L)}
+        out = {"type": "environment", "radiance": values(L.reshape(-1, L.shape[-1]).mean(0).expand(3))}
+        return {**out, "map": map_file} if map_file else out
+    raise ValueError(f"light: no light JSON for {type(light).__name__} (directional, point, environment only)")

@@ -69,7 +69,7 @@ def load_inputs(args: argparse.Namespace) -> tuple[Mesh, torch.Tensor, Camera, P
                          f"{camera.width}x{camera.height}")
     init = Pose.from_json(_read_json(args.init, "init"), "init")
     truth = Pose.from_json(_read_json(args.truth, "truth"), "truth") if args.truth else None
-    lights = parse_light(_read_json(args.light, "light"))
+    lights = parse_light(_read_json(args.light, "light"), folder=Path(args.light).parent)
     return mesh, image, camera, init, lights, parse_albedo(args.albedo), truth
 
 

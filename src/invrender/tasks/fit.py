@@ -1,0 +1,362 @@
+"""Material, texture and light estimation for known geometry: `fit`, the library half of `invrender fit`.
+
+The unknowns theta (a subset of UNKNOWNS) of a scene whose meshes, poses and cameras are known are found by
+minimising, over every view v at once,
+
+    L(theta; k) = L_photo(R(theta), I) + lambda_ssim(k) (1 - SSIM(R(theta), I)) + lambda_smooth(k) TV(textures)
+
+(the combined objective of DESIGN, `ir.losses.Objective`), R the direct integrator's render at iteration k's
+seed (fresh Monte Carlo samples every iteration: the gradient is unbiased for L2), with Adam on unconstrained
+variables u mapped to the scene's values, its learning rates falling on a half cosine to LR_FINAL of their start:
+
+    albedo          a = sigmoid(u) in (0, 1)^3                      the object's diffuse (base) colour
+    albedo_texture  A = sigmoid(U) in (0, 1)^{T x T x 3}             the same, per texel of the mesh's uv layout
+    roughness       r = R_MIN + (1 - R_MIN) sigmoid(u)               the GGX roughness of a Microfacet material
+    sun             d = u_d / |u_d|, E = exp(u_E)                    the directional light's direction, irradiance
+    environment     L = exp(U) in (0, inf)^{h x w x 3}               an equirectangular sky (Mitsuba's envmap layout)
+
+Only the product albedo x irradiance is seen in an image of a diffuse surface, so when `sun` is fitted together
+with an albedo the irradiance stays at its given value (and `FitResult.notes` says so).
+
+Long runs are safe: every `checkpoint_every` iterations (and on Ctrl-C or SIGTERM) the variables, Adam's state
+and the loss history are written atomically to OUT/checkpoint.pt; `resume=True` continues from it and, because
+iteration k always renders with seed + k, gives the result of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ..imageio_utils import atomic_write
+from ..losses import Cosine, Objective, huber, l1, l2, ssim_loss
+from ..render.render import render
+from ..scene.light import DirectionalLight, EnvironmentLight
+from ..scene.material import Diffuse, Microfacet
+from ..scene.scene import Scene
+
+UNKNOWNS = ("albedo", "albedo_texture", "roughness", "sun", "environment")
+PHOTOMETRIC = {"l1": l1, "l2": l2, "huber": huber}
+ROUGHNESS_MIN = 0.02  # the smallest roughness fitted: alpha = 4e-4, a near-mirror the samples still resolve
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 1
+LR_FINAL = 0.1  # the learning rates fall on a half cosine to this fraction at the last iteration
+LEARNING_RATES = {"albedo": 0.05, "albedo_texture": 0.1, "roughness": 0.05, "sun.direction": 0.02,
+                  "sun.irradiance": 0.05, "environment": 0.05}
+
+
+class FitInterrupted(Exception):
+    """Raised by `fit` after Ctrl-C or SIGTERM, once the checkpoint and a partial result are saved."""
+
+    def __init__(self, result: FitResult):
+        super().__init__(f"interrupted after iteration {result.iterations}; checkpoint saved")
+        self.result = result
+
+
+@dataclass
+class FitSettings:
+    """iterations: Adam steps in all (a resumed run goes on to this count); spp: samples per pixel of each
+    iteration's render; seed: iteration k renders with seed + k; loss: the photometric term (l1, l2, huber) on
+    linear radiance; ssim / smoothness: weights of 1 - SSIM and of the total variation of fitted textures;
+    texture_size: T of a fitted albedo texture (T x T texels); environment_size: (h, w) of a fitted sky;
+    learning_rate: a factor on LEARNING_RATES; checkpoint_every: iterations between checkpoints (0: none)."""
+
+    iterations: int = 200
+    spp: int = 8
+    seed: int = 0
+    loss: str = "l2"
+    ssim: float = 0.0
+    smoothness: float = 0.0
+    texture_size: int = 128
+    environment_size: tuple[int, int] = (16, 32)
+    learning_rate: float = 1.0
+    checkpoint_every: int = 25
+
+    def check(self) -> None:
+        for name in ("iterations", "spp", "texture_size", "checkpoint_every", "seed"):
+            v = getattr(self, name)
+            low = 0 if name in ("checkpoint_every", "seed", "iterations") else 1
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        if self.loss not in PHOTOMETRIC:
+            raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
+        for name in ("ssim", "smoothness", "learning_rate"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if self.learning_rate == 0:
+            raise ValueError("learning_rate: expected a factor > 0, got 0")
+        h, w = self.environment_size
+        if any(isinstance(v, bool) or not isinstance(v, int) or v < 2 for v in (h, w)):
+            raise ValueError(f"environment_size: expected two integers >= 2 (h, w), got {self.environment_size!r}")
+
+
+@dataclass
+class FitResult:
+    """What `fit` found: the scene with the fitted values written into it (detached), the per-iteration loss
+    history (`Objective.history` records), the iterations done, whether the run was interrupted, and notes."""
+
+    scene: Scene
+    history: list[dict]
+    iterations: int
+    interrupted: bool = False
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+@dataclass
+class _Variable:
+    """An unconstrained leaf u and the map u -> the scene value it stands for, written by `write`."""
+
+    name: str
+    u: torch.Tensor
+    value: Callable[[torch.Tensor], torch.Tensor]
+    write: Callable[[torch.Tensor], None]
+    lr: float
+
+
+def _logit(p: torch.Tensor) -> torch.Tensor:
+    p = p.clamp(1e-3, 1 - 1e-3)
+    return torch.log(p) - torch.log1p(-p)
+
+
+def _directional(scene: Scene) -> DirectionalLight:
+    light = next((lt for lt in scene.lights if isinstance(lt, DirectionalLight)), None)
+    if light is None:
+        raise ValueError("unknowns: 'sun' needs a directional light in the scene (--light), and there is none")
+    return light
+
+
+def _environment(scene: Scene, size: tuple[int, int]) -> EnvironmentLight:
+    """The scene's environment light with an [h, w, 3] radiance image (a constant one expanded; a missing one
+    added with 0.1 W m^-2 sr^-1, a dim sky)."""
+    light = next((lt for lt in scene.lights if isinstance(lt, EnvironmentLight)), None)
+    if light is None:
+        light = EnvironmentLight(0.1)
+        scene.lights.append(light)
+    L = light.radiance.detach()
+    if L.dim() == 1:
+        L = L.reshape(1, 1, 3).expand(*size, 3)
+    else:
+        L = torch.nn.functional.interpolate(L.permute(2, 0, 1)[None], size=size, mode="bilinear",
+                                            align_corners=True)[0].permute(1, 2, 0)
+    light.radiance = L.clamp_min(1e-4).contiguous()
+    return light
+
+
+def _variables(scene: Scene, unknowns: Sequence[str], s: FitSettings) -> tuple[list[_Variable], list[str]]:
+    """The unconstrained variables of the unknowns (initial values: grey albedo 0.5, roughness 0.5, the given
+    lights), with the scene's material replaced by the kind the unknowns need; and the notes on gauges."""
+    notes = []
+    obj = scene.objects[0]
+    fitted_colour = "albedo" in unknowns or "albedo_texture" in unknowns
+    colour = obj.material.albedo_at(None, 1)[0].detach() if not fitted_colour else torch.full((3,), 0.5)
+    if "albedo_texture" in unknowns:
+        if obj.mesh.uv is None:
+            raise ValueError("unknowns: 'albedo_texture' needs a mesh with uv coordinates, and the mesh has none")
+        colour = torch.full((s.texture_size, s.texture_size, 3), 0.5)
+    if "roughness" in unknowns:
+        rough = obj.material.roughness.detach() if isinstance(obj.material, Microfacet) else torch.tensor([0.5])
+        obj.material = Microfacet(base_color=colour, roughness=rough.reshape(-1)[:1].clamp(ROUGHNESS_MIN, 1),
+                                  metallic=0.0, specular=0.5, two_sided=obj.material.two_sided)
+    elif fitted_colour:
+        obj.material = Diffuse(colour, two_sided=obj.material.two_sided)
+    mat = obj.material
+    colour_attr = "base_color" if isinstance(mat, Microfacet) else "albedo"
+    out: list[_Variable] = []
+
+    def set_colour(v: torch.Tensor) -> None:
+        setattr(mat, colour_attr, v)
+
+    if fitted_colour:
+        name = "albedo_texture" if "albedo_texture" in unknowns else "albedo"
+        out.append(_Variable(name, _logit(getattr(mat, colour_attr).detach().clone()), torch.sigmoid, set_colour,
+                             LEARNING_RATES[name]))
+    if "roughness" in unknowns:
+        r = (mat.roughness.detach().clone() - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN)
+        out.append(_Variable("roughness", _logit(r), lambda u: ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * torch.sigmoid(u),
+                             lambda v: setattr(mat, "roughness", v), LEARNING_RATES["roughness"]))
+    if "sun" in unknowns:
+        sun = _directional(scene)
+        d = sun.direction.detach().clone()
+        out.append(_Variable("sun.direction", d / d.norm(), lambda u: u / u.norm(),
+                             lambda v: setattr(sun, "direction", v), LEARNING_RATES["sun.direction"]))
+        if fitted_colour:
+            notes.append("sun: only albedo x irradiance is seen in the images, so the irradiance stays at the given "
+                         f"{sun.irradiance.detach().tolist()} and the albedo carries the scale")
+        else:
+            out.append(_Variable("sun.irradiance", sun.irradiance.detach().clamp_min(1e-6).log().clone(), torch.exp,
+                                 lambda v: setattr(sun, "irradiance", v), LEARNING_RATES["sun.irradiance"]))
+    if "environment" in unknowns:
+        env = _environment(scene, s.environment_size)
+        out.append(_Variable("environment", env.radiance.log().clone(), torch.exp,
+                             lambda v: setattr(env, "radiance", v), LEARNING_RATES["environment"]))
+    for v in out:
+        v.u.requires_grad_(True)
+        v.lr *= s.learning_rate
+    return out, notes
+
+
+def total_variation(tex: torch.Tensor) -> torch.Tensor:
+    """Mean squared difference of neighbouring texels of an image [H, W, C] (its smoothness, the L_smooth of a
+    texture): (mean (T[i+1,j] - T[i,j])^2 + mean (T[i,j+1] - T[i,j])^2) / 2."""
+    return 0.5 * ((tex[1:] - tex[:-1]).square().mean() + (tex[:, 1:] - tex[:, :-1]).square().mean())
+
+
+def _objective(s: FitSettings, variables: list[_Variable]) -> Objective:
+    images = [v for v in variables if v.name in ("albedo_texture", "environment")]
+    photometric = PHOTOMETRIC[s.loss]
+    terms = {s.loss: (lambda img, target: photometric(img, target), 1.0)}
+    if s.ssim > 0:
+        terms["ssim"] = (lambda img, target: ssim_loss(img, target), s.ssim)
+    if s.smoothness > 0 and images:
+        terms["smoothness"] = (lambda img, target: sum(total_variation(v.value(v.u)) for v in images), s.smoothness)
+    return Objective(terms)
+
+
+def fingerprint(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], s: FitSettings) -> str:
+    """A digest of what a fit depends on (the target images, the meshes, cameras, poses and initial values, the
+    unknowns and every setting but `iterations` and `checkpoint_every`): a checkpoint resumes only a fit with
+    the same digest."""
+    h = hashlib.sha256()
+    h.update(targets.detach().contiguous().numpy().tobytes())
+    for name, t in sorted(scene.parameters().items()):
+        h.update(name.encode())
+        h.update(t.detach().double().contiguous().numpy().tobytes())
+    settings = {k: v for k, v in vars(s).items() if k not in ("iterations", "checkpoint_every")}
+    h.update(repr((sorted(unknowns), sorted(settings.items()))).encode())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path: Path, k: int, variables: list[_Variable], opt: torch.optim.Optimizer,
+                     history: list[dict], digest: str) -> None:
+    state = {"version": CHECKPOINT_VERSION, "iteration": k, "fingerprint": digest, "history": history,
+             "variables": {v.name: v.u.detach().clone() for v in variables}, "optimizer": opt.state_dict()}
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def _load_checkpoint(path: Path, digest: str, variables: list[_Variable]) -> dict:
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # a damaged file: say which, never a traceback from torch's unpickler
+        raise ValueError(f"resume: cannot read the checkpoint {str(path)!r} ({type(exc).__name__}: "
+                         f"{str(exc)[:200]})") from None
+    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"resume: {str(path)!r} is not a checkpoint of this version of invrender fit")
+    if state["fingerprint"] != digest:
+        raise ValueError(f"resume: the checkpoint {str(path)!r} belongs to a fit with other inputs or settings "
+                         "(images, mesh, cameras, lights, unknowns, spp, loss, ...); resume with the same ones or "
+                         "write to another --out folder")
+    if set(state["variables"]) != {v.name for v in variables}:
+        raise ValueError(f"resume: the checkpoint {str(path)!r} holds {sorted(state['variables'])}")
+    return state
+
+
+def write_values(variables: list[_Variable], detach: bool = False) -> None:
+    """Write each variable's constrained value into the scene (detached: the fitted values, no graph)."""
+    for v in variables:
+        value = v.value(v.u)
+        v.write(value.detach().clone() if detach else value)
+
+
+def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: FitSettings | None = None,
+        out: str | Path | None = None, resume: bool = False, progress: bool = False,
+        on_checkpoint: Callable[[int, Scene], None] | None = None) -> FitResult:
+    """Fit `unknowns` (names from UNKNOWNS) of object 0's material and of the lights of `scene` to `targets`,
+    linear radiance images [H, W, 3] (one camera) or [B, H, W, 3] (one per camera of the scene), by Adam on the
+    objective of the module docstring. `scene` is changed in place: its material becomes the kind the unknowns
+    need (Microfacet with roughness, else Diffuse), its lights take the fitted values (an environment light is
+    added when 'environment' is fitted without one), detached once done.
+
+    out: the folder of checkpoint.pt (None: no checkpoints, no resume). resume: continue from OUT/checkpoint.pt
+    (refused when it belongs to other inputs or settings). progress: a tqdm bar with the loss. on_checkpoint(k,
+    scene): called before the first iteration and after each checkpoint with the iterations done and the scene
+    at its current values (progress images). Ctrl-C (KeyboardInterrupt) saves a checkpoint of the last
+    finished iteration and raises FitInterrupted carrying the partial result."""
+    from tqdm.auto import tqdm
+
+    s = settings or FitSettings()
+    s.check()
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene: expected an ir.Scene, got {type(scene).__name__}")
+    names = list(dict.fromkeys(unknowns))
+    if not names or any(n not in UNKNOWNS for n in names):
+        raise ValueError(f"unknowns: expected a non-empty subset of {list(UNKNOWNS)}, got {list(unknowns)!r}")
+    if "albedo" in names and "albedo_texture" in names:
+        raise ValueError("unknowns: give 'albedo' (one colour) or 'albedo_texture' (a texture), not both")
+    targets = _check_targets(scene, targets)
+    digest = fingerprint(scene, targets, names, s)
+    variables, notes = _variables(scene, names, s)
+    opt = torch.optim.Adam([{"params": [v.u], "lr": v.lr, "name": v.name} for v in variables])
+    objective = _objective(s, variables)
+    decay = Cosine(1.0, LR_FINAL, max(s.iterations, 1))
+    start = 0
+    path = Path(out) / CHECKPOINT if out is not None else None
+    if resume:
+        if path is None:
+            raise ValueError("resume: needs the output folder that holds the checkpoint (out)")
+        if path.is_file():
+            state = _load_checkpoint(path, digest, variables)
+            with torch.no_grad():
+                for v in variables:
+                    v.u.copy_(state["variables"][v.name])
+            opt.load_state_dict(state["optimizer"])
+            objective.history = list(state["history"])
+            start = int(state["iteration"])
+        else:
+            notes.append(f"resume: no checkpoint in {str(path.parent)!r}, started from the beginning")
+    clock = time.perf_counter()
+    k = start
+    if on_checkpoint is not None:
+        write_values(variables, detach=True)
+        on_checkpoint(k, scene)
+    bar = tqdm(total=s.iterations, initial=start, desc="fit", disable=not progress, leave=False)
+    try:
+        while k < s.iterations:
+            for group, v in zip(opt.param_groups, variables):  # Adam's step length on a cosine to a tenth
+                group["lr"] = v.lr * decay(k)
+            write_values(variables)
+            img = render(scene, spp=s.spp, seed=s.seed + k)
+            loss = objective(k, img, targets)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            k += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{objective.history[-1]['total']:.3e}")
+            if path is not None and s.checkpoint_every and (k % s.checkpoint_every == 0 or k == s.iterations):
+                _save_checkpoint(path, k, variables, opt, objective.history, digest)
+                if on_checkpoint is not None:
+                    write_values(variables, detach=True)
+                    on_checkpoint(k, scene)
+    except KeyboardInterrupt:
+        del objective.history[k:]  # an iteration cut short leaves no record
+        if path is not None:
+            _save_checkpoint(path, k, variables, opt, objective.history, digest)
+        write_values(variables, detach=True)
+        raise FitInterrupted(FitResult(scene, objective.history, k, True, notes,
+                                       time.perf_counter() - clock)) from None
+    finally:
+        bar.close()
+    write_values(variables, detach=True)
+    return FitResult(scene, objective.history, k, False, notes, time.perf_counter() - clock)
+
+
+def _check_targets(scene: Scene, targets: torch.Tensor) -> torch.Tensor:
+    if not isinstance(targets, torch.Tensor):
+        raise ValueError(f"targets: expected a tensor of images, got {type(targets).__name__}")
+    cam = scene.cameras[0]
+    B = len(scene.cameras) if scene.batched else 1
+    want = (B, cam.height, cam.width, 3) if scene.batched else (cam.height, cam.width, 3)
+    if tuple(targets.shape) != want:
+        raise ValueError(f"targets: expected images {list(want)} (one per camera, the cameras' size), got "
+                         f"{list(targets.shape)}")
+    if not bool(torch.isfinite(targets).all()):
+        raise ValueError("targets: contain NaN or infinite values")
+    return targets.detach().float()
