@@ -1,4 +1,4 @@
-"""The `invrender` command: demo, render, gradcheck, pose, fit, inspect. Each writes its results into --out."""
+"""The `invrender` command: demo, render, gradcheck, pose, fit, reconstruct, inspect; each writes into --out."""
 
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ from .scenefiles import load_scene
 from .tasks.demo import add_demo_arguments, run_demo
 from .tasks.fit_cli import add_fit_arguments, run_fit
 from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, run_pose, warnings_on_one_line
+from .tasks.reconstruct_cli import add_reconstruct_arguments, run_reconstruct
 
 BUILTIN = {"sphere": sphere_on_backdrop, "satellite": satellite_on_backdrop}
 
@@ -201,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit materials, textures and lights of a known object to images (Adam)")
     add_fit_arguments(p)
     p.set_defaults(func=run_fit)
+    p = sub.add_parser("reconstruct", help="an object's surface and albedo from images by known cameras (Large Steps)")
+    add_reconstruct_arguments(p)
+    p.set_defaults(func=run_reconstruct)
     p = sub.add_parser("inspect", help="what a mesh holds (parts, open / closed, duplicate and coplanar faces, "
                        "self-intersections), what cleaning changes, and the edges that carry boundary terms")
     add_inspect_arguments(p)

@@ -25,7 +25,6 @@ iteration k always renders with seed + k, gives the result of an uninterrupted r
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -34,18 +33,16 @@ from pathlib import Path
 
 import torch
 
-from ..imageio_utils import atomic_write
 from ..losses import Cosine, Objective, huber, l1, l2, ssim_loss
 from ..render.render import render
 from ..scene.light import DirectionalLight, EnvironmentLight
 from ..scene.material import Diffuse, Microfacet
 from ..scene.scene import Scene
+from .checkpoints import CHECKPOINT, digest, load_checkpoint, save_checkpoint
 
 UNKNOWNS = ("albedo", "albedo_texture", "roughness", "sun", "environment")
 PHOTOMETRIC = {"l1": l1, "l2": l2, "huber": huber}
 ROUGHNESS_MIN = 0.02  # the smallest roughness fitted: alpha = 4e-4, a near-mirror the samples still resolve
-CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_VERSION = 1
 LR_FINAL = 0.1  # the learning rates fall on a half cosine to this fraction at the last iteration
 LEARNING_RATES = {"albedo": 0.05, "albedo_texture": 0.1, "roughness": 0.05, "sun.direction": 0.02,
                   "sun.irradiance": 0.05, "environment": 0.05}
@@ -221,41 +218,17 @@ def _objective(s: FitSettings, variables: list[_Variable]) -> Objective:
 
 
 def fingerprint(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], s: FitSettings) -> str:
-    """A digest of what a fit depends on (the target images, the meshes, cameras, poses and initial values, the
-    unknowns and every setting but `iterations` and `checkpoint_every`): a checkpoint resumes only a fit with
-    the same digest."""
-    h = hashlib.sha256()
-    h.update(targets.detach().contiguous().numpy().tobytes())
-    for name, t in sorted(scene.parameters().items()):
-        h.update(name.encode())
-        h.update(t.detach().double().contiguous().numpy().tobytes())
+    """The digest (tasks/checkpoints.py) of what a fit depends on: the target images, the meshes, cameras, poses
+    and initial values, the unknowns and every setting but `iterations` and `checkpoint_every`."""
     settings = {k: v for k, v in vars(s).items() if k not in ("iterations", "checkpoint_every")}
-    h.update(repr((sorted(unknowns), sorted(settings.items()))).encode())
-    return h.hexdigest()
+    return digest([("targets", targets), *sorted(scene.parameters().items())],
+                  {**settings, "unknowns": sorted(unknowns)})
 
 
-def _save_checkpoint(path: Path, k: int, variables: list[_Variable], opt: torch.optim.Optimizer,
-                     history: list[dict], digest: str) -> None:
-    state = {"version": CHECKPOINT_VERSION, "iteration": k, "fingerprint": digest, "history": history,
-             "variables": {v.name: v.u.detach().clone() for v in variables}, "optimizer": opt.state_dict()}
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
-
-
-def _load_checkpoint(path: Path, digest: str, variables: list[_Variable]) -> dict:
-    try:
-        state = torch.load(path, weights_only=True)
-    except Exception as exc:  # a damaged file: say which, never a traceback from torch's unpickler
-        raise ValueError(f"resume: cannot read the checkpoint {str(path)!r} ({type(exc).__name__}: "
-                         f"{str(exc)[:200]})") from None
-    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"resume: {str(path)!r} is not a checkpoint of this version of invrender fit")
-    if state["fingerprint"] != digest:
-        raise ValueError(f"resume: the checkpoint {str(path)!r} belongs to a fit with other inputs or settings "
-                         "(images, mesh, cameras, lights, unknowns, spp, loss, ...); resume with the same ones or "
-                         "write to another --out folder")
-    if set(state["variables"]) != {v.name for v in variables}:
-        raise ValueError(f"resume: the checkpoint {str(path)!r} holds {sorted(state['variables'])}")
-    return state
+def _save(path: Path, k: int, variables: list[_Variable], opt: torch.optim.Optimizer, history: list[dict],
+          run_digest: str) -> None:
+    save_checkpoint(path, {"iteration": k, "history": history, "optimizer": opt.state_dict(),
+                           "variables": {v.name: v.u.detach().clone() for v in variables}}, run_digest)
 
 
 def write_values(variables: list[_Variable], detach: bool = False) -> None:
@@ -291,7 +264,7 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
     if "albedo" in names and "albedo_texture" in names:
         raise ValueError("unknowns: give 'albedo' (one colour) or 'albedo_texture' (a texture), not both")
     targets = _check_targets(scene, targets)
-    digest = fingerprint(scene, targets, names, s)
+    run_digest = fingerprint(scene, targets, names, s)
     variables, notes = _variables(scene, names, s)
     opt = torch.optim.Adam([{"params": [v.u], "lr": v.lr, "name": v.name} for v in variables])
     objective = _objective(s, variables)
@@ -302,7 +275,9 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
         if path is None:
             raise ValueError("resume: needs the output folder that holds the checkpoint (out)")
         if path.is_file():
-            state = _load_checkpoint(path, digest, variables)
+            state = load_checkpoint(path, run_digest, "fit")
+            if set(state["variables"]) != {v.name for v in variables}:
+                raise ValueError(f"resume: the checkpoint {str(path)!r} holds {sorted(state['variables'])}")
             with torch.no_grad():
                 for v in variables:
                     v.u.copy_(state["variables"][v.name])
@@ -331,14 +306,14 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
             bar.update(1)
             bar.set_postfix(loss=f"{objective.history[-1]['total']:.3e}")
             if path is not None and s.checkpoint_every and (k % s.checkpoint_every == 0 or k == s.iterations):
-                _save_checkpoint(path, k, variables, opt, objective.history, digest)
+                _save(path, k, variables, opt, objective.history, run_digest)
                 if on_checkpoint is not None:
                     write_values(variables, detach=True)
                     on_checkpoint(k, scene)
     except KeyboardInterrupt:
         del objective.history[k:]  # an iteration cut short leaves no record
         if path is not None:
-            _save_checkpoint(path, k, variables, opt, objective.history, digest)
+            _save(path, k, variables, opt, objective.history, run_digest)
         write_values(variables, detach=True)
         raise FitInterrupted(FitResult(scene, objective.history, k, True, notes,
                                        time.perf_counter() - clock)) from None

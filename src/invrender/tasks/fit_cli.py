@@ -16,8 +16,6 @@ stops after saving the checkpoint and a partial result; `--resume` continues fro
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
 from pathlib import Path
 
@@ -32,7 +30,8 @@ from ..scene.material import Diffuse, Microfacet
 from ..scene.mesh import load_mesh
 from ..scene.pose import Pose
 from ..scene.scene import Object, Scene
-from .fit import CHECKPOINT, PHOTOMETRIC, UNKNOWNS, FitInterrupted, FitResult, FitSettings, fit
+from .checkpoints import CHECKPOINT, sigterm_as_interrupt
+from .fit import PHOTOMETRIC, UNKNOWNS, FitInterrupted, FitResult, FitSettings, fit
 from .pose_cli import parse_albedo
 
 IMAGE_TYPES = (".png", ".jpg", ".jpeg", ".exr", ".npy")
@@ -83,6 +82,31 @@ def _images(folder: str | Path) -> list[Path]:
     return files
 
 
+def read_views(folder: str | Path, cameras: list[Camera]) -> torch.Tensor:
+    """The images of `folder` in name order, one per camera, as linear radiance [B, H, W, 3]; a count or a size
+    that does not match the cameras raises ValueError naming --images."""
+    files = _images(folder)
+    if len(files) != len(cameras):
+        raise ValueError(f"images: {len(files)} images in {str(folder)!r} but {len(cameras)} cameras; give one "
+                         "image per camera (images are taken in name order)")
+    targets = []
+    for f, cam in zip(files, cameras):
+        try:
+            img = read_image(f)
+        except ValueError as exc:
+            raise ValueError(f"images: {exc}") from None
+        if tuple(img.shape[:2]) != (cam.height, cam.width):
+            raise ValueError(f"images: {f.name} is {img.shape[1]}x{img.shape[0]} pixels but its camera is "
+                             f"{cam.width}x{cam.height}")
+        targets.append(img)
+    return torch.stack(targets)
+
+
+def read_cameras(path: str | Path) -> list[Camera]:
+    cameras = Camera.load(path)
+    return cameras if isinstance(cameras, list) else [cameras]
+
+
 def load_fit_inputs(args: argparse.Namespace) -> tuple[Scene, torch.Tensor, list[str], FitSettings]:
     """The scene (object at --pose with --albedo, the lights, the cameras), the target images [B, H, W, 3] or
     [H, W, 3], the unknowns and the settings; every problem raises ValueError naming the option."""
@@ -97,27 +121,13 @@ def load_fit_inputs(args: argparse.Namespace) -> tuple[Scene, torch.Tensor, list
         mesh = load_mesh(args.mesh)
     except ValueError as exc:
         raise ValueError(f"mesh: {exc}") from None
-    cameras = Camera.load(args.cameras)
-    cameras = cameras if isinstance(cameras, list) else [cameras]
-    files = _images(args.images)
-    if len(files) != len(cameras):
-        raise ValueError(f"images: {len(files)} images in {args.images!r} but {len(cameras)} cameras in "
-                         f"{args.cameras!r}; give one image per camera (images are taken in name order)")
-    targets = []
-    for f, cam in zip(files, cameras):
-        try:
-            img = read_image(f)
-        except ValueError as exc:
-            raise ValueError(f"images: {exc}") from None
-        if tuple(img.shape[:2]) != (cam.height, cam.width):
-            raise ValueError(f"images: {f.name} is {img.shape[1]}x{img.shape[0]} pixels but its camera is "
-                             f"{cam.width}x{cam.height}")
-        targets.append(img)
+    cameras = read_cameras(args.cameras)
+    targets = read_views(args.images, cameras)
     pose = Pose.from_json(read_json(args.pose, "pose"), "pose") if args.pose else Pose()
     lights = parse_light(read_json(args.light, "light"), folder=Path(args.light).parent)
     obj = Object(mesh, Diffuse(parse_albedo(args.albedo)), pose)
     scene = Scene([obj], lights, cameras if len(cameras) > 1 else cameras[0])
-    return scene, torch.stack(targets) if len(targets) > 1 else targets[0], unknowns, settings
+    return scene, targets if len(cameras) > 1 else targets[0], unknowns, settings
 
 
 def _views(img: torch.Tensor) -> torch.Tensor:
@@ -140,8 +150,9 @@ def material_json(scene: Scene, texture_file: str | None) -> dict:
     return {"type": "diffuse", "albedo": value(mat.albedo)}
 
 
-def plot_losses(path: Path, history: list[dict]) -> Path:
-    """loss.png: every term of the objective (and the total) per iteration, log scale."""
+def plot_losses(path: Path, history: list[dict], title: str = "invrender fit") -> Path:
+    """loss.png: every term of the objective (and the total) per iteration, log scale; the Chamfer distance of
+    the records that have one on a second axis."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,9 +163,16 @@ def plot_losses(path: Path, history: list[dict]) -> Path:
     ax.semilogy(it, [max(h["total"], 1e-30) for h in history], label="total", lw=2)
     for name in (history[0]["terms"] if history else {}):
         ax.semilogy(it, [max(h["terms"][name], 1e-30) for h in history], label=name, lw=1)
-    ax.set(xlabel="iteration", ylabel="loss", title="invrender fit")
+    ax.set(xlabel="iteration", ylabel="loss", title=title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(loc="lower left")
+    marked = [h for h in history if "chamfer" in h]
+    if marked:  # a reconstruction with a reference: its Chamfer distance on a second axis
+        ax2 = ax.twinx()
+        ax2.semilogy([h["iteration"] for h in marked], [h["chamfer"] for h in marked], "o-", color="C3",
+                     label="Chamfer distance")
+        ax2.set_ylabel("Chamfer distance (scene units)")
+        ax2.legend(loc="upper right")
     fig.tight_layout()
     return save_figure(path, fig)
 
@@ -189,23 +207,6 @@ def write_outputs(out: Path, result: FitResult, targets: torch.Tensor, initial: 
         "notes": result.notes, "seconds": result.seconds,
         "loss": {"initial": history[0]["total"] if history else None,
                  "final": history[-1]["total"] if history else None}})
-
-
-@contextlib.contextmanager
-def sigterm_as_interrupt():
-    """Within: SIGTERM raises KeyboardInterrupt (so a killed run saves its checkpoint as Ctrl-C does)."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave SIGTERM alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def run_fit(args: argparse.Namespace) -> int:
