@@ -62,7 +62,8 @@ class FitSettings:
     iteration's render; seed: iteration k renders with seed + k; loss: the photometric term (l1, l2, huber) on
     linear radiance; ssim / smoothness: weights of 1 - SSIM and of the total variation of fitted textures;
     texture_size: T of a fitted albedo texture (T x T texels); environment_size: (h, w) of a fitted sky;
-    learning_rate: a factor on LEARNING_RATES; checkpoint_every: iterations between checkpoints (0: none)."""
+    learning_rate: a factor on LEARNING_RATES; checkpoint_every: iterations between checkpoints (0: none);
+    views: views rendered per iteration, a random subset drawn from seed + k (0: all)."""
 
     iterations: int = 200
     spp: int = 8
@@ -74,11 +75,12 @@ class FitSettings:
     environment_size: tuple[int, int] = (16, 32)
     learning_rate: float = 1.0
     checkpoint_every: int = 25
+    views: int = 0
 
     def check(self) -> None:
-        for name in ("iterations", "spp", "texture_size", "checkpoint_every", "seed"):
+        for name in ("iterations", "spp", "texture_size", "checkpoint_every", "seed", "views"):
             v = getattr(self, name)
-            low = 0 if name in ("checkpoint_every", "seed", "iterations") else 1
+            low = 0 if name in ("checkpoint_every", "seed", "iterations", "views") else 1
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
         if self.loss not in PHOTOMETRIC:
@@ -297,8 +299,9 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
             for group, v in zip(opt.param_groups, variables):  # Adam's step length on a cosine to a tenth
                 group["lr"] = v.lr * decay(k)
             write_values(variables)
-            img = render(scene, spp=s.spp, seed=s.seed + k)
-            loss = objective(k, img, targets)
+            view_scene, view_targets = _views_of(scene, targets, s, k)
+            img = render(view_scene, spp=s.spp, seed=s.seed + k)
+            loss = objective(k, img, view_targets)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -321,6 +324,16 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
         bar.close()
     write_values(variables, detach=True)
     return FitResult(scene, objective.history, k, False, notes, time.perf_counter() - clock)
+
+
+def _views_of(scene: Scene, targets: torch.Tensor, s: FitSettings, k: int) -> tuple[Scene, torch.Tensor]:
+    """The scene and targets of iteration k: all views, or `s.views` of them drawn from seed + k."""
+    B = len(scene.cameras)
+    if not scene.batched or s.views == 0 or s.views >= B or any(o.pose.batch_size for o in scene.objects):
+        return scene, targets
+    gen = torch.Generator().manual_seed(s.seed + k)
+    views = torch.randperm(B, generator=gen)[:s.views].sort().values.tolist()
+    return Scene(scene.objects, scene.lights, [scene.cameras[i] for i in views], check=False), targets[views]
 
 
 def _check_targets(scene: Scene, targets: torch.Tensor) -> torch.Tensor:

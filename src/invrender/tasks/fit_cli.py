@@ -59,6 +59,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--environment-size", default="16x32", help="rows x columns of a fitted sky (16x32)")
     parser.add_argument("--lr", type=float, default=1.0, help="a factor on every learning rate (default 1)")
     parser.add_argument("--checkpoint-every", type=int, default=25, help="iterations between checkpoints")
+    parser.add_argument("--views", type=int, default=0, help="views rendered per iteration (default 0: all)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -115,7 +116,8 @@ def load_fit_inputs(args: argparse.Namespace) -> tuple[Scene, torch.Tensor, list
     if not unknowns or bad:
         raise ValueError(f"fit: expected comma-separated unknowns from {', '.join(UNKNOWNS)}, got {args.fit!r}")
     settings = FitSettings(args.iterations, args.spp, args.seed, args.loss, args.ssim, args.smoothness,
-                           args.texture_size, _size(args.environment_size), args.lr, args.checkpoint_every)
+                           args.texture_size, _size(args.environment_size), args.lr, args.checkpoint_every,
+                           args.views)
     settings.check()
     try:
         mesh = load_mesh(args.mesh)

@@ -60,7 +60,8 @@ class ReconstructSettings:
     iteration (all when 0 or more than there are); spp: samples per pixel; seed: iteration k uses seed + k;
     loss: the photometric term; smoothness: the weight of the Laplacian term; lam: the Large Steps weight lambda;
     lr: Adam's step on u, as a fraction of the start's bounding radius; lr_albedo: Adam's step on the albedo's
-    logit; checkpoint_every: iterations between checkpoints (0: none)."""
+    logit; checkpoint_every: iterations between checkpoints (0: none); stage_lr: the factor on lr from one stage
+    to the next (finer surfaces take smaller steps)."""
 
     iterations: int = 600
     stages: int = 3
@@ -74,6 +75,7 @@ class ReconstructSettings:
     lr: float = 0.03
     lr_albedo: float = 0.05
     checkpoint_every: int = 50
+    stage_lr: float = 1.0
 
     def check(self) -> None:
         for name, low in (("iterations", 0), ("stages", 1), ("subdivisions", 0), ("views", 0), ("spp", 1),
@@ -87,11 +89,11 @@ class ReconstructSettings:
                              f"{8 - self.subdivisions} stages")
         if self.loss not in PHOTOMETRIC:
             raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
-        for name in ("smoothness", "lam", "lr", "lr_albedo"):
+        for name in ("smoothness", "lam", "lr", "lr_albedo", "stage_lr"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
-        for name in ("lam", "lr"):
+        for name in ("lam", "lr", "stage_lr"):
             if getattr(self, name) == 0:
                 raise ValueError(f"{name}: expected a value > 0, got 0")
 
@@ -306,7 +308,8 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
             end = stages[stage + 1].first if stage + 1 < len(stages) else s.iterations
             decay = Cosine(1.0, LR_FINAL, max(end - st.first, 1))(k - st.first)
             for group in opt.param_groups:
-                group["lr"] = (s.lr * radius if group["name"] == "u" else s.lr_albedo) * decay
+                step = s.lr * radius * s.stage_lr ** stage if group["name"] == "u" else s.lr_albedo
+                group["lr"] = step * decay
             gen = torch.Generator().manual_seed(s.seed + k)
             views = torch.randperm(len(cameras), generator=gen)[:n_views].sort().values.tolist()
             Vk = param.to_v(u)
