@@ -56,3 +56,23 @@ def test_bad_arguments_are_named():
     P = ir.optim.LaplacianParametrization(torch.tensor([[0, 1, 2]]), 3)
     with pytest.raises(ValueError, match=r"u: expected \[3, 3\]"):
         P.to_v(torch.zeros(4, 3))
+
+
+def test_uniform_adam_scales_every_coordinate_by_the_largest_second_moment():
+    from invrender.optim import UniformAdam
+
+    x = torch.zeros(2, requires_grad=True)
+    opt = UniformAdam([x], lr=0.1)
+    x.grad = torch.tensor([1.0, 0.01])
+    opt.step()
+    # Adam would step (-0.1, -0.1): each coordinate by its own scale; the uniform step keeps the ratio
+    assert torch.allclose(x.detach(), torch.tensor([-0.1, -0.001]), rtol=1e-5)
+    y = torch.tensor([3.0, -2.0], requires_grad=True)
+    opt = UniformAdam([y], lr=0.05)
+    for _ in range(300):  # a quadratic bowl: it converges
+        opt.zero_grad()
+        (y * y).sum().backward()
+        opt.step()
+    assert float(y.detach().abs().max()) < 0.05
+    with pytest.raises(ValueError, match="lr: expected"):
+        UniformAdam([y], lr=0.0)

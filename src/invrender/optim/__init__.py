@@ -4,7 +4,7 @@ scene parameters (scene_optimizer), and the Laplacian parametrisation of mesh ve
 
 from .gradient import scene_optimizer
 from .jacobian_source import JacobianEstimate, JacobianSource
-from .large_steps import LaplacianParametrization
+from .large_steps import LaplacianParametrization, UniformAdam
 from .levels import solve_coarse_to_fine
 from .lm import SolveResult, levenberg_marquardt
 from .manifold import Manifold, pose_manifold, vector_manifold
@@ -13,4 +13,4 @@ from .robust import cauchy, huber, mad_scale, robust_loss
 
 __all__ = ["JacobianEstimate", "JacobianSource", "LaplacianParametrization", "LeastSquaresProblem", "Manifold",
            "RenderedProblem", "SolveResult", "cauchy", "huber", "levenberg_marquardt", "mad_scale", "pose_manifold",
-           "robust_loss", "scene_optimizer", "solve_coarse_to_fine", "vector_manifold"]
+           "robust_loss", "scene_optimizer", "solve_coarse_to_fine", "UniformAdam", "vector_manifold"]

@@ -74,3 +74,43 @@ class LaplacianParametrization:
             got = list(u.shape) if isinstance(u, torch.Tensor) else type(u).__name__
             raise ValueError(f"u: expected [{self.M.shape[0]}, 3], got {got}")
         return _Solve.apply(u, self._factor)
+
+
+class UniformAdam(torch.optim.Optimizer):
+    """Adam with one second-moment scale per tensor (Nicolet et al. 2021, section 5): the update of u is
+
+        m <- b1 m + (1 - b1) g,   s <- b2 s + (1 - b2) g^2,   u <- u - lr m_hat / (sqrt(max s_hat) + eps),
+
+    the hats Adam's bias corrections. Plain Adam divides each coordinate by its own sqrt(s), which makes every
+    vertex of the parametrisation step about lr whatever its gradient, and so re-injects the high frequencies
+    (and the Monte Carlo noise of weakly observed vertices) that u = (I + lambda L) v exists to damp; dividing
+    by the largest keeps the step a smooth field over the surface."""
+
+    def __init__(self, params, lr: float = 1e-2, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        if not lr > 0:
+            raise ValueError(f"lr: expected a learning rate > 0, got {lr!r}")
+        if not (0 <= betas[0] < 1 and 0 <= betas[1] < 1):
+            raise ValueError(f"betas: expected two values in [0, 1), got {betas!r}")
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        loss = None if closure is None else closure()
+        for group in self.param_groups:
+            b1, b2 = group["betas"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                state = self.state[p]
+                if not state:
+                    state["step"] = torch.zeros(())
+                    state["m"] = torch.zeros_like(p)
+                    state["s"] = torch.zeros_like(p)
+                state["step"] += 1
+                k = float(state["step"])
+                state["m"].mul_(b1).add_(p.grad, alpha=1 - b1)
+                state["s"].mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+                m_hat = state["m"] / (1 - b1 ** k)
+                s_max = float(state["s"].max()) / (1 - b2 ** k)
+                p.sub_(group["lr"] * m_hat / (math.sqrt(s_max) + group["eps"]))
+        return loss

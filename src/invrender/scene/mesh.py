@@ -112,7 +112,7 @@ class Mesh:
             F, V = self.faces.shape[0], int(self.vertices.shape[0])
             same_position = _weld_groups(self.vertices.detach(), WELD_TOL)
             faces_w = _first_of_group(same_position)[self.faces]                  # welded vertex indices
-            _, same_face = torch.unique(faces_w.sort(1).values, dim=0, return_inverse=True)
+            same_face = _row_ids(faces_w.sort(1).values, V)
             first_copy = _first_of_group(same_face)
             collapsed = (faces_w[:, 0] == faces_w[:, 1]) | (faces_w[:, 1] == faces_w[:, 2]) | (
                 faces_w[:, 2] == faces_w[:, 0])                                 # two corners at one point
@@ -277,3 +277,13 @@ def _part(m, T: np.ndarray) -> dict:
         normals = np.asarray(vn, dtype=np.float64) @ np.linalg.inv(T[:3, :3])
     return {"vertices": v, "faces": f, "uv": None if uv is None else np.asarray(uv, dtype=np.float64),
             "normals": normals}
+
+
+def _row_ids(rows: torch.Tensor, base: int) -> torch.Tensor:
+    """int64 [N]: equal rows of rows [N, 3] (entries in [0, base)) get equal ids, in the order of
+    torch.unique(rows, dim=0, return_inverse=True), by a 1-D unique of the code (a base + b) base + c (unique
+    over rows compares them one pair at a time in a Python-speed loop: 90 ms for 20k faces)."""
+    if base ** 3 >= 2 ** 63:
+        return torch.unique(rows, dim=0, return_inverse=True)[1]
+    code = (rows[:, 0] * base + rows[:, 1]) * base + rows[:, 2]
+    return torch.unique(code, return_inverse=True)[1]

@@ -8,7 +8,8 @@ extrinsics under known lights, is recovered by minimising
 over the vertices V and the albedo a = sigmoid(u_a) (the combined objective of DESIGN; R the direct integrator
 with its boundary terms, so the silhouettes and shadows move the surface; S_k a random subset of the views at
 iteration k; L the uniform Laplacian). The vertices are optimised in the Large Steps parametrisation
-u = (I + lambda L) V (Nicolet et al. 2021, optim/large_steps.py) by Adam, coarse to fine: `stages` stages, each
+u = (I + lambda L) V (Nicolet et al. 2021, optim/large_steps.py) by their uniform Adam (one second-moment scale
+per tensor, so that the step stays a smooth field), coarse to fine: `stages` stages, each
 rendering at half the resolution of the next (the last at the images' own) and, from the default sphere, each
 after the first starting from the previous stage's surface with every edge split (optim/remesh.py: four times the
 faces, still closed and manifold).
@@ -31,7 +32,7 @@ import torch
 from ..diagnostics.chamfer import chamfer_distance
 from ..losses import Cosine, Objective, huber, l1, l2, uniform_laplacian
 from ..models.primitives import icosphere_part
-from ..optim.large_steps import LaplacianParametrization
+from ..optim.large_steps import LaplacianParametrization, UniformAdam
 from ..optim.remesh import subdivide
 from ..render.render import render
 from ..scene.camera import Camera
@@ -72,10 +73,10 @@ class ReconstructSettings:
     loss: str = "l1"
     smoothness: float = 0.0
     lam: float = 19.0
-    lr: float = 0.03
+    lr: float = 0.3
     lr_albedo: float = 0.05
     checkpoint_every: int = 50
-    stage_lr: float = 1.0
+    stage_lr: float = 0.5
 
     def check(self) -> None:
         for name, low in (("iterations", 0), ("stages", 1), ("subdivisions", 0), ("views", 0), ("spp", 1),
@@ -252,7 +253,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
         groups = [{"params": [u], "lr": s.lr * radius, "name": "u"}]
         if fit_albedo:
             groups.append({"params": [a], "lr": s.lr_albedo, "name": "albedo"})
-        return param, u, a, torch.optim.Adam(groups)
+        return param, u, a, UniformAdam(groups)
 
     k, stage = 0, 0
     path = Path(out) / CHECKPOINT if out is not None else None
@@ -281,7 +282,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
     def checkpoint(notify: bool = True) -> None:
         if reference is not None and objective.history:
             with torch.no_grad():
-                objective.history[-1]["chamfer"] = chamfer_distance(param.to_v(u), F, *reference, 20_000)["chamfer"]
+                objective.history[-1]["chamfer"] = chamfer_distance(param.to_v(u), F, *reference, 100_000)["chamfer"]
         if path is not None:
             with torch.no_grad():
                 save_checkpoint(path, {"iteration": k, "stage": stage, "vertices": param.to_v(u).detach().clone(),
@@ -291,6 +292,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
             on_checkpoint(k, result())
 
     clock = time.perf_counter()
+    mesh = None
     if on_checkpoint is not None:
         on_checkpoint(k, result())
     bar = tqdm(total=s.iterations, initial=k, desc="reconstruct", disable=not progress, leave=False)
@@ -304,6 +306,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
                 if from_sphere:
                     V, F = subdivide(V, F)
                 param, u, a, opt = begin_stage(V, F)
+                mesh = None
             st = stages[stage]
             end = stages[stage + 1].first if stage + 1 < len(stages) else s.iterations
             decay = Cosine(1.0, LR_FINAL, max(end - st.first, 1))(k - st.first)
@@ -313,7 +316,9 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
             gen = torch.Generator().manual_seed(s.seed + k)
             views = torch.randperm(len(cameras), generator=gen)[:n_views].sort().values.tolist()
             Vk = param.to_v(u)
-            mesh = Mesh(Vk, F, shading="smooth")
+            if mesh is None:  # one Mesh per stage: its edge topology is built once
+                mesh = Mesh(Vk, F, shading="smooth")
+            mesh.vertices = Vk
             scene = Scene([Object(mesh, Diffuse(torch.sigmoid(a)))], list(lights), [st.cameras[i] for i in views],
                           check=False)
             img = render(scene, spp=s.spp, seed=s.seed + k, clean=False)
