@@ -98,7 +98,7 @@ def run_reconstruction(cams, targets, V, F, settings: ReconstructSettings, bound
     finally:
         rec.render = original
     diag = float((V.max(0).values - V.min(0).values).norm())
-    c = chamfer_distance(res.vertices, res.faces, V, F)
+    c = chamfer_distance(res.vertices, res.faces, V, F, 1_000_000)
     row = {"seconds": seconds, "iterations": res.iterations, "faces": int(res.faces.shape[0]),
            "chamfer": c["chamfer"], "relative": c["chamfer"] / diag, "albedo": res.albedo.tolist(),
            "final_loss": res.history[-1]["total"]}

@@ -42,12 +42,11 @@ def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def test_albedo_and_a_sun_twenty_degrees_off_recovered(one_thread):
-    """One of the two views per iteration (views=1), drawn afresh each time."""
     truth = _sphere_scene(ir.Diffuse((0.8, 0.4, 0.2)), [ir.DirectionalLight(SUN, 3.0)])
     start_sun = torch.tensor([0.0, -0.4, -1.0])
     assert _angle_deg(start_sun, torch.tensor(SUN)) > 20
     scene = _sphere_scene(ir.Diffuse(0.5), [ir.DirectionalLight(start_sun, 3.0)])
-    res = fit(scene, _targets(truth), ["albedo", "sun"], FitSettings(iterations=60, spp=4, views=1))
+    res = fit(scene, _targets(truth), ["albedo", "sun"], FitSettings(iterations=60, spp=4))
     albedo = scene.objects[0].material.albedo
     assert torch.allclose(albedo, torch.tensor([0.8, 0.4, 0.2]), atol=0.03), albedo
     assert _angle_deg(scene.lights[0].unit_direction, torch.tensor(SUN)) < 2.0

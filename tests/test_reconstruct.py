@@ -84,7 +84,7 @@ def test_an_ellipsoid_recovered_from_the_sphere(one_thread):
     V, F = _ellipsoid()
     V0, F0 = initial_sphere(cams, 2)
     start = chamfer_distance(V0, F0, V, F, 20_000)["chamfer"]
-    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3)
+    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3, stage_lr=1.0)
     res = reconstruct(cams, _targets(cams), LIGHTS, settings)
     assert res.faces.shape[0] == 4 * F0.shape[0]  # one remeshing between the two stages
     end = chamfer_distance(res.vertices, res.faces, V, F, 20_000)["chamfer"]

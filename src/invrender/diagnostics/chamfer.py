@@ -28,7 +28,7 @@ def sample_surface(vertices: torch.Tensor, faces: torch.Tensor, n: int, seed: in
 
 
 def chamfer_distance(vertices_a: torch.Tensor, faces_a: torch.Tensor, vertices_b: torch.Tensor,
-                     faces_b: torch.Tensor, points: int = 1_000_000, seed: int = 0) -> dict:
+                     faces_b: torch.Tensor, points: int = 50_000, seed: int = 0) -> dict:
     """{"chamfer": d_C, "a_to_b", "b_to_a": the two directed means} of the module docstring, from `points`
     samples per surface."""
     from scipy.spatial import cKDTree

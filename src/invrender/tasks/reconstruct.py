@@ -282,7 +282,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
     def checkpoint(notify: bool = True) -> None:
         if reference is not None and objective.history:
             with torch.no_grad():
-                objective.history[-1]["chamfer"] = chamfer_distance(param.to_v(u), F, *reference, 100_000)["chamfer"]
+                objective.history[-1]["chamfer"] = chamfer_distance(param.to_v(u), F, *reference, 20_000)["chamfer"]
         if path is not None:
             with torch.no_grad():
                 save_checkpoint(path, {"iteration": k, "stage": stage, "vertices": param.to_v(u).detach().clone(),
