@@ -37,12 +37,11 @@ import torch
 import invrender as ir
 from bench_gradients_cad import git_state, machine
 from invrender.diagnostics.chamfer import chamfer_distance
-from invrender.imageio_utils import read_image, write_json, write_png
+from invrender.imageio_utils import read_image, write_json, write_ply, write_png
 from invrender.scene.pose import so3_exp
 from invrender.tasks.fit import FitSettings, fit
 from invrender.tasks.fit_cli import plot_losses
 from invrender.tasks.reconstruct import ReconstructSettings, reconstruct
-from invrender.tasks.reconstruct_cli import write_ply
 
 ROOT = Path(__file__).resolve().parent
 DATA = ROOT.parent.parent / "shared" / "data" / "objects"

@@ -279,3 +279,17 @@ def save_figure(path: str | Path, fig, dpi: int = 90) -> Path:
         return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
     finally:
         plt.close(fig)
+
+
+def write_checkpoint(path: str | Path, state: dict) -> Path:
+    """Write a dict of tensors and plain values with torch.save, atomically (a run killed while writing leaves
+    the previous file)."""
+    return atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def write_ply(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor) -> Path:
+    """Write a triangle mesh (vertices [V, 3], faces [F, 3]) as binary PLY, atomically."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices.detach().double().cpu().numpy(), faces.cpu().numpy(), process=False)
+    return atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))

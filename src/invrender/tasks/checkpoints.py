@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from ..imageio_utils import atomic_write
+from ..imageio_utils import write_checkpoint
 
 CHECKPOINT = "checkpoint.pt"
 VERSION = 1
@@ -37,7 +37,7 @@ def digest(tensors: Iterable[tuple[str, torch.Tensor]], settings: dict) -> str:
 def save_checkpoint(path: str | Path, state: dict, run_digest: str) -> Path:
     """Write `state` (tensors, numbers, strings, lists and dicts of them) to `path` atomically."""
     full = {**state, "version": VERSION, "fingerprint": run_digest}
-    return atomic_write(path, lambda tmp: torch.save(full, tmp))
+    return write_checkpoint(path, full)
 
 
 def load_checkpoint(path: str | Path, run_digest: str, command: str) -> dict:
@@ -71,3 +71,13 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def output_folder(out: str | Path, resume: bool, command: str) -> Path:
+    """The output folder of a run; one that holds an earlier run's checkpoint is refused unless `resume`, so
+    that nothing there is overwritten."""
+    p = Path(out)
+    if (p / CHECKPOINT).is_file() and not resume:
+        raise ValueError(f"out: {str(p)!r} holds the checkpoint of an earlier {command} run; pass --resume to "
+                         "continue it, or give another folder (nothing there is overwritten)")
+    return p

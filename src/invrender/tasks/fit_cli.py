@@ -16,7 +16,6 @@ stops after saving the checkpoint and a partial result; `--resume` continues fro
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import torch
@@ -30,7 +29,7 @@ from ..scene.material import Diffuse, Microfacet
 from ..scene.mesh import load_mesh
 from ..scene.pose import Pose
 from ..scene.scene import Object, Scene
-from .checkpoints import CHECKPOINT, sigterm_as_interrupt
+from .checkpoints import output_folder, sigterm_as_interrupt
 from .fit import PHOTOMETRIC, UNKNOWNS, FitInterrupted, FitResult, FitSettings, fit
 from .pose_cli import parse_albedo
 
@@ -214,10 +213,7 @@ def write_outputs(out: Path, result: FitResult, targets: torch.Tensor, initial: 
 def run_fit(args: argparse.Namespace) -> int:
     """Run `invrender fit` with parsed `args`: 0 when done, EXIT_INTERRUPTED after Ctrl-C or SIGTERM (the
     checkpoint and a partial result saved). Bad inputs raise ValueError naming the option."""
-    out = Path(args.out)
-    if (out / CHECKPOINT).is_file() and not args.resume:
-        raise ValueError(f"out: {str(out)!r} holds the checkpoint of an earlier fit; pass --resume to continue it, "
-                         "or give another folder (nothing there is overwritten)")
+    out = output_folder(args.out, args.resume, "fit")
     scene, targets, unknowns, settings = load_fit_inputs(args)
     check_render_memory(scene, settings.spp)
     renders: list[torch.Tensor] = []  # view 0..B-1 at the start of this run, then at each checkpoint
@@ -243,14 +239,3 @@ def run_fit(args: argparse.Namespace) -> int:
         for note in result.notes:
             print(f"note: {note}")
     return EXIT_INTERRUPTED if interrupted else 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m invrender.tasks.fit_cli ...`: the same as `invrender fit ...`."""
-    from ..cli import main as cli_main
-
-    return cli_main(["fit", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -20,14 +20,14 @@ from pathlib import Path
 import torch
 
 from ..diagnostics.chamfer import chamfer_distance
-from ..imageio_utils import atomic_write, write_json, write_png
+from ..imageio_utils import write_json, write_ply, write_png
 from ..render.render import render
 from ..scene.checks import read_json
 from ..scene.light import parse_light
 from ..scene.material import Diffuse
 from ..scene.mesh import load_mesh
 from ..scene.scene import Object, Scene
-from .checkpoints import CHECKPOINT, sigterm_as_interrupt
+from .checkpoints import output_folder, sigterm_as_interrupt
 from .fit_cli import EXIT_INTERRUPTED, plot_losses, read_cameras, read_views
 from .pose_cli import parse_albedo
 from .reconstruct import PHOTOMETRIC, ReconstructInterrupted, ReconstructResult, ReconstructSettings, reconstruct
@@ -71,14 +71,6 @@ def _mesh_arrays(path: str, name: str) -> tuple[torch.Tensor, torch.Tensor]:
     return mesh.vertices.detach().float(), mesh.faces.long()
 
 
-def write_ply(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor) -> Path:
-    """A triangle mesh as binary PLY, atomically."""
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices.detach().double().numpy(), faces.numpy(), process=False)
-    return atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
-
-
 def _render(result: ReconstructResult, lights: list, cameras: list) -> torch.Tensor:
     scene = Scene([Object(result.mesh, Diffuse(result.albedo))], list(lights), cameras, check=False)
     with torch.no_grad():
@@ -88,10 +80,7 @@ def _render(result: ReconstructResult, lights: list, cameras: list) -> torch.Ten
 def run_reconstruct(args: argparse.Namespace) -> int:
     """Run `invrender reconstruct` with parsed `args`: 0 when done, EXIT_INTERRUPTED after Ctrl-C or SIGTERM (the
     checkpoint and a partial result saved). Bad inputs raise ValueError naming the option."""
-    out = Path(args.out)
-    if (out / CHECKPOINT).is_file() and not args.resume:
-        raise ValueError(f"out: {str(out)!r} holds the checkpoint of an earlier run; pass --resume to continue it, "
-                         "or give another folder (nothing there is overwritten)")
+    out = output_folder(args.out, args.resume, "reconstruct")
     settings = ReconstructSettings(args.iterations, args.stages, args.subdivisions, args.views, args.spp, args.seed,
                                    args.loss, args.smoothness, args.lam, args.lr,
                                    checkpoint_every=args.checkpoint_every)
