@@ -120,11 +120,6 @@ class _Variable:
     lr: float
 
 
-def _logit(p: torch.Tensor) -> torch.Tensor:
-    p = p.clamp(1e-3, 1 - 1e-3)
-    return torch.log(p) - torch.log1p(-p)
-
-
 def _directional(scene: Scene) -> DirectionalLight:
     light = next((lt for lt in scene.lights if isinstance(lt, DirectionalLight)), None)
     if light is None:
@@ -175,11 +170,12 @@ def _variables(scene: Scene, unknowns: Sequence[str], s: FitSettings) -> tuple[l
 
     if fitted_colour:
         name = "albedo_texture" if "albedo_texture" in unknowns else "albedo"
-        out.append(_Variable(name, _logit(getattr(mat, colour_attr).detach().clone()), torch.sigmoid, set_colour,
+        out.append(_Variable(name, torch.logit(getattr(mat, colour_attr).detach(), eps=1e-3), torch.sigmoid, set_colour,
                              LEARNING_RATES[name]))
     if "roughness" in unknowns:
         r = (mat.roughness.detach().clone() - ROUGHNESS_MIN) / (1 - ROUGHNESS_MIN)
-        out.append(_Variable("roughness", _logit(r), lambda u: ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * torch.sigmoid(u),
+        out.append(_Variable("roughness", torch.logit(r, eps=1e-3),
+                             lambda u: ROUGHNESS_MIN + (1 - ROUGHNESS_MIN) * torch.sigmoid(u),
                              lambda v: setattr(mat, "roughness", v), LEARNING_RATES["roughness"]))
     if "sun" in unknowns:
         sun = _directional(scene)

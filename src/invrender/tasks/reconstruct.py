@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 from ..diagnostics.chamfer import chamfer_distance
-from ..losses import Cosine, Objective, huber, l1, l2, uniform_laplacian
+from ..losses import Cosine, Objective, uniform_laplacian
 from ..models.primitives import icosphere_part
 from ..optim.large_steps import LaplacianParametrization, UniformAdam
 from ..optim.remesh import subdivide
@@ -40,9 +40,8 @@ from ..scene.material import Diffuse
 from ..scene.mesh import Mesh
 from ..scene.scene import Object, Scene
 from .checkpoints import CHECKPOINT, digest, load_checkpoint, save_checkpoint
+from .fit import LR_FINAL, PHOTOMETRIC  # the same loss choices and decay of the step, by the end of each stage
 
-PHOTOMETRIC = {"l1": l1, "l2": l2, "huber": huber}
-LR_FINAL = 0.1  # the learning rates fall on a half cosine to this fraction by the end of each stage
 MIN_SIZE = 32  # pixels: the coarsest stage renders at least this many a side
 
 
@@ -239,7 +238,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
     from_sphere = init is None
     V, F = initial_sphere(cameras, s.subdivisions) if from_sphere else (init[0].detach().float(), init[1].long())
     radius = float((V - V.mean(0)).norm(dim=1).max())
-    albedo_u = (torch.logit(albedo.detach().float().clamp(1e-3, 1 - 1e-3)) if albedo is not None
+    albedo_u = (torch.logit(albedo.detach().float(), eps=1e-3) if albedo is not None
                 else torch.zeros(3))
     fit_albedo = albedo is None
     stages = _stages(cameras, targets, s)
