@@ -191,13 +191,7 @@ def test_path_replay_gradients_of_a_textured_sky_and_a_microfacet_material():
     assert torch.allclose(grad_all[row, col].sum(), fd, rtol=0.01), (grad_all[row, col], fd)
 
 
-def test_path_tracer_refuses_gradients_it_does_not_estimate():
-    scene = corner()
-    scene.objects[3].pose.translation.requires_grad_(True)
-    with pytest.raises(ValueError, match="objects.3.pose.translation"):
-        ir.render(scene, integrator="path", spp=1)
-    with torch.no_grad():
-        assert ir.render(scene, integrator="path", spp=1).shape == (24, 24, 3)
+def test_path_tracer_checks_its_arguments():
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="max_depth"):
             ir.render(corner(), integrator="path", spp=1, max_depth=bad)
@@ -205,6 +199,145 @@ def test_path_tracer_refuses_gradients_it_does_not_estimate():
         ir.render(corner(), integrator="path", spp=1, rr_depth=0)
     with pytest.raises(ValueError, match="out"):
         gradcheck(corner(), "lights.0.intensity", integrator="path", out="/tmp/unused")
+
+
+# ---- geometry, pose and camera gradients ----------------------------------------------------------------------
+
+def _grads(scene: ir.Scene, tensor: torch.Tensor, seeds: int, **kw) -> torch.Tensor:
+    """d(sum W * render)/d(tensor) per seed [seeds, *tensor.shape], W = smooth_weights."""
+    weights = smooth_weights((scene.camera.height, scene.camera.width, 3))
+    tensor.requires_grad_(True)
+    out = []
+    for seed in range(seeds):
+        tensor.grad = None
+        (ir.render(scene, seed=seed, **kw) * weights).sum().backward()
+        out.append(tensor.grad.clone())
+    tensor.requires_grad_(False)
+    tensor.grad = None
+    return torch.stack(out)
+
+
+def test_path_pose_gradient_at_depth_two_is_the_direct_integrators():
+    """At max_depth=2 the path tracer's estimate is the direct integrator's, and so is its gradient, boundary terms
+    (contours, shadow edges, pixel borders) included."""
+    scene = corner()
+    t = scene.objects[3].pose.translation
+    path = _grads(scene, t, 1, integrator="path", spp=8, max_depth=2)
+    direct = _grads(scene, t, 1, spp=8)
+    assert torch.allclose(path, direct, rtol=1e-4, atol=1e-4 * float(direct.abs().max())), (path, direct)
+    assert float(direct.abs().max()) > 1
+
+
+def test_path_camera_translation_gradient_through_bounces():
+    """A camera that moves changes the camera rays' hits and views, never a later bounce's visibility: the path
+    tracer's gradient (the pixel-area density of the attached hits, the contours and pixel borders with paths'
+    jumps) against central differences of the same renders, common random numbers."""
+    scene = corner(size=24)
+    E = scene.camera.extrinsics
+    ad = _grads(scene, E, 4, integrator="path", spp=32, max_depth=4)[:, :3, 3]
+    h, weights, fd = 0.02, smooth_weights((24, 24, 3)), []
+    with torch.no_grad():
+        for seed in range(4):
+            row = []
+            for c in range(3):
+                sums = []
+                for sign in (1.0, -1.0):
+                    E[c, 3] += sign * h
+                    sums.append(float((ir.render(scene, integrator="path", spp=32, seed=seed, max_depth=4)
+                                       * weights).sum()))
+                    E[c, 3] -= sign * h
+                row.append((sums[0] - sums[1]) / (2 * h))
+            fd.append(row)
+    fd = torch.tensor(fd)
+    se = torch.sqrt(ad.var(0) / 4 + fd.var(0) / 4)
+    err = (ad.mean(0) - fd.mean(0)).abs()
+    assert bool((err <= 4 * se + 0.03 * fd.mean(0).abs()).all()), (ad.mean(0), fd.mean(0), se)
+    assert float(fd.mean(0).abs().max()) > 10
+
+
+def _grid_wall(n: int = 3) -> ir.Mesh:
+    """The green wall of `corner` as an n x n grid of quads in the plane z = -2 (interior vertices)."""
+    xs, ys = torch.linspace(-2, 2, n + 1), torch.linspace(0, 3, n + 1)
+    V = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    V = torch.cat([V, torch.full((V.shape[0], 1), -2.0)], -1)
+    F = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = i * (n + 1) + j, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1, i * (n + 1) + j + 1
+            F += [[a, b, c], [a, c, d]]
+    return ir.Mesh(V.contiguous(), torch.tensor(F))
+
+
+def test_a_vertex_sliding_in_its_plane_changes_nothing_through_bounces():
+    """An interior vertex of a flat wall moved within the wall's plane leaves the scene as it is: the derivative
+    is 0. The attached vertices of later bounces that land on the wall move with it, and the estimator's area
+    factors (|n . wi| |e1 x e2| / r^2 of each segment) must cancel that motion: the in-plane components are 0
+    within noise while the out-of-plane one (a fold) is not."""
+    scene = corner(size=24)
+    scene.objects[2] = ir.Object(_grid_wall(), ir.Diffuse((0.2, 0.8, 0.2)))
+    V = scene.objects[2].mesh.vertices
+    with pytest.warns(UserWarning, match="later bounces"):
+        g = _grads(scene, V, 6, integrator="path", spp=32, max_depth=4)[:, 5]  # vertex 5: (-2/3, 1, -2), interior
+    mean, se = g.mean(0), g.std(0) / 6 ** 0.5
+    assert bool((mean[:2].abs() <= 4 * se[:2] + 0.01 * mean[2].abs()).all()), (mean, se)
+    assert float(mean[2].abs()) > 20 * float(se[2]), (mean, se)
+
+
+def test_path_replay_equals_plain_autodiff_for_geometry():
+    """PRB in the material form (every vertex attached to its triangle, each segment's factor g_k / stopgrad(g_k))
+    equals plain autodiff of the same walk, for a pose, a mesh's vertices and the camera."""
+    from invrender.render.path import PathSettings, trace_paths
+    from invrender.render.render import make_job
+    from invrender.render.world import camera_rays
+
+    scene = corner(size=12, env=0.3, sphere_material=ir.Microfacet((0.5, 0.6, 0.8), roughness=0.4, metallic=0.3))
+    tensors = {"objects.3.pose.translation": scene.objects[3].pose.translation,
+               "objects.0.mesh.vertices": scene.objects[0].mesh.vertices, "camera.extrinsics": scene.camera.extrinsics}
+    g = smooth_weights((12, 12, 3))
+    for t in tensors.values():
+        t.requires_grad_(True)
+    with pytest.warns(UserWarning, match="later bounces"):
+        img = ir.render(scene, integrator="path", spp=4, max_depth=5, rr_depth=3, boundary=False)
+        job = make_job(scene, "path", 4, 0, (), False, "auto", 1 << 20, None, True, PathSettings(5, 3))
+    prb = torch.autograd.grad((img * g).sum(), list(tensors.values()))
+    world = job.world(scene.parameters())
+    i, b, pix, px = job.samples(world, 0, 12 * 12 * 4)
+    o, d = camera_rays(world, b, px)
+    L = trace_paths(world, b, o, d, i, 0, job.path, graph=True)[0]
+    plain = torch.autograd.grad((L * g.reshape(-1, 3)[pix]).sum() / 4, list(tensors.values()))
+    for t in tensors.values():
+        t.requires_grad_(False)
+    for name, a, c in zip(tensors, prb, plain):
+        assert torch.allclose(a, c, rtol=1e-4, atol=1e-4 * float(c.abs().max())), (name, a, c)
+        assert float(c.abs().max()) > 0, name
+
+
+@pytest.mark.xfail(strict=True, reason="the visibility changes of later bounces (the sphere's contour seen from the "
+                   "walls and floor, indirect shadows) carry no boundary term yet (issue 13, item 3)")
+def test_pose_gradient_through_bounces_includes_indirect_visibility():
+    """The sphere of the corner moved sideways: its own pixels and shadow are exact (depth 2), but the light it
+    throws onto the walls and floor, and takes from them, changes where the walls see its contour. Measured at
+    32 px, 64 spp, 8 seeds: autodiff (4.27, 19.9, 4.00) +- (0.25, 0.19, 0.13) against central differences
+    (0.53, 19.5, 1.34) +- (0.39, 1.3, 1.4), Mitsuba's `path` FD (0.95, 19.5, -0.27) +- (1.0, 0.7, 1.2)."""
+    scene = corner(size=24)
+    t = scene.objects[3].pose.translation
+    with pytest.warns(UserWarning, match="later bounces"):
+        ad = _grads(scene, t, 4, integrator="path", spp=32, max_depth=4)
+    h, weights, fd = 0.01, smooth_weights((24, 24, 3)), []
+    with torch.no_grad():
+        for seed in range(4):
+            row = []
+            for c in range(3):
+                sums = []
+                for sign in (1.0, -1.0):
+                    t[c] += sign * h
+                    sums.append(float((ir.render(scene, integrator="path", spp=32, seed=seed, max_depth=4)
+                                       * weights).sum()))
+                    t[c] -= sign * h
+                row.append((sums[0] - sums[1]) / (2 * h))
+            fd.append(row)
+    fd = torch.tensor(fd)
+    assert float((ad.mean(0) - fd.mean(0)).norm() / fd.mean(0).norm()) < 0.05, (ad.mean(0), fd.mean(0))
 
 
 # ---- area lights ------------------------------------------------------------------------------------------------
@@ -289,7 +422,7 @@ def test_path_replay_equals_plain_autodiff_of_the_whole_walk():
     world = job.world({**{n: t.detach() for n, t in P.items()}, **leaves})
     i, b, pix, px = job.samples(world, 0, 12 * 12 * 4)
     o, d = camera_rays(world, b, px)
-    L = trace_paths(world, b, o, d, i, 0, job.path, graph=True)[0]
+    L = trace_paths(world, b, o, d, i, 0, job.path, graph=True, attached=False)[0]  # as the replay of these
     plain = torch.autograd.grad((L * g.reshape(-1, 3)[pix]).sum() / 4, list(leaves.values()))
     for name, a, c in zip(names, prb, plain):
         assert torch.allclose(a, c, rtol=1e-4, atol=1e-4 * float(c.abs().max())), (name, a, c)

@@ -49,12 +49,16 @@ def border_density(job) -> int:
 
 def all_samples(world: World, job) -> list[EdgeSamples]:
     """Every boundary estimator's samples: occluding contours, pixel borders, shading horizons, then the shadow
-    edges of each point/directional light."""
+    edges of each point/directional light. For a path-traced job the jumps across contours, borders and horizons
+    are paths' estimates, and the shadow edges those of the next-event estimates at the camera rays' hits: the
+    visibility of later bounces (indirect shadows, contours seen in reflections) carries no term."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []
     out = (primary_boundary(world, job, M) + pixel_border_samples(world, job, border_density(job))
            + horizon_samples(world, job, M))
+    if job.integrator == "path" and job.path.max_depth < 2:  # no light reaches a surface: no shadow to move
+        return out
     for l_idx, (kind, _, _) in enumerate(world.lights):
         if kind in ("point", "directional"):
             out += shadow_boundary(world, job, M, l_idx)

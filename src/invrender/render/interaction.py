@@ -53,6 +53,7 @@ class Surface:
     back: torch.Tensor  # [N] bool: the ray came from below the (unflipped) shading normal
     bary: torch.Tensor  # [N, 3]
     density: torch.Tensor | None = None  # [N] pixel-area density J of an attached hit (`pixel_density`)
+    area: torch.Tensor | None = None  # [N] |e1 x e2| of an attached hit's triangle: surface area per barycentric area
 
 
 def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,
@@ -70,7 +71,7 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     (shading_horizons.py). `above` [N] bool: take the ray to come from above n_s (True) or below it, whatever d
     says (the two sides of that curve)."""
     ow = world.objects[j]
-    density = None
+    density = area = None
     if hit is None:
         tri = ow.triangles(b, prim)
         n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -78,6 +79,7 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
             _, b1, b2 = ray_triangle(o.detach(), d.detach(), tri.detach())  # detach: no forward-mode tangents
             x = barycentric_point(tri, b1[:, None], b2[:, None])
             density = pixel_density(world, b, n, x)
+            area = n.norm(dim=-1)
         else:
             s, b1, b2 = ray_triangle(o, d, tri)
             x = o + s[:, None] * d
@@ -99,7 +101,7 @@ def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Ten
     mesh = ow.mesh
     if mesh.uv is not None:
         uv = (mesh.uv[ow.faces[prim]] * bary[..., None]).sum(1)
-    return Surface(x, ng * flip, torch.where(back, -1.0, 1.0)[:, None] * ns, uv, back, bary, density)
+    return Surface(x, ng * flip, torch.where(back, -1.0, 1.0)[:, None] * ns, uv, back, bary, density, area)
 
 
 def barycentric_point(tri: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:

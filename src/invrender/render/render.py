@@ -4,6 +4,7 @@ boundary terms: bounded memory, in the spirit of path replay backpropagation."""
 
 from __future__ import annotations
 
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 
@@ -25,9 +26,9 @@ from .world import World, build_world, camera_rays, project, trace
 
 AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
 INTEGRATORS = ("direct", "path")
-# the light parameters the path tracer differentiates (and every material value); geometry, poses, cameras and
-# light positions move visibility, whose boundary terms it does not estimate yet
-PATH_LIGHT_PARAMETERS = ("intensity", "irradiance", "radiance")
+# the light parameters differentiated in a scene with an area light (and every material value); geometry, poses,
+# cameras and light positions move its soft shadows, whose boundary term is not estimated yet
+AREA_SCENE_LIGHT_PARAMETERS = ("intensity", "irradiance", "radiance")
 
 
 class RenderOutput(dict):
@@ -149,13 +150,26 @@ class RenderJob:
             hits = raster.primary_hits(world, first, self.spp, d)
         return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs), hits=hits)
 
+    def radiance_at(self, world: World, j: int, i, b, o, d, prim, dist, b12, seed: int, above) -> torch.Tensor:
+        """Radiance [N, 3] towards the camera centres o [N, 3] from the points at distance dist [N] along d [N, 3],
+        barycentrics b12 [N, 2] of triangles prim of object j, seen from the side `above` [N] bool of their
+        shading normals (the two sides of a shading horizon): the direct estimate, or a path from there."""
+        if self.integrator == "path":
+            hits = (dist, torch.full_like(prim, j), prim, b12)
+            return trace_paths(world, b, o, d, i, seed, self.path, first_hits=hits, above=above)[0]
+        return shade(world, j, b, o, d, prim, i, seed, hit=(dist, b12), above=above)[0]
+
     def radiance_from(self, world: World, i, b, o, d, seed: int, cached=None, surfaces: bool = False,
                       fused: bool = True, hits: tuple[torch.Tensor, ...] | None = None):
         """Radiance [N, 3] arriving along rays (o, d) [N, 3] of views b (see `radiance`), the replay record
         (object, primitive, visibility bits) and the surface interactions by object (of every object shaded in
         torch, and with `surfaces` of all). A forward pass (no `cached`) shades what it can with the compiled
         loops of fused.py unless `fused` is False; a replay (`cached`) re-evaluates its hits attached to their
-        triangles (the material form). `hits`: the rays' nearest hits (s, obj, prim, b12) if known."""
+        triangles (the material form). `hits`: the rays' nearest hits (s, obj, prim, b12) if known. A path-traced
+        job traces paths from the rays instead (render/path.py; no record, the camera-hit surfaces)."""
+        if self.integrator == "path":
+            L, record, surfaces = trace_paths(world, b, o, d, i, seed, self.path, first_hits=hits)
+            return L, record, surfaces
         if cached is None:  # a forward pass: shade the query's own hits (the replays re-evaluate them)
             s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True) if hits is None else hits
         else:
@@ -186,6 +200,13 @@ class RenderJob:
                 L = L.index_copy(0, idx, Lj.to(L.dtype))
                 vis[idx] = vj
         return L, (obj.to(torch.int8), prim.to(torch.int32), vis), interactions
+
+
+def moves_visibility(name: str) -> bool:
+    """Whether the scene parameter `name` can move the image's visibility curves (geometry, poses, cameras, light
+    positions and directions), i.e. has a boundary term; material values and light intensities have none."""
+    kind, _, key = (name.split(".") + ["", ""])[:3]
+    return not (kind == "objects" and key == "material" or kind == "lights" and key in AREA_SCENE_LIGHT_PARAMETERS)
 
 
 def moved_objects(names) -> tuple[int, ...] | None:
@@ -286,17 +307,20 @@ def forward_record(scene: Scene, spp: int = 16, seed: int = 0, backend: str = "a
     return ForwardRecord(image, job.cache, spp, seed, job.chunk)
 
 
-def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate) -> None:
+def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate, attached: bool = True) -> None:
     """Path Replay Backpropagation of a path-traced render (render/path.py), chunk by chunk: the paths' radiance
     estimates L (a pass without a graph), then the replay of the same paths, with the forward pass's random
-    numbers, that backpropagates each step. g [B H W, 3]: the image's gradient."""
+    numbers, that backpropagates each step. g [B H W, 3]: the image's gradient. `attached`: re-evaluate the
+    vertices in the material form (needed where geometry, poses or the camera require gradients; for material and
+    light values alone the hits as found give the same gradient, faster)."""
     for i0, i1 in job.chunks(world):
         i, b, pix, px = job.samples(world, i0, i1)
         o, d = camera_rays(world, b, px)
         with torch.no_grad():  # the compiled loop where it applies: the same paths as the replay's, to rounding
             L = (path_fused.trace_paths_fused(world, o, d, i, job.seed, job.path) if path_fused.supported(world, i)
                  else trace_paths(world, b, o, d, i, job.seed, job.path)[0])
-        trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(L, g[pix] / job.spp, accumulate))
+        trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(L, g[pix] / job.spp, accumulate),
+                    attached=attached)
 
 
 class _Render(torch.autograd.Function):
@@ -328,15 +352,16 @@ class _Render(torch.autograd.Function):
                         if gk is not None:
                             grads[k] += gk
 
+            visibility = any(moves_visibility(n) for n, need in zip(job.names, needs) if need)
             if job.integrator == "path":
-                replay_paths(job, world, g, accumulate)
+                replay_paths(job, world, g, accumulate, attached=visibility)
             else:
                 moved = moved_objects([n for n, need in zip(job.names, needs) if need])
                 for i, b, pix, px, cached in job.replay_inputs(world, moved):
                     L, _, _ = job.radiance(world, i, b, px, cached)
                     accumulate((L * g[pix]).sum() / job.spp)
-                if job.boundary:
-                    accumulate(boundary_terms.boundary_loss(world, job, grad_img))
+            if job.boundary and visibility:
+                accumulate(boundary_terms.boundary_loss(world, job, grad_img))
         out, k = [], 0
         for n in needs:
             out.append(grads[k] if n else None)
@@ -371,21 +396,20 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name}: expected a positive integer (segments, the camera ray included), got {value!r}")
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in scene.parameters().values())
-    area = any(isinstance(light, AreaLight) for light in scene.lights)
-    if grad and (integrator == "path" or area):
+    if grad and any(isinstance(light, AreaLight) for light in scene.lights):
         for name, t in scene.parameters().items():
-            kind, _, key = (name.split(".") + ["", ""])[:3]
-            if not t.requires_grad or (kind == "objects" and key == "material"
-                                       or kind == "lights" and key in PATH_LIGHT_PARAMETERS):
-                continue
-            if integrator == "path":
-                raise ValueError(f"integrator: 'path' differentiates material values and light intensities, not "
-                                 f"{name!r} (geometry, poses, cameras and light positions move visibility, whose "
-                                 "boundary terms the path tracer does not estimate yet): use integrator='direct', "
-                                 "or render under torch.no_grad()")
-            raise ValueError(f"{name}: the soft shadows of area lights have no boundary term yet, so a scene with "
-                             "an ir.AreaLight differentiates material values and light intensities only; use "
-                             "point, directional or environment lights for geometry, pose and camera gradients")
+            if t.requires_grad and moves_visibility(name):
+                raise ValueError(f"{name}: the soft shadows of area lights have no boundary term yet, so a scene "
+                                 "with an ir.AreaLight differentiates material values and light intensities only; "
+                                 "use point, directional or environment lights for geometry, pose and camera "
+                                 "gradients")
+    if grad and integrator == "path" and path.max_depth > 2:
+        moving = [n for n, t in scene.parameters().items()
+                  if t.requires_grad and moves_visibility(n) and not n.startswith("camera")]
+        if moving:
+            warnings.warn(f"integrator='path' differentiates {moving[0]!r} without the visibility changes of later "
+                          "bounces (indirect shadows, objects seen in reflections): exact at max_depth=2, an "
+                          "approximation beyond (docs/limitations.md)", stacklevel=3)
     check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size)
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
                      boundary_samples, bool(clean), integrator, path)
@@ -414,9 +438,10 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
 
     integrator: "direct" (one bounce: the lights and the sky at the camera rays' hits) or "path" (path tracing
     with next-event estimation and MIS, render/path.py; `max_depth` segments at most, camera ray included, as
-    Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates material
-    values (textures too) and light intensities, irradiances and sky radiance by path replay; gradients of
-    geometry, poses, cameras and light positions are the direct integrator's. `progress`: a progress bar over
+    Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates everything
+    by path replay in the material form, with the boundary terms of the camera rays' visibility and of the next-event
+    shadows at their hits; the visibility changes of later bounces carry no term (a warning says so where a
+    geometry, pose or light-position gradient is asked for beyond max_depth=2). `progress`: a progress bar over
     the forward pass's chunks of `chunk_size` samples, on a terminal.
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean,

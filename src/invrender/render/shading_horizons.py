@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import torch
 
-from .direct import shade
 from .edges import EdgeSamples, spread_over_segments, turned_normal, view_vertices
 from .pixel_borders import moving_objects
 from .world import World, project, project_jacobian, trace
@@ -48,7 +47,8 @@ def horizon_samples(world: World, job, M: int) -> list[EdgeSamples]:
                                                               seed, b << 40):
             j, prim, P0, P1, b0, b1 = arcs[k]
             a = u.double()[:, None]
-            out += _samples(world, b, j, prim[e], b0[e] + a * (b1[e] - b0[e]), P1[e] - P0[e], inv_pdf, counter, seed)
+            out += _samples(world, job, b, j, prim[e], b0[e] + a * (b1[e] - b0[e]), P1[e] - P0[e], inv_pdf, counter,
+                            seed)
     return out
 
 
@@ -98,9 +98,10 @@ def _root(v0, v1, n0, n1, c) -> torch.Tensor:
     return 0.5 * (lo + hi)
 
 
-def _samples(world: World, b: int, j: int, prim: torch.Tensor, bary: torch.Tensor, chord: torch.Tensor,
+def _samples(world: World, job, b: int, j: int, prim: torch.Tensor, bary: torch.Tensor, chord: torch.Tensor,
              inv_pdf: torch.Tensor, counter: torch.Tensor, seed: int) -> list[EdgeSamples]:
-    """Samples at barycentric points bary [N, 3] (float64) of triangles prim of object j, on chords [N, 3] (world)."""
+    """Samples at barycentric points bary [N, 3] (float64) of triangles prim of object j, on chords [N, 3] (world);
+    the jump across the horizon is job.radiance_at's (the direct estimate, or a path's)."""
     ow = world.objects[j]
     n = prim.shape[0]
     bv = torch.full((n,), b, dtype=torch.int64)
@@ -129,9 +130,9 @@ def _samples(world: World, b: int, j: int, prim: torch.Tensor, bary: torch.Tenso
         seen = (((obj == j) & (hit_prim == prim)) | ((s - dist).abs() <= 1e-5 * dist)) & (z0 > 0)
         # both sides in one shading call: the first n rows from above n_s, the others from below
         two = lambda t: torch.cat([t, t])  # noqa: E731
-        L, _, _ = shade(world, j, two(bv), two(o), two(d), two(prim), two(counter), seed,
-                        hit=(two(dist), two(w[:, 1:].to(d.dtype))),
-                        above=torch.cat([torch.ones_like(seen), torch.zeros_like(seen)]))
+        L = job.radiance_at(world, j, two(counter), two(bv), two(o), two(d), two(prim), two(dist),
+                            two(w[:, 1:].to(d.dtype)), seed,
+                            torch.cat([torch.ones_like(seen), torch.zeros_like(seen)]))
         L_above, L_below = L[:n], L[n:]
         # n out of region A: A is the side below the horizon where n points up, the side above otherwise
         n_up = (nrm * up).sum(-1) > 0
