@@ -385,12 +385,26 @@ def test_area_light_radiance_gradient_path_and_direct():
     assert bool((torch.tensor(r.relative_error) < 0.01).all()), str(r)
 
 
-def test_area_light_geometry_gradients_refused():
+@pytest.mark.parametrize("integrator", ["direct", "path"])
+def test_soft_shadow_of_a_moving_sphere_under_a_panel(integrator):
+    """The sphere's soft shadow on the floor and walls under the ceiling panel moves with it: the boundary term of
+    the panel's next-event integral (the hard shadows of point lights at stratified points of the panel) against
+    central differences, common random numbers. Without it the gradient is the interior term alone, (-1.8, 8.3,
+    -3.5) against (-17.8, -10.9, -24.0) measured at 32 px, 64 spp, 16 seeds (direct)."""
+    scene = _panel_scene(24)
+    kw = {"max_depth": 2} if integrator == "path" else {}  # the path tracer's FD is noisier (MIS): more seeds
+    r = gradcheck(scene, "objects.3.pose.translation", integrator=integrator, spp=32,
+                  seeds=4 if integrator == "direct" else 8, **kw)
+    assert r.passed, str(r)
+    ad, interior = torch.tensor(r.autodiff), torch.tensor(r.interior)
+    fd = torch.tensor(r.finite_difference)
+    if integrator == "direct":
+        assert float((ad - fd).norm() / fd.norm()) < 0.12, str(r)
+    assert float((interior - fd).norm() / fd.norm()) > 0.5, str(r)  # the soft shadows' term is most of it
+
+
+def test_area_light_motion_refused():
     scene = _panel_scene()
-    scene.objects[3].pose.translation.requires_grad_(True)
-    with pytest.raises(ValueError, match="area light"):
-        ir.render(scene, spp=1)
-    scene.objects[3].pose.translation.requires_grad_(False)
     scene.lights[0].pose.translation.requires_grad_(True)
     with pytest.raises(ValueError, match="lights.0.pose.translation"):
         ir.render(scene, spp=1)

@@ -7,7 +7,8 @@ of curves are sampled, each by a Monte Carlo estimator over points spread by str
 (edges.py):
 - occluding contours (primary_edges.py): projected silhouettes, open boundaries and non-manifold edges, against
   the surface seen past them;
-- shadows (shadow_edges.py): shadows cast by the silhouette edges of every point / directional light, moving
+- shadows (shadow_edges.py): shadows cast by the silhouette edges of every point / directional light (an area
+  light's soft shadows: those of point lights at stratified points of it, `area_shadow_boundary`), moving
   over their receivers; a point q on such an edge casts the ray light -> q onto a receiver y, seen at x = pi(y),
   with the Jacobian |dx/da| converting edge length to image-plane length;
 - pixel borders (pixel_borders.py): the box filter's borders, which the attached surface points cross;
@@ -25,7 +26,7 @@ from .edges import EdgeSamples
 from .pixel_borders import pixel_border_samples
 from .primary_edges import primary_boundary
 from .shading_horizons import horizon_samples
-from .shadow_edges import shadow_boundary
+from .shadow_edges import area_shadow_boundary, shadow_boundary
 from .world import World
 
 
@@ -49,9 +50,10 @@ def border_density(job) -> int:
 
 def all_samples(world: World, job) -> list[EdgeSamples]:
     """Every boundary estimator's samples: occluding contours, pixel borders, shading horizons, then the shadow
-    edges of each point/directional light. For a path-traced job the jumps across contours, borders and horizons
-    are paths' estimates, and the shadow edges those of the next-event estimates at the camera rays' hits: the
-    visibility of later bounces (indirect shadows, contours seen in reflections) carries no term."""
+    edges of each point/directional light and the soft shadows of each area light. For a path-traced job the
+    jumps across contours, borders and horizons are paths' estimates, and the shadow edges those of the direct
+    light at the camera rays' hits: the visibility of later bounces (indirect shadows, contours seen in
+    reflections) carries no term."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []
@@ -62,4 +64,6 @@ def all_samples(world: World, job) -> list[EdgeSamples]:
     for l_idx, (kind, _, _) in enumerate(world.lights):
         if kind in ("point", "directional"):
             out += shadow_boundary(world, job, M, l_idx)
+        elif kind == "area":
+            out += area_shadow_boundary(world, job, M, l_idx)
     return out

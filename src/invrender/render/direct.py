@@ -24,12 +24,16 @@ DIM_AREA = 4  # random dimensions 4 + 3 l, 5 + 3 l, 6 + 3 l: the point on area l
 
 def shadow_ray(world: World, S: Surface, kind: str, params: dict[str, torch.Tensor]
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Direction to the light wi [N, 3] (unit), incident radiance scale L_i [N, 3 or 1], distance [N]."""
+    """Direction to the light wi [N, 3] (unit), incident radiance scale L_i [N, 3 or 1], distance [N]. A point
+    light with a "normal" emits I cos(theta_y) into the half-space that normal faces (a point of an area light)."""
     if kind == "point":
         wi = params["position"] - S.x
         r2 = dot(wi, wi)[:, None]
         r = torch.sqrt(r2)
-        return wi / r, params["intensity"] / r2, r[:, 0]
+        Li = params["intensity"] / r2
+        if "normal" in params:  # a point of an area light (shadow_edges.area_shadow_boundary): I cos(theta_y)
+            Li = Li * (-dot(params["normal"], wi) / r[:, 0]).clamp_min(0)[:, None]
+        return wi / r, Li, r[:, 0]
     direction = params["direction"]
     wi = (-direction / direction.norm()).expand_as(S.x)
     return wi, params["irradiance"].expand_as(S.x), torch.full_like(S.x[:, 0], float("inf"))

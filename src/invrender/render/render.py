@@ -396,13 +396,14 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name}: expected a positive integer (segments, the camera ray included), got {value!r}")
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in scene.parameters().values())
-    if grad and any(isinstance(light, AreaLight) for light in scene.lights):
-        for name, t in scene.parameters().items():
-            if t.requires_grad and moves_visibility(name):
-                raise ValueError(f"{name}: the soft shadows of area lights have no boundary term yet, so a scene "
-                                 "with an ir.AreaLight differentiates material values and light intensities only; "
-                                 "use point, directional or environment lights for geometry, pose and camera "
-                                 "gradients")
+    if grad:
+        for i, light in enumerate(scene.lights):
+            moving = [n for n, t in light.parameters().items()
+                      if t.requires_grad and moves_visibility(f"lights.{i}.{n}")]
+            if isinstance(light, AreaLight) and moving:
+                raise ValueError(f"lights.{i}.{moving[0]}: an area light's own motion has no boundary term yet (its "
+                                 "soft shadows' term holds the light still); its radiance, and the geometry, poses "
+                                 "and cameras of the scene around it, are differentiated")
     if grad and integrator == "path" and path.max_depth > 2:
         moving = [n for n, t in scene.parameters().items()
                   if t.requires_grad and moves_visibility(n) and not n.startswith("camera")]

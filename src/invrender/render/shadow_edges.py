@@ -3,6 +3,8 @@ jump (the light's contribution at the receiver) evaluated exactly (see boundary.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 
 from ..vecmath import dot, normalize, ray_plane, triangle_normal
@@ -21,13 +23,46 @@ from .edges import (
 )
 from .interaction import attached_motion, ray_triangle
 from .intersections import self_intersections
+from .sampling import uniform
 from .world import World, camera_rays, occluded, project, project_jacobian, trace
 
 STREAM_SHADOW = 0x5EED0002
+STREAM_AREA_SHADOW = 0x5EED0005
+AREA_SHADOW_POINTS = 8  # points of an area light whose hard shadows estimate its soft shadows' boundary term
 
 
-def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
-    """Edge samples of the shadows cast by light l_idx's silhouette edges, in every view."""
+def area_shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
+    """Edge samples of the soft shadows of area light l_idx. Its next-event integral at x is an expectation over
+    points y uniform on the light (area A),
+
+        int_A f L_e cos(theta_y) / |y - x|^2 V(x, y) dA(y) = E_y[ A f L_e cos(theta_y) / |y - x|^2 V(x, y) ],
+
+    and the light's points do not move with the scene's parameters, so the derivative of the image is the mean over
+    AREA_SHADOW_POINTS stratified points y_i of the hard shadows' boundary terms of point lights at y_i, of
+    intensity A L_e / AREA_SHADOW_POINTS emitted as cos(theta_y) into the light's front (the light's own mesh
+    casts none of them)."""
+    _, params, _ = world.lights[l_idx]
+    K = AREA_SHADOW_POINTS
+    sampler = world.area_sampler(l_idx)
+    seed = job.seed ^ STREAM_AREA_SHADOW
+    k = torch.arange(K)
+    u0 = (k.to(torch.float32) + uniform(seed, k + (l_idx << 32), 0)) / K  # stratified over the light's faces
+    y, n_y, p_A = sampler.sample(u0, uniform(seed, k + (l_idx << 32), 1), uniform(seed, k + (l_idx << 32), 2))
+    out = []
+    for i in range(K):
+        point = ("point", {"position": y[i], "normal": n_y[i],
+                           "intensity": params["radiance"].detach() / (p_A * K)}, None)
+        lit = copy.copy(world)
+        lit.lights = [*world.lights, point]
+        out += shadow_boundary(lit, job, max(1, M // K), len(world.lights), skip=world.emitters[l_idx],
+                               stream=(i + 1) << 40 | l_idx << 32)
+    return out
+
+
+def shadow_boundary(world: World, job, M: int, l_idx: int, skip: int | None = None, stream: int | None = None
+                    ) -> list[EdgeSamples]:
+    """Edge samples of the shadows cast by light l_idx's silhouette edges, in every view; object `skip` casts
+    none; `stream`: the samples' counter offset (default l_idx << 32)."""
     kind, params, _ = world.lights[l_idx]
     out = []
     for b in range(world.B):
@@ -37,13 +72,15 @@ def shadow_boundary(world: World, job, M: int, l_idx: int) -> list[EdgeSamples]:
             eye, direction = None, params["direction"].detach()
         segs = []
         for j in range(len(world.objects)):
+            if j == skip:
+                continue
             P0, P1, F, implicit = _light_silhouettes(world, j, b, eye, direction)
             if P0.shape[0]:
                 segs.append((j, P0, P1, F, implicit))
         # at least EDGE_DENSITY per pixel of the occluders' outline as the camera sees it
         seed = job.seed ^ STREAM_SHADOW
         for k, e, u, inv_pdf, counter in spread_over_segments(world, job, b, M, [(s[1], s[2]) for s in segs], seed,
-                                                              l_idx << 32):
+                                                              l_idx << 32 if stream is None else stream):
             j, P0, P1, F, implicit = segs[k]
             out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], u[:, None], inv_pdf,
                                    counter, seed)
