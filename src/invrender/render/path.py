@@ -51,9 +51,11 @@ from . import bsdf
 from .direct import area_ray, shadow_ray, visible
 from .interaction import surface
 from .sampling import uniform
+from .secondary_edges import STREAM_SECONDARY, contour_samples
 from .world import World, trace
 
 DIM_PATH = 4
+STREAM_PAST = 0x5EED0007  # the paths continued past a contour seen from a path vertex
 RR_MAX_SURVIVAL = 0.95
 
 
@@ -70,11 +72,13 @@ class PathSettings:
 class Adjoint:
     """What the replay of a chunk needs: each path's estimate L [N, 3] (a pass without a graph), dLoss/dL [N, 3]
     (the image's gradient at the path's pixel over spp), and `accumulate(loss)`, which backpropagates one step's
-    scalar loss into the parameters' gradients."""
+    scalar loss into the parameters' gradients. With `contours`, each step's loss also carries the boundary term
+    of the contours seen from the path's vertices (render/secondary_edges.py)."""
 
     L: torch.Tensor
     g: torch.Tensor
     accumulate: object
+    contours: bool = False  # add the indirect visibility term (render/secondary_edges.py) at every vertex
 
 
 def power_heuristic(p_a: torch.Tensor, p_b: torch.Tensor) -> torch.Tensor:
@@ -119,7 +123,7 @@ def _segment_ratio(world: World, prev: tuple, x_prev: torch.Tensor, S_of: dict, 
 def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, counter: torch.Tensor, seed: int,
                 settings: PathSettings, adjoint: Adjoint | None = None, graph: bool = False,
                 first_hits: tuple[torch.Tensor, ...] | None = None, above: torch.Tensor | None = None,
-                attached: bool = True):
+                attached: bool = True, first_area_emission: bool = True):
     """Radiance [N, 3] along camera rays (o, d) [N, 3] of views b [N], the paths' random numbers keyed by
     (seed, counter [N], dimension). Returns (L, first, surfaces): first = (object [N] int8, primitive [N] int32,
     an empty visibility record) of the camera rays' hits, surfaces = {object: (indices, Surface)} of those hits
@@ -129,7 +133,9 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
     nearest hits (s, obj, prim, b12), if known; `above` [N] bool: the side of the first hits' shading normals
     the rays are taken to come from (interaction.surface; the two sides of a shading horizon). `attached`: a
     replay re-evaluates the vertices in the material form (False: the hits as found, for material and light
-    parameters alone, whose gradient is the same)."""
+    parameters alone, whose gradient is the same). `first_area_emission`: False leaves out the area lights seen
+    along the first rays (the radiance past a contour at a camera hit, whose direct part the soft shadows' term
+    of shadow_edges.py carries)."""
     N = o.shape[0]
     replay = adjoint is not None or graph
     attached = attached and replay and torch.is_grad_enabled()  # the material form (module docstring)
@@ -193,7 +199,7 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
             w = 1.0 if p_prev is None else power_heuristic(p_prev[miss], sampler.pdf(dm))[:, None]
             gather(alive[miss], beta[miss] * w * env[1].eval(dm, env[0]["radiance"]))
         for j, l_idx in light_of.items():  # E_k of a ray that meets an area light: its front's radiance
-            if j not in S_of:
+            if j not in S_of or (k == 0 and not first_area_emission):
                 continue
             idx, S = S_of[j]
             w = 1.0
@@ -237,6 +243,17 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                     v = visible(world, bj, S, wi, dist)
                     nee = nee + material.eval(S.uv, S.ns, wi, wo, mp) * Li * v[:, None]
             gather(a, beta[idx] * nee * front[:, None])
+            if adjoint is not None and adjoint.contours:  # the contours seen from x_k: the indirect visibility term
+                rest = PathSettings(settings.max_depth - k - 1, max(1, settings.rr_depth - k - 1))
+
+                def past(bs, os, ds, hits, cs, k=k, rest=rest):
+                    return trace_paths(world, bs, os, ds, cs, (seed ^ STREAM_PAST) + k, rest, first_hits=hits,
+                                       first_area_emission=k > 0)[0]
+
+                rows, coef, motion = contour_samples(world, bj, S, wo, material, mp, cj, (seed ^ STREAM_SECONDARY) + k,
+                                                     past)
+                w_c = (adjoint.g[a[rows]] * beta[idx][rows] * front[rows, None] * coef).sum(-1).detach()
+                loss = loss + (w_c * motion).sum()
             # the next direction w_k ~ p_k, the throughput beta_{k+1} (its derivative: the next step's g_k), RR
             wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in range(3)), mp)
             f = material.eval(S.uv, S.ns, wi, wo, mp).detach()

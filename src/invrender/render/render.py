@@ -319,8 +319,8 @@ def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate, atta
         with torch.no_grad():  # the compiled loop where it applies: the same paths as the replay's, to rounding
             L = (path_fused.trace_paths_fused(world, o, d, i, job.seed, job.path) if path_fused.supported(world, i)
                  else trace_paths(world, b, o, d, i, job.seed, job.path)[0])
-        trace_paths(world, b, o, d, i, job.seed, job.path, Adjoint(L, g[pix] / job.spp, accumulate),
-                    attached=attached)
+        trace_paths(world, b, o, d, i, job.seed, job.path,
+                    Adjoint(L, g[pix] / job.spp, accumulate, contours=attached and job.boundary), attached=attached)
 
 
 class _Render(torch.autograd.Function):
