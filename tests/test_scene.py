@@ -817,3 +817,18 @@ def test_chunked_render_matches_one_chunk(chunk_size):
     with torch.no_grad():  # a pass that keeps no samples (the compiled loops draw only the rays)
         lean = ir.render(scene, spp=3, seed=2, chunk_size=chunk_size)
     torch.testing.assert_close(lean, one.detach(), atol=1e-6, rtol=1e-5)
+
+
+def test_a_camera_assigned_after_construction_is_the_one_rendered():
+    """scene.camera = ... replaces the view the renderer uses (scene.cameras follows), and is checked like the
+    constructor's argument."""
+    scene = ir.models.scenes.sphere_in_a_corner(16, 16)
+    before = ir.render(scene, spp=2)
+    scene.camera = ir.Camera.look_at(eye=(0.0, 5.0, 0.1), target=(0, 0, 0), up=(0, 0, -1), fov_y_deg=40.0,
+                                     width=16, height=16)
+    assert scene.cameras == [scene.camera]
+    assert not torch.allclose(ir.render(scene, spp=2), before)
+    with pytest.raises(ValueError, match="camera"):
+        scene.camera = "a camera"
+    with pytest.raises(ValueError, match="width and height"):
+        scene.camera = [scene.camera, ir.Camera.look_at(eye=(0, 0, 3), target=(0, 0, 0), width=8, height=8)]

@@ -2,7 +2,7 @@
 
 The interior term follows each sample's surface point (render/interaction.py), so a curve of the image carries a
 term only where it moves relative to the surfaces on its sides: for a curve C between regions A and B (n out of A),
-int_C w [f_A (v_C - v_A) - f_B (v_C - v_B)] . n dl in d(sum_p w_p I_p)/dtheta, w = dLoss/dI. Four families
+int_C w [f_A (v_C - v_A) - f_B (v_C - v_B)] . n dl in d(sum_p w_p I_p)/dtheta, w = dLoss/dI. Five families
 of curves are sampled, each by a Monte Carlo estimator over points spread by stratified arc-length sampling
 (edges.py):
 - occluding contours (primary_edges.py): projected silhouettes, open boundaries and non-manifold edges, against
@@ -13,7 +13,9 @@ of curves are sampled, each by a Monte Carlo estimator over points spread by str
   with the Jacobian |dx/da| converting edge length to image-plane length;
 - pixel borders (pixel_borders.py): the box filter's borders, which the attached surface points cross;
 - shading horizons (shading_horizons.py): the curves inside smooth-shaded faces where the view crosses the
-  shading normal's horizon, which move over the surface with the camera.
+  shading normal's horizon, which move over the surface with the camera;
+- sky contours (secondary_edges.py): the contours seen from the camera rays' hits, past which the sky shows (the
+  environment's visibility; the path tracer carries them, and all other light past contours, at every vertex).
 Each gives a scalar whose gradient is the boundary term: sum stopgrad(w . coef) (n . dx(theta)), dx the curve
 point relative to the attached surface point seen there.
 """
@@ -25,6 +27,7 @@ import torch
 from .edges import EdgeSamples
 from .pixel_borders import pixel_border_samples
 from .primary_edges import primary_boundary
+from .secondary_edges import sky_contour_loss
 from .shading_horizons import horizon_samples
 from .shadow_edges import area_shadow_boundary, shadow_boundary
 from .world import World
@@ -38,6 +41,8 @@ def boundary_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
         pix, inside = S.pixels(world)
         w = (g[pix] * S.coef).sum(-1) * inside
         total = total + (w.detach() * S.normal_motion()).sum()
+    if job.integrator == "direct" and (job.boundary_samples is None or job.boundary_samples > 0):
+        total = total + sky_contour_loss(world, job, grad_img)  # the path tracer's contours carry the sky
     return total
 
 
@@ -52,8 +57,8 @@ def all_samples(world: World, job) -> list[EdgeSamples]:
     """Every boundary estimator's samples: occluding contours, pixel borders, shading horizons, then the shadow
     edges of each point/directional light and the soft shadows of each area light. For a path-traced job the
     jumps across contours, borders and horizons are paths' estimates, and the shadow edges those of the direct
-    light at the camera rays' hits: the visibility of later bounces (indirect shadows, contours seen in
-    reflections) carries no term."""
+    light at the camera rays' hits; the contours seen from the path's vertices are path.py's (secondary_edges.py),
+    and point and directional lights' shadows seen through bounces carry no term."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []

@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import torch
 
-from ..vecmath import dot
+from ..vecmath import dot, normalize
 from .edges import DEPTH_TOL, own_face, third_vertex, trace_past, turned_normal, view_vertices
-from .interaction import Surface, attached_points
+from .interaction import Surface, attached_points, surface
 from .sampling import frame, uniform
-from .world import World, trace
+from .world import World, camera_rays, trace
 
 STREAM_SECONDARY = 0x5EED0006
+STREAM_SKY = 0x5EED0008  # the direct integrator's sky contours
+SKY_CONTOUR_SPP = 8  # camera samples per pixel that carry them (at most spp): they cost a trace or two each
 
 
 def edge_table(world: World) -> tuple[torch.Tensor, ...]:
@@ -159,3 +161,44 @@ def _past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: to
         for a, x in zip(out, h):
             a[r] = x
     return tuple(out)
+
+
+def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
+    """The direct integrator's sky term seen past contours: its environment estimate at a camera ray's hit x is
+    int f L_env V dw, whose visibility V jumps at the contours seen from x. A scalar whose gradient is that
+    boundary term of sum(grad_img * image): contour_samples at the hits of the first SKY_CONTOUR_SPP of each
+    pixel's camera samples (fresh random numbers for the contours), with L_B the sky where the background is the
+    sky and 0 where it is a surface (the direct integrator's surfaces send no sky light on)."""
+    env = world.environment()
+    if env is None:
+        return torch.zeros(())
+    radiance = next(params["radiance"] for kind, params, _ in world.lights if kind == "environment").detach()
+    g = grad_img.reshape(-1, 3)
+    seed = job.seed ^ STREAM_SKY
+
+    def sky(b, o, d, hits, counter):
+        return torch.where((hits[1] < 0)[:, None], env.eval(d, radiance), torch.zeros_like(d))
+
+    n = min(job.spp, SKY_CONTOUR_SPP)
+    total = torch.zeros(())
+    for i0, i1 in job.chunks(world):
+        i, b, pix, px = job.samples(world, i0, i1)
+        first = ((i % job.spp) < n).nonzero()[:, 0]  # the first n of each pixel's samples
+        i, b, pix = i[first], b[first], pix[first]
+        o, d = camera_rays(world, b, px[first])
+        with torch.no_grad():
+            _, obj, prim = trace(world, b, o.detach(), d.detach())
+        for j in torch.unique(obj[obj >= 0]).tolist():
+            if j in world.emitters.values():
+                continue
+            idx = (obj == j).nonzero()[:, 0]
+            S = surface(world, j, b[idx], o[idx], d[idx], prim[idx], attached=True)
+            material = world.objects[j].source.material
+            mp = {name: world.material_params[j][name] for name in material.parameters()}
+            wo = normalize(o[idx] - S.x)
+            rows, coef, motion = contour_samples(world, b[idx], S, wo, material, mp, i[idx], seed, sky)
+            if not material.two_sided:
+                coef = coef * (~S.back[rows])[:, None]
+            w = (g[pix[idx][rows]] * coef).sum(-1).detach() / n
+            total = total + (w * motion).sum()
+    return total

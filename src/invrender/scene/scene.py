@@ -64,17 +64,26 @@ class Scene:
         for i, light in enumerate(self.lights):
             if not isinstance(light, (PointLight, DirectionalLight, EnvironmentLight, AreaLight)):
                 raise ValueError(f"lights[{i}]: expected an ir light, got {type(light).__name__}")
+        self.camera = camera
+        _ = self.batch_size  # raises on batch sizes that do not match
+        if check:
+            for message in self.warnings():
+                warnings.warn(message, SceneWarning, stacklevel=2)
+
+    @property
+    def camera(self) -> Camera | list[Camera]:
+        """The camera, or the list of cameras of a multi-view batch (`cameras` is always the list)."""
+        return self._camera
+
+    @camera.setter
+    def camera(self, camera: Camera | list[Camera]) -> None:
         cams = [camera] if isinstance(camera, Camera) else _as_list(camera, "camera")
         if not cams or not all(isinstance(c, Camera) for c in cams):
             raise ValueError("camera: expected an ir.Camera or a non-empty list of them")
         if len({(c.width, c.height) for c in cams}) != 1:
             raise ValueError("camera: all cameras of a multi-view batch must have the same width and height")
-        self.camera = camera
+        self._camera = camera
         self.cameras = cams
-        _ = self.batch_size  # raises on batch sizes that do not match
-        if check:
-            for message in self.warnings():
-                warnings.warn(message, SceneWarning, stacklevel=2)
 
     def warnings(self) -> list[str]:
         """What makes this scene's image probably not the one meant, one line each naming the culprit:
