@@ -276,8 +276,7 @@ def test_a_vertex_sliding_in_its_plane_changes_nothing_through_bounces():
     scene = corner(size=24)
     scene.objects[2] = ir.Object(_grid_wall(), ir.Diffuse((0.2, 0.8, 0.2)))
     V = scene.objects[2].mesh.vertices
-    with pytest.warns(UserWarning, match="through bounces"):
-        g = _grads(scene, V, 6, integrator="path", spp=32, max_depth=4)[:, 5]  # vertex 5: (-2/3, 1, -2), interior
+    g = _grads(scene, V, 6, integrator="path", spp=32, max_depth=4)[:, 5]  # vertex 5: (-2/3, 1, -2), interior
     mean, se = g.mean(0), g.std(0) / 6 ** 0.5
     assert bool((mean[:2].abs() <= 4 * se[:2] + 0.01 * mean[2].abs()).all()), (mean, se)
     assert float(mean[2].abs()) > 20 * float(se[2]), (mean, se)
@@ -296,9 +295,8 @@ def test_path_replay_equals_plain_autodiff_for_geometry():
     g = smooth_weights((12, 12, 3))
     for t in tensors.values():
         t.requires_grad_(True)
-    with pytest.warns(UserWarning, match="through bounces"):
-        img = ir.render(scene, integrator="path", spp=4, max_depth=5, rr_depth=3, boundary=False)
-        job = make_job(scene, "path", 4, 0, (), False, "auto", 1 << 20, None, True, PathSettings(5, 3))
+    img = ir.render(scene, integrator="path", spp=4, max_depth=5, rr_depth=3, boundary=False)
+    job = make_job(scene, "path", 4, 0, (), False, "auto", 1 << 20, None, True, PathSettings(5, 3))
     prb = torch.autograd.grad((img * g).sum(), list(tensors.values()))
     world = job.world(scene.parameters())
     i, b, pix, px = job.samples(world, 0, 12 * 12 * 4)
@@ -312,33 +310,15 @@ def test_path_replay_equals_plain_autodiff_for_geometry():
         assert float(c.abs().max()) > 0, name
 
 
-@pytest.mark.xfail(strict=True, reason="a point light's shadows seen through bounces (the sphere's shadow on the "
-                   "floor, as the walls see it) carry no boundary term yet (issue 13, item 3)")
 def test_pose_gradient_through_bounces_includes_indirect_shadows():
-    """The sphere of the corner moved sideways: its own pixels and the shadow the camera sees are exact (depth 2),
-    and the contours the walls see of it are sampled, but its shadow on the floor moves in the light the walls
-    take from the floor. Measured at 32 px, 64 spp, 8 seeds: autodiff (3.61, 20.9, 3.63) +- (0.27, 0.13, 0.23)
-    (without the contours seen from the path's vertices (4.27, 19.9, 4.00)) against central differences (0.53,
-    19.5, 1.34) +- (0.39, 1.3, 1.4), Mitsuba's `path` FD (0.95, 19.5, -0.27) +- (1.0, 0.7, 1.2)."""
-    scene = corner(size=24)
-    t = scene.objects[3].pose.translation
-    with pytest.warns(UserWarning, match="through bounces"):
-        ad = _grads(scene, t, 4, integrator="path", spp=32, max_depth=4)
-    h, weights, fd = 0.01, smooth_weights((24, 24, 3)), []
-    with torch.no_grad():
-        for seed in range(4):
-            row = []
-            for c in range(3):
-                sums = []
-                for sign in (1.0, -1.0):
-                    t[c] += sign * h
-                    sums.append(float((ir.render(scene, integrator="path", spp=32, seed=seed, max_depth=4)
-                                       * weights).sum()))
-                    t[c] -= sign * h
-                row.append((sums[0] - sums[1]) / (2 * h))
-            fd.append(row)
-    fd = torch.tensor(fd)
-    assert float((ad.mean(0) - fd.mean(0)).norm() / fd.mean(0).norm()) < 0.05, (ad.mean(0), fd.mean(0))
+    """The sphere of the corner moved: its own pixels and the shadow the camera sees are exact at depth 2; through
+    bounces the walls see its contour (secondary_edges.py) and its shadow on the floor move (secondary_shadows.py).
+    Measured at 32 px, 64 spp, 8 seeds, depth 4: autodiff (0.74, 19.5, 0.38) +- (0.33, 0.26, 0.33) against
+    central differences (0.53, 19.5, 1.34) +- (0.39, 1.3, 1.4) and Mitsuba's `path` FD (0.95, 19.5, -0.27) +-
+    (1.0, 0.7, 1.2); without the shadows seen through bounces (3.61, 20.9, 3.63), without the contours too
+    (4.27, 19.9, 4.00)."""
+    r = gradcheck(corner(size=24), "objects.3.pose.translation", integrator="path", spp=32, seeds=6, max_depth=3)
+    assert r.passed, str(r)
 
 
 # ---- area lights ------------------------------------------------------------------------------------------------

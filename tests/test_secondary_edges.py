@@ -20,6 +20,7 @@ from invrender.render.sampling import frame, square_to_cosine_hemisphere
 from invrender.render.world import trace
 
 secondary = importlib.import_module("invrender.render.secondary_edges")
+shadows_seen = importlib.import_module("invrender.render.secondary_shadows")
 render_module = importlib.import_module("invrender.render.render")
 
 ALBEDO = 0.8
@@ -107,6 +108,73 @@ def test_contour_term_matches_differences_of_the_visibility_integral(case):
             fd.append((sums[0] - sums[1]) / (2 * h))
     fd = torch.tensor(fd)
     assert float((g - fd).norm() / fd.norm()) < 0.08, (g, fd)
+
+
+def test_shadow_seen_from_a_wall_point_matches_differences():
+    """A point beside the floor sees the sphere's shadow on it (a point light) and the sphere itself: the light it
+    receives from the floor changes where the shadow edge moves over the floor (secondary_shadows.py) and where the
+    sphere's contour moves over the lit floor (secondary_edges.py). Their sum against central differences of a
+    Monte Carlo estimate of int f L_floor dw with common directions (each term alone is far from it)."""
+    from invrender.render.direct import shadow_ray
+    from invrender.render.interaction import surface
+    from invrender.render.world import occluded
+
+    t = torch.tensor([0.2, 0.4, 0.0], requires_grad=True)
+    scene = _floor_and_sphere(t)
+    light = torch.tensor([1.0, 2.0, 0.5])
+    scene.lights = [ir.PointLight(light, 5.0)]
+    x, n = torch.tensor([-1.5, 0.8, 0.3]), torch.nn.functional.normalize(torch.tensor([1.0, -0.5, 0.0]), dim=0)
+    N = 300_000
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        job = render_module.make_job(scene, "path", 1, 0, (), True, "auto", 1 << 20, None)
+    world = job.world(scene.parameters())
+    X, nn = x[None].expand(N, 3), n[None].expand(N, 3).contiguous()
+    S = Surface(X, nn, nn, None, torch.zeros(N, dtype=torch.bool), torch.zeros(N, 3))
+    b0 = torch.zeros(N, dtype=torch.int64)
+    material, mp = ir.Diffuse(ALBEDO), {"albedo": torch.full((3,), ALBEDO)}
+
+    def floor_light(w, b, o, d, prim):
+        """The point light's contribution at the floor points hit by rays (o, d), towards o [n]."""
+        Sy = surface(w, 0, b, o, d, prim)
+        wi, Li, dist = shadow_ray(w, Sy, "point", {"position": light, "intensity": torch.tensor(5.0)})
+        V = ~occluded(w, b, Sy.x + Sy.ng * 1e-4, wi, dist - 2e-4)
+        return ALBEDO / torch.pi * (Sy.ns * wi).sum(-1).clamp_min(0) * Li[:, 0] * V
+
+    def past(b, o, d, hits, counter):
+        out = torch.zeros(o.shape[0], 3)
+        on = (hits[1] == 0).nonzero()[:, 0]
+        if on.numel():
+            out[on] = floor_light(world, b[on], o[on], d[on], hits[2][on])[:, None]
+        return out
+
+    _, c1, m1 = shadows_seen.shadow_samples(world, b0, S, nn, material, mp, torch.arange(N), 7, 0)
+    _, c2, m2 = secondary.contour_samples(world, b0, S, nn, material, mp, torch.arange(N), 9, past)
+    shadow = torch.autograd.grad((c1[:, 0] * m1).sum() / N, t)[0]
+    contour = torch.autograd.grad((c2[:, 0] * m2).sum() / N, t)[0]
+
+    def integral(tt: torch.Tensor, M: int = 2_000_000) -> float:
+        scene.objects[1].pose.translation = tt
+        w = job.world({k: v.detach() for k, v in scene.parameters().items()})
+        g = torch.Generator().manual_seed(1)
+        local = square_to_cosine_hemisphere(torch.rand(M, generator=g), torch.rand(M, generator=g))
+        s1, s2 = frame(n[None])
+        d = local[:, :1] * s1 + local[:, 1:2] * s2 + local[:, 2:] * n[None]
+        b, o = torch.zeros(M, dtype=torch.int64), (x + 1e-4 * n)[None].expand(M, 3)
+        _, obj, prim = trace(w, b, o, d)
+        on = (obj == 0).nonzero()[:, 0]
+        return ALBEDO * float(floor_light(w, b[on], o[on], d[on], prim[on]).sum()) / M
+
+    h, fd = 0.01, []
+    with torch.no_grad():
+        for c in range(3):
+            e = torch.zeros(3)
+            e[c] = h
+            fd.append((integral(t.detach() + e) - integral(t.detach() - e)) / (2 * h))
+    fd = torch.tensor(fd)
+    assert float((shadow + contour - fd).norm() / fd.norm()) < 0.08, (shadow, contour, fd)
+    for part in (shadow, contour):
+        assert float((part - fd).norm() / fd.norm()) > 0.3, (shadow, contour, fd)
 
 
 def test_direct_integrator_sky_seen_past_contours(monkeypatch):

@@ -52,6 +52,7 @@ from .direct import area_ray, shadow_ray, visible
 from .interaction import surface
 from .sampling import uniform
 from .secondary_edges import STREAM_SECONDARY, contour_samples
+from .secondary_shadows import STREAM_SHADOW_SEEN, shadow_samples
 from .world import World, trace
 
 DIM_PATH = 4
@@ -254,6 +255,13 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                                                      past)
                 w_c = (adjoint.g[a[rows]] * beta[idx][rows] * front[rows, None] * coef).sum(-1).detach()
                 loss = loss + (w_c * motion).sum()
+                for l_idx, (kind, _, _) in enumerate(world.lights):  # shadows seen from x_k: at a vertex after it
+                    if kind not in ("point", "directional") or k + 3 > settings.max_depth:
+                        continue
+                    rows, coef, motion = shadow_samples(world, bj, S, wo, material, mp, cj,
+                                                        (seed ^ STREAM_SHADOW_SEEN) + 64 * k + l_idx, l_idx)
+                    w_c = (adjoint.g[a[rows]] * beta[idx][rows] * front[rows, None] * coef).sum(-1).detach()
+                    loss = loss + (w_c * motion).sum()
             # the next direction w_k ~ p_k, the throughput beta_{k+1} (its derivative: the next step's g_k), RR
             wi, p = bsdf.sample(material, S.uv, S.ns, wo, *(uniform(seed, cj, dim + c) for c in range(3)), mp)
             f = material.eval(S.uv, S.ns, wi, wo, mp).detach()

@@ -4,7 +4,6 @@ boundary terms: bounded memory, in the spirit of path replay backpropagation."""
 
 from __future__ import annotations
 
-import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 
@@ -13,7 +12,7 @@ from tqdm.auto import tqdm
 
 from ..parallel import torch_serial
 from ..scene.checks import check_render_memory
-from ..scene.light import AreaLight, DirectionalLight, PointLight
+from ..scene.light import AreaLight
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
 from . import grouping, path_fused, raster
@@ -404,14 +403,6 @@ def make_job(scene: Scene, integrator: str, spp: int, seed: int, aovs: tuple[str
                 raise ValueError(f"lights.{i}.{moving[0]}: an area light's own motion has no boundary term yet (its "
                                  "soft shadows' term holds the light still); its radiance, and the geometry, poses "
                                  "and cameras of the scene around it, are differentiated")
-    if grad and integrator == "path" and path.max_depth > 2 and any(
-            isinstance(light, (PointLight, DirectionalLight)) for light in scene.lights):
-        moving = [n for n, t in scene.parameters().items()
-                  if t.requires_grad and moves_visibility(n) and not n.startswith("camera")]
-        if moving:
-            warnings.warn(f"integrator='path' differentiates {moving[0]!r} without the motion of point and "
-                          "directional lights' shadows seen through bounces (the shadows the camera sees are "
-                          "exact): an approximation beyond max_depth=2 (docs/limitations.md)", stacklevel=3)
     check_render_memory(scene, spp, aovs, grad=grad, chunk=chunk_size)
     return RenderJob(scene, list(scene.parameters()), spp, seed, bool(boundary), backend, int(chunk_size), aovs,
                      boundary_samples, bool(clean), integrator, path)
@@ -441,10 +432,9 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     integrator: "direct" (one bounce: the lights and the sky at the camera rays' hits) or "path" (path tracing
     with next-event estimation and MIS, render/path.py; `max_depth` segments at most, camera ray included, as
     Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates everything
-    by path replay in the material form, with the boundary terms of the camera rays' visibility, of the shadows
-    at their hits, and of the contours seen from every path vertex (secondary edge sampling); the shadows of point
-    and directional lights seen only through bounces carry no term (a warning says so where a geometry, pose or
-    light-position gradient is asked for beyond max_depth=2). `progress`: a progress bar over
+    by path replay in the material form, with the boundary terms of the camera rays' visibility and shadows, and
+    of the contours and point / directional lights' shadows seen from every path vertex (secondary_edges.py,
+    secondary_shadows.py). `progress`: a progress bar over
     the forward pass's chunks of `chunk_size` samples, on a terminal.
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean,
