@@ -23,12 +23,12 @@ import torch
 from ..vecmath import dot, normalize
 from .edges import DEPTH_TOL, own_face, third_vertex, trace_past, turned_normal, view_vertices
 from .interaction import Surface, attached_points, surface
-from .sampling import frame, uniform
+from .sampling import frame, pixel_samples, uniform
 from .world import World, camera_rays, trace
 
 STREAM_SECONDARY = 0x5EED0006
 STREAM_SKY = 0x5EED0008  # the direct integrator's sky contours
-SKY_CONTOUR_SPP = 8  # camera samples per pixel that carry them (at most spp): they cost a trace or two each
+SKY_CONTOUR_SPP = 8  # camera samples per pixel that carry them (their own): they cost a trace or two each
 
 
 def edge_table(world: World) -> tuple[torch.Tensor, ...]:
@@ -166,8 +166,8 @@ def _past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: to
 def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     """The direct integrator's sky term seen past contours: its environment estimate at a camera ray's hit x is
     int f L_env V dw, whose visibility V jumps at the contours seen from x. A scalar whose gradient is that
-    boundary term of sum(grad_img * image): contour_samples at the hits of the first SKY_CONTOUR_SPP of each
-    pixel's camera samples (fresh random numbers for the contours), with L_B the sky where the background is the
+    boundary term of sum(grad_img * image): contour_samples at the hits of SKY_CONTOUR_SPP stratified camera
+    samples per pixel (their own random numbers), with L_B the sky where the background is the
     sky and 0 where it is a surface (the direct integrator's surfaces send no sky light on)."""
     env = world.environment()
     if env is None:
@@ -179,13 +179,19 @@ def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     def sky(b, o, d, hits, counter):
         return torch.where((hits[1] < 0)[:, None], env.eval(d, radiance), torch.zeros_like(d))
 
-    n = min(job.spp, SKY_CONTOUR_SPP)
+    n = SKY_CONTOUR_SPP
     total = torch.zeros(())
-    for i0, i1 in job.chunks(world):
-        i, b, pix, px = job.samples(world, i0, i1)
-        first = ((i % job.spp) < n).nonzero()[:, 0]  # the first n of each pixel's samples
-        i, b, pix = i[first], b[first], pix[first]
-        o, d = camera_rays(world, b, px[first])
+    HW = world.H * world.W
+    per_chunk = max(1, job.chunk // n)
+    for p0 in range(0, world.B * HW, per_chunk):  # pixels over all views, n stratified samples each
+        pixels = torch.arange(p0, min(world.B * HW, p0 + per_chunk))
+        b_pix, p_pix = pixels // HW, pixels % HW
+        u, v = pixel_samples(seed, p_pix, n)
+        px = torch.stack([((p_pix % world.W)[:, None] + u).reshape(-1), ((p_pix // world.W)[:, None] + v).reshape(-1)],
+                         -1)
+        b, pix = b_pix.repeat_interleave(n), pixels.repeat_interleave(n)
+        i = (p_pix[:, None] * n + torch.arange(n)[None]).reshape(-1)
+        o, d = camera_rays(world, b, px)
         with torch.no_grad():
             _, obj, prim = trace(world, b, o.detach(), d.detach())
         for j in torch.unique(obj[obj >= 0]).tolist():
