@@ -48,7 +48,7 @@ def edge_table(world: World) -> tuple[torch.Tensor, ...]:
     return world.memo["secondary edges"]
 
 
-def _virtual_image(x: torch.Tensor, w: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor, y: torch.Tensor
+def virtual_image(x: torch.Tensor, w: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor, y: torch.Tensor
                    ) -> torch.Tensor:
     """Points y [N, 3] in the image [N, 2] of pinholes at x [N, 3] looking along w (tangents t1, t2; unit focal)."""
     v = y - x
@@ -136,9 +136,9 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
             coef = -sigma * f[r] * L_B * weight[r][:, None]
         # n . (u_C - (u_B - stopgrad u_B)) in the virtual image of the moving vertex x(theta)
         xr = S.x[kr]
-        u_C = _virtual_image(xr, w[kr], t1[r], t2[r], q[kr])
+        u_C = virtual_image(xr, w[kr], t1[r], t2[r], q[kr])
         Y, hit = attached_points(world, b[kr], hits[1], hits[2], hits[3])
-        u_Y = _virtual_image(xr, w[kr], t1[r], t2[r], torch.where(hit[:, None], Y, xr.detach() + w[kr]))
+        u_Y = virtual_image(xr, w[kr], t1[r], t2[r], torch.where(hit[:, None], Y, xr.detach() + w[kr]))
         u_B = torch.where(hit[:, None], u_Y - u_Y.detach(), torch.zeros_like(u_Y))
         rows_out.append(kr)
         coefs.append(coef)

@@ -25,8 +25,8 @@ from .direct import shadow_ray
 from .edges import own_face, turned_normal
 from .interaction import Surface, attached_points, ray_triangle, surface
 from .sampling import frame, uniform
-from .secondary_edges import _virtual_image
-from .shadow_edges import _cast, _light_silhouettes
+from .secondary_edges import virtual_image
+from .shadow_edges import cast_onto, cast_tangent, light_rays, silhouette_segments
 from .world import World, occluded, trace
 
 STREAM_SHADOW_SEEN = 0x5EED0009
@@ -45,7 +45,7 @@ def light_silhouettes(world: World, l_idx: int) -> tuple[torch.Tensor, ...]:
         direction = params["direction"].detach() if kind == "directional" else None
         obj, P0s, P1s, Fs = [], [], [], []
         for j in range(len(world.objects)):
-            P0, P1, F, _ = _light_silhouettes(world, j, 0, eye, direction)
+            P0, P1, F, _ = silhouette_segments(world, j, 0, eye, direction)
             obj.append(torch.full((P0.shape[0],), j, dtype=torch.int64))
             P0s.append(P0)
             P1s.append(P1)
@@ -76,10 +76,7 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
     q = P0_all[e] + t * (P1_all[e] - P0_all[e])  # differentiable occluder point
     with torch.no_grad():
         qd = q.detach()
-        if kind == "point":
-            w_l = normalize(qd - params["position"].detach())
-        else:
-            w_l = (params["direction"] / params["direction"].norm()).detach().expand_as(qd)
+        w_l = normalize(light_rays(kind, params, qd)[1].detach())
         _, r_obj, r_prim, _ = trace(world, b, qd + w_l * eps, w_l, barycentrics=True)
         cast = r_obj >= 0
         for j in torch.unique(obj_of[e]).tolist():  # a ray into one of the edge's own faces casts no edge
@@ -90,13 +87,8 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
     for r in torch.unique(r_obj[keep]).tolist():
         k = keep[r_obj[keep] == r]
         tri = world.objects[r].triangles(b[k], r_prim[k])  # receiver triangles, differentiable
-        if kind == "point":
-            origin = params["position"].expand(k.shape[0], 3)
-            dirn, s_q = q[k] - origin, 1.0
-        else:
-            dirn, s_q = (params["direction"] / params["direction"].norm()).expand(k.shape[0], 3), 0.0
-            origin = q[k]
-        y, s_y, beyond = _cast(origin, dirn, tri, s_q, eps)  # the shadow curve point, differentiable
+        origin, dirn, s_q = light_rays(kind, params, q[k])
+        y, s_y, beyond = cast_onto(origin, dirn, tri, s_q, eps)  # the shadow curve point, differentiable
         with torch.no_grad():
             yd, x = y.detach(), S.x[k].detach()
             v = yd - x
@@ -114,10 +106,8 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
         with torch.no_grad():
             dd, nr, tri_d = dirn[sub].detach(), triangle_normal(tri[sub].detach()), tri[sub].detach()
             e3 = (P1_all[e[ks]] - P0_all[e[ks]]).detach()
-            denom = dot(nr, dd)[:, None]
-            denom = torch.where(denom.abs() < 1e-30, torch.full_like(denom, 1e-30), denom)
-            sig = s_y[sub].detach()[:, None] if kind == "point" else torch.ones_like(denom)
-            dy = sig * (e3 - dot(nr, e3)[:, None] / denom * dd)  # the curve's tangent on the receiver, per unit t
+            s_cast = s_y[sub].detach() if kind == "point" else torch.ones_like(s_y[sub])
+            dy = cast_tangent(e3, nr, dd, s_cast)  # the curve's tangent on the receiver, per unit t
             t1, t2 = frame(w[sub])
             e_u = torch.stack([dot(dy, t1), dot(dy, t2)], -1) / dist[sub][:, None]
             n_u = turned_normal(e_u)
@@ -149,9 +139,9 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
             coef = -lit_side[:, None] * f * L_y * weight[:, None]
             _, w1, w2 = ray_triangle(origin[sub].detach(), dd, tri_d)
         xr = S.x[ks]
-        u_C = _virtual_image(xr, w[sub], t1, t2, y[sub])
+        u_C = virtual_image(xr, w[sub], t1, t2, y[sub])
         Y, _ = attached_points(world, b[ks], torch.full_like(ks, r), r_prim[ks], torch.stack([w1, w2], -1))
-        u_Y = _virtual_image(xr, w[sub], t1, t2, Y)
+        u_Y = virtual_image(xr, w[sub], t1, t2, Y)
         rows_out.append(ks)
         coefs.append(coef)
         motions.append((n_u * (u_C - (u_Y - u_Y.detach()))).sum(-1))

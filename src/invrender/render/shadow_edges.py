@@ -74,7 +74,7 @@ def shadow_boundary(world: World, job, M: int, l_idx: int, skip: int | None = No
         for j in range(len(world.objects)):
             if j == skip:
                 continue
-            P0, P1, F, implicit = _light_silhouettes(world, j, b, eye, direction)
+            P0, P1, F, implicit = silhouette_segments(world, j, b, eye, direction)
             if P0.shape[0]:
                 segs.append((j, P0, P1, F, implicit))
         # at least EDGE_DENSITY per pixel of the occluders' outline as the camera sees it
@@ -87,7 +87,7 @@ def shadow_boundary(world: World, job, M: int, l_idx: int, skip: int | None = No
     return out
 
 
-def _light_silhouettes(world: World, j: int, b: int, eye, direction):
+def silhouette_segments(world: World, j: int, b: int, eye, direction):
     """Segments of object j in view b that can cast shadow edges: its silhouette and boundary edges seen from
     the light, and the self-intersection curves whose two faces face the light differently. -> end points
     P0, P1 [E, 3] (world, differentiable), two of their faces [E, 2] and whether the lit side must be found by
@@ -115,10 +115,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
     q = P0 + a * (P1 - P0)  # differentiable point on the occluder's edge
     with torch.no_grad():
         qd = q.detach()
-        if kind == "point":
-            w = normalize(qd - params["position"].detach())
-        else:
-            w = (params["direction"] / params["direction"].norm()).detach().expand_as(qd)
+        w = normalize(light_rays(kind, params, qd)[1].detach())
         eps = world.ray_eps
         s, obj, prim = trace(world, bv, qd + w * eps, w)
         # a ray that grazes into one of the edge's own faces (a concave edge) casts no shadow edge
@@ -132,27 +129,15 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         if ridx.numel() == 0:
             continue
         tri = world.objects[r].triangles(bv[ridx], prim[ridx])  # receiver triangles, differentiable
-        if kind == "point":
-            p = params["position"].expand(ridx.shape[0], 3)
-            dirn = q[ridx] - p
-            origin = p
-        else:
-            dirn = (params["direction"] / params["direction"].norm()).expand(ridx.shape[0], 3)
-            origin = q[ridx]
+        origin, dirn, s_q = light_rays(kind, params, q[ridx])
         # receiver point, differentiable in light, occluder and receiver
-        y, sr, beyond = _cast(origin, dirn, tri, 1.0 if kind == "point" else 0.0, eps)
+        y, sr, beyond = cast_onto(origin, dirn, tri, s_q, eps)
         x, z = project(world, bv[ridx], y)
         with torch.no_grad():
             nr = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).detach()
             e3 = (P1[ridx] - P0[ridx]).detach()
             dd = dirn.detach()
-            denom = dot(nr, dd)[:, None]
-            denom = torch.where(denom.abs() < 1e-30, torch.full_like(denom, 1e-30), denom)
-            if kind == "point":
-                sig = sr.detach()[:, None]
-                dy = sig * e3 - sig * dot(nr, e3)[:, None] / denom * dd
-            else:
-                dy = e3 - dot(nr, e3)[:, None] / denom * dd
+            dy = cast_tangent(e3, nr, dd, sr.detach() if kind == "point" else torch.ones_like(sr))
             dx = project_jacobian(world, bv[ridx], y.detach(), dy)
             ok = beyond & (z.detach() > 0) & torch.isfinite(dx).all(-1) & _seen_by_camera(world, bv[ridx], y.detach(),
                                                                                   qd[ridx], r, prim[ridx])
@@ -177,7 +162,24 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
     return out
 
 
-def _cast(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: float, eps: float):
+def light_rays(kind: str, params: dict, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The light rays origin + s dirn [N, 3] through occluder points q [N, 3], q at s = s_q: from a point light's
+    position (s_q = 1) or from q along a directional light's direction (s_q = 0); differentiable."""
+    if kind == "point":
+        p = params["position"].expand(q.shape[0], 3)
+        return p, q - p, 1.0
+    return q, (params["direction"] / params["direction"].norm()).expand(q.shape[0], 3), 0.0
+
+
+def cast_tangent(e: torch.Tensor, nr: torch.Tensor, dd: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """dy [N, 3]: where an occluder displacement e [N, 3] moves its cast along light rays dd [N, 3] (at parameter
+    s [N] from the light's origin, 1 for a directional light) on receiver planes of normal nr [N, 3]."""
+    denom = dot(nr, dd)[:, None]
+    denom = torch.where(denom.abs() < 1e-30, torch.full_like(denom, 1e-30), denom)
+    return s[:, None] * (e - dot(nr, e)[:, None] / denom * dd)
+
+
+def cast_onto(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: float, eps: float):
     """Where the light ray origin + s dirn [N, 3] through an occluder point (at s = s_q) casts the edge of the
     forward pass's shadows onto receiver triangles tri [N, 3, 3]. A receiver point's shadow ray leaves it eps along
     its geometric normal on the light's side (direct.visible), so its shadow test grazes the occluder point where
