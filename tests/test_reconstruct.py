@@ -176,3 +176,23 @@ def test_a_killed_reconstruction_resumes(tmp_path):
     assert cli_main([*cmd[3:], "--resume"]) == 0
     result = json.loads((out / "result.json").read_text())
     assert result["iterations"] == 60 and [h["iteration"] for h in result["history"]] == list(range(60))
+
+
+def test_the_hybrid_schedule_ends_with_the_path_tracer(one_thread):
+    """path_iterations: the last iterations render by path tracing (their gradients through bounces included), the
+    earlier ones by the direct integrator; the record says which, and the path stage moves the surface."""
+    cams = _cameras(4, 24)
+    V, F = _ellipsoid()
+    targets = _targets(cams)
+    base = dict(iterations=24, stages=1, views=2, spp=1, lr=0.3, checkpoint_every=0)
+    direct = reconstruct(cams, targets, LIGHTS, ReconstructSettings(**base))
+    hybrid = reconstruct(cams, targets, LIGHTS, ReconstructSettings(**base, path_iterations=6, path_depth=3))
+    assert [h["integrator"] for h in hybrid.history] == ["direct"] * 18 + ["path"] * 6
+    assert not torch.allclose(direct.vertices, hybrid.vertices)
+    V0, F0 = initial_sphere(cams, 2)
+    start = chamfer_distance(V0, F0, V, F, 20_000)["chamfer"]
+    d_direct = chamfer_distance(direct.vertices, direct.faces, V, F, 20_000)["chamfer"]
+    d_hybrid = chamfer_distance(hybrid.vertices, hybrid.faces, V, F, 20_000)["chamfer"]
+    assert d_hybrid < 0.85 * start and d_hybrid < 1.1 * d_direct, (start, d_direct, d_hybrid)
+    with pytest.raises(ValueError, match="path_iterations"):
+        ReconstructSettings(iterations=10, path_iterations=11).check()

@@ -61,7 +61,10 @@ class ReconstructSettings:
     loss: the photometric term; smoothness: the weight of the Laplacian term; lam: the Large Steps weight lambda;
     lr: Adam's step on u, as a fraction of the start's bounding radius; lr_albedo: Adam's step on the albedo's
     logit; checkpoint_every: iterations between checkpoints (0: none); stage_lr: the factor on lr from one stage
-    to the next (finer surfaces take smaller steps)."""
+    to the next (finer surfaces take smaller steps); path_iterations: the last iterations that render with the
+    path tracer (integrator "path", max_depth path_depth, its gradients through bounces included) instead of the
+    direct integrator: the hybrid schedule, the fast surrogate first and full Monte Carlo, interreflections
+    included, for the final refinement (0: none)."""
 
     iterations: int = 600
     stages: int = 3
@@ -76,13 +79,18 @@ class ReconstructSettings:
     lr_albedo: float = 0.05
     checkpoint_every: int = 50
     stage_lr: float = 0.5
+    path_iterations: int = 0
+    path_depth: int = 3
 
     def check(self) -> None:
         for name, low in (("iterations", 0), ("stages", 1), ("subdivisions", 0), ("views", 0), ("spp", 1),
-                          ("seed", 0), ("checkpoint_every", 0)):
+                          ("seed", 0), ("checkpoint_every", 0), ("path_iterations", 0), ("path_depth", 2)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        if self.path_iterations > self.iterations:
+            raise ValueError(f"path_iterations: expected at most iterations ({self.iterations}), got "
+                             f"{self.path_iterations}")
         if self.subdivisions + self.stages - 1 > 7:
             raise ValueError(f"stages: {self.stages} stages from subdivision {self.subdivisions} would reach "
                              f"{20 * 4 ** (self.subdivisions + self.stages - 1):,} faces; use at most "
@@ -320,8 +328,11 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
             mesh.vertices = Vk
             scene = Scene([Object(mesh, Diffuse(torch.sigmoid(a)))], list(lights), [st.cameras[i] for i in views],
                           check=False)
-            img = render(scene, spp=s.spp, seed=s.seed + k, clean=False)
+            path = k >= s.iterations - s.path_iterations  # the hybrid schedule's final refinement
+            img = render(scene, integrator="path" if path else "direct", spp=s.spp, seed=s.seed + k, clean=False,
+                         max_depth=s.path_depth)
             loss = objective(k, img, st.targets[views], Vk, F)
+            objective.history[-1]["integrator"] = "path" if path else "direct"
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -56,6 +56,9 @@ def add_reconstruct_arguments(parser: argparse.ArgumentParser) -> argparse.Argum
     parser.add_argument("--smoothness", type=float, default=d.smoothness, help="weight of the Laplacian term")
     parser.add_argument("--lam", type=float, default=d.lam, help="the Large Steps smoothing weight lambda")
     parser.add_argument("--lr", type=float, default=d.lr, help="Adam's step, a fraction of the start's radius")
+    parser.add_argument("--path-iterations", type=int, default=d.path_iterations, help="the last iterations, "
+                        "rendered by the path tracer (interreflections) instead of the direct integrator")
+    parser.add_argument("--path-depth", type=int, default=d.path_depth, help="the path tracer's max_depth there")
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between "
                         "checkpoints")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -83,7 +86,8 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     out = output_folder(args.out, args.resume, "reconstruct")
     settings = ReconstructSettings(args.iterations, args.stages, args.subdivisions, args.views, args.spp, args.seed,
                                    args.loss, args.smoothness, args.lam, args.lr,
-                                   checkpoint_every=args.checkpoint_every)
+                                   checkpoint_every=args.checkpoint_every, path_iterations=args.path_iterations,
+                                   path_depth=args.path_depth)
     settings.check()
     cameras = read_cameras(args.cameras)
     targets = read_views(args.images, cameras)
