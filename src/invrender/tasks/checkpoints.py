@@ -22,6 +22,15 @@ CHECKPOINT = "checkpoint.pt"
 VERSION = 1
 
 
+class RunInterrupted(Exception):
+    """Raised by a long task (fit, reconstruct) after Ctrl-C or SIGTERM, once its checkpoint and a partial result
+    (`.result`) are saved."""
+
+    def __init__(self, result):
+        super().__init__(f"interrupted after iteration {result.iterations}; checkpoint saved")
+        self.result = result
+
+
 def digest(tensors: Iterable[tuple[str, torch.Tensor]], settings: dict) -> str:
     """sha256 over named tensors (their names, shapes and float64 values) and the repr of `settings` (sorted):
     the identity of a run's inputs, so that a checkpoint resumes only the run that wrote it."""

@@ -38,7 +38,7 @@ from ..render.render import render
 from ..scene.light import DirectionalLight, EnvironmentLight
 from ..scene.material import Diffuse, Microfacet
 from ..scene.scene import Scene
-from .checkpoints import CHECKPOINT, digest, load_checkpoint, save_checkpoint
+from .checkpoints import CHECKPOINT, RunInterrupted, digest, load_checkpoint, save_checkpoint
 
 UNKNOWNS = ("albedo", "albedo_texture", "roughness", "sun", "environment")
 PHOTOMETRIC = {"l1": l1, "l2": l2, "huber": huber}
@@ -48,12 +48,8 @@ LEARNING_RATES = {"albedo": 0.05, "albedo_texture": 0.1, "roughness": 0.05, "sun
                   "sun.irradiance": 0.05, "environment": 0.05}
 
 
-class FitInterrupted(Exception):
-    """Raised by `fit` after Ctrl-C or SIGTERM, once the checkpoint and a partial result are saved."""
-
-    def __init__(self, result: FitResult):
-        super().__init__(f"interrupted after iteration {result.iterations}; checkpoint saved")
-        self.result = result
+class FitInterrupted(RunInterrupted):
+    """Raised by `fit` after Ctrl-C or SIGTERM, once the checkpoint and a partial result (FitResult) are saved."""
 
 
 @dataclass

@@ -39,18 +39,15 @@ from ..scene.camera import Camera
 from ..scene.material import Diffuse
 from ..scene.mesh import Mesh
 from ..scene.scene import Object, Scene
-from .checkpoints import CHECKPOINT, digest, load_checkpoint, save_checkpoint
+from .checkpoints import CHECKPOINT, RunInterrupted, digest, load_checkpoint, save_checkpoint
 from .fit import LR_FINAL, PHOTOMETRIC  # the same loss choices and decay of the step, by the end of each stage
 
 MIN_SIZE = 32  # pixels: the coarsest stage renders at least this many a side
 
 
-class ReconstructInterrupted(Exception):
-    """Raised by `reconstruct` after Ctrl-C or SIGTERM, once the checkpoint and a partial result are saved."""
-
-    def __init__(self, result: ReconstructResult):
-        super().__init__(f"interrupted after iteration {result.iterations}; checkpoint saved")
-        self.result = result
+class ReconstructInterrupted(RunInterrupted):
+    """Raised by `reconstruct` after Ctrl-C or SIGTERM, once the checkpoint and a partial result
+    (ReconstructResult) are saved."""
 
 
 @dataclass
@@ -328,11 +325,11 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
             mesh.vertices = Vk
             scene = Scene([Object(mesh, Diffuse(torch.sigmoid(a)))], list(lights), [st.cameras[i] for i in views],
                           check=False)
-            path = k >= s.iterations - s.path_iterations  # the hybrid schedule's final refinement
-            img = render(scene, integrator="path" if path else "direct", spp=s.spp, seed=s.seed + k, clean=False,
+            integrator = "path" if k >= s.iterations - s.path_iterations else "direct"  # the hybrid schedule
+            img = render(scene, integrator=integrator, spp=s.spp, seed=s.seed + k, clean=False,
                          max_depth=s.path_depth)
             loss = objective(k, img, st.targets[views], Vk, F)
-            objective.history[-1]["integrator"] = "path" if path else "direct"
+            objective.history[-1]["integrator"] = integrator
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
