@@ -104,6 +104,23 @@ def as_real(value, name: str) -> float:
     return x
 
 
+def check_settings(settings: object, integers: dict[str, int], numbers: Sequence[str] = (),
+                   positive: Sequence[str] = ()) -> None:
+    """Raise a ValueError naming the field of a settings dataclass that is not an integer >= its bound in
+    `integers` ({name: low}), not a finite number >= 0 (`numbers`), or 0 where it must be > 0 (`positive`)."""
+    for name, low in integers.items():
+        v = getattr(settings, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+    for name in numbers:
+        v = getattr(settings, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+    for name in positive:
+        if getattr(settings, name) == 0:
+            raise ValueError(f"{name}: expected a value > 0, got 0")
+
+
 def read_json(path: str | Path, name: str):
     """The parsed content of the JSON file at `path`; any problem reading it raises ValueError(name: ...)."""
     p = Path(path)

@@ -25,7 +25,6 @@ iteration k always renders with seed + k, gives the result of an uninterrupted r
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ import torch
 
 from ..losses import Cosine, Objective, huber, l1, l2, ssim_loss
 from ..render.render import render
+from ..scene.checks import check_settings
 from ..scene.light import DirectionalLight, EnvironmentLight
 from ..scene.material import Diffuse, Microfacet
 from ..scene.scene import Scene
@@ -74,19 +74,10 @@ class FitSettings:
     views: int = 0
 
     def check(self) -> None:
-        for name in ("iterations", "spp", "texture_size", "checkpoint_every", "seed", "views"):
-            v = getattr(self, name)
-            low = 0 if name in ("checkpoint_every", "seed", "iterations", "views") else 1
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        check_settings(self, {"iterations": 0, "spp": 1, "texture_size": 1, "checkpoint_every": 0, "seed": 0,
+                              "views": 0}, ("ssim", "smoothness", "learning_rate"), ("learning_rate",))
         if self.loss not in PHOTOMETRIC:
             raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
-        for name in ("ssim", "smoothness", "learning_rate"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
-        if self.learning_rate == 0:
-            raise ValueError("learning_rate: expected a factor > 0, got 0")
         h, w = self.environment_size
         if any(isinstance(v, bool) or not isinstance(v, int) or v < 2 for v in (h, w)):
             raise ValueError(f"environment_size: expected two integers >= 2 (h, w), got {self.environment_size!r}")

@@ -36,6 +36,7 @@ from ..optim.large_steps import LaplacianParametrization, UniformAdam
 from ..optim.remesh import subdivide
 from ..render.render import render
 from ..scene.camera import Camera
+from ..scene.checks import check_settings
 from ..scene.material import Diffuse
 from ..scene.mesh import Mesh
 from ..scene.scene import Object, Scene
@@ -80,11 +81,9 @@ class ReconstructSettings:
     path_depth: int = 3
 
     def check(self) -> None:
-        for name, low in (("iterations", 0), ("stages", 1), ("subdivisions", 0), ("views", 0), ("spp", 1),
-                          ("seed", 0), ("checkpoint_every", 0), ("path_iterations", 0), ("path_depth", 2)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+        check_settings(self, {"iterations": 0, "stages": 1, "subdivisions": 0, "views": 0, "spp": 1, "seed": 0,
+                              "checkpoint_every": 0, "path_iterations": 0, "path_depth": 2},
+                       ("smoothness", "lam", "lr", "lr_albedo", "stage_lr"), ("lam", "lr", "stage_lr"))
         if self.path_iterations > self.iterations:
             raise ValueError(f"path_iterations: expected at most iterations ({self.iterations}), got "
                              f"{self.path_iterations}")
@@ -94,13 +93,6 @@ class ReconstructSettings:
                              f"{8 - self.subdivisions} stages")
         if self.loss not in PHOTOMETRIC:
             raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
-        for name in ("smoothness", "lam", "lr", "lr_albedo", "stage_lr"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
-        for name in ("lam", "lr", "stage_lr"):
-            if getattr(self, name) == 0:
-                raise ValueError(f"{name}: expected a value > 0, got 0")
 
 
 @dataclass
