@@ -6,7 +6,6 @@ differences with common random numbers."""
 from __future__ import annotations
 
 import importlib
-import warnings
 
 import pytest
 import torch
@@ -37,13 +36,17 @@ def _floor_and_sphere(t: torch.Tensor, subdivisions: int = 3) -> ir.Scene:
                     [ir.EnvironmentLight(1.0)], camera)
 
 
+def _world(scene: ir.Scene, detach: bool = False):
+    """The rendered world of `scene` (its tensors as they are, or detached)."""
+    P = scene.parameters()
+    return render_module.make_job(scene, "direct", 1, 0, (), True, "auto", 1 << 20, None).world(
+        {k: v.detach() for k, v in P.items()} if detach else P)
+
+
 def _contour_gradient(scene: ir.Scene, t: torch.Tensor, x: torch.Tensor, n: torch.Tensor, N: int) -> torch.Tensor:
     """d/dt of I(x) = int f L_sky V dw at N copies of the point x [3] with normal n [3] (x may move with t), by
     the contour term alone (the integrand is constant elsewhere: a diffuse point under a uniform sky)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        job = render_module.make_job(scene, "direct", 1, 0, (), True, "auto", 1 << 20, None)
-    world = job.world(scene.parameters())
+    world = _world(scene)
     X, nn = x[None].expand(N, 3), n[None].expand(N, 3).contiguous()
     S = Surface(X, nn, nn, None, torch.zeros(N, dtype=torch.bool), torch.zeros(N, 3))
 
@@ -58,10 +61,7 @@ def _contour_gradient(scene: ir.Scene, t: torch.Tensor, x: torch.Tensor, n: torc
 
 def _visibility_integral(scene: ir.Scene, x: torch.Tensor, n: torch.Tensor, M: int = 2_000_000) -> float:
     """I(x) by M cosine-distributed directions (the same M for every call: common random numbers)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        world = render_module.make_job(scene, "direct", 1, 0, (), True, "auto", 1 << 20, None).world(
-            {k: v.detach() for k, v in scene.parameters().items()})
+    world = _world(scene, detach=True)
     g = torch.Generator().manual_seed(1)
     local = square_to_cosine_hemisphere(torch.rand(M, generator=g), torch.rand(M, generator=g))
     s, t = frame(n[None])
@@ -125,10 +125,7 @@ def test_shadow_seen_from_a_wall_point_matches_differences():
     scene.lights = [ir.PointLight(light, 5.0)]
     x, n = torch.tensor([-1.5, 0.8, 0.3]), torch.nn.functional.normalize(torch.tensor([1.0, -0.5, 0.0]), dim=0)
     N = 300_000
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        job = render_module.make_job(scene, "path", 1, 0, (), True, "auto", 1 << 20, None)
-    world = job.world(scene.parameters())
+    world = _world(scene)
     X, nn = x[None].expand(N, 3), n[None].expand(N, 3).contiguous()
     S = Surface(X, nn, nn, None, torch.zeros(N, dtype=torch.bool), torch.zeros(N, 3))
     b0 = torch.zeros(N, dtype=torch.int64)
@@ -155,7 +152,7 @@ def test_shadow_seen_from_a_wall_point_matches_differences():
 
     def integral(tt: torch.Tensor, M: int = 2_000_000) -> float:
         scene.objects[1].pose.translation = tt
-        w = job.world({k: v.detach() for k, v in scene.parameters().items()})
+        w = _world(scene, detach=True)
         g = torch.Generator().manual_seed(1)
         local = square_to_cosine_hemisphere(torch.rand(M, generator=g), torch.rand(M, generator=g))
         s1, s2 = frame(n[None])
