@@ -7,7 +7,7 @@ shadows seen from each path vertex), invrender's own central differences (common
 each with its standard error over seeds; and the time of one forward + backward, invrender's next to
 `prb_projective`'s. Scenes: a point light (depth 4), a sky alone (depth 3), a ceiling panel (area light, depth 3).
 
-    .venv/bin/python benchmarks/bench_path_geometry.py [--size 48] [--spp 64] [--seeds 8]
+    .venv/bin/python benchmarks/bench_path_geometry.py [--size 48] [--spp 64] [--seeds 8] [--step 0.005]
 
 Writes benchmarks/results/bench_path_geometry.json and .md (machine and date).
 """
@@ -30,7 +30,8 @@ from invrender.diagnostics.gradcheck import smooth_weights
 from invrender.models.scenes import ceiling_panel, sphere_in_a_corner
 
 RESULTS = Path(__file__).resolve().parent / "results"
-H = 0.01  # the FD step, metres
+STEP = 0.005  # the FD step, metres (at 1 cm the secant of a loss curved at the sub-pixel scale biases it: the
+#              point-light scene's x component 0.64 at 10 mm, 3.05 at 5 mm, 3.63 at 3 mm, autodiff 3.6-4.2)
 MITSUBA_FD_SPP = 4  # Mitsuba's FD renders take this many times the samples (its noise is not common-number)
 
 
@@ -53,7 +54,7 @@ def _mean_se(rows: list) -> tuple[list[float], list[float]]:
     return a.mean(0).tolist(), (a.std(0, ddof=1) / np.sqrt(len(a))).tolist()
 
 
-def invrender_rows(scene: ir.Scene, W: torch.Tensor, spp: int, depth: int, seeds: int):
+def invrender_rows(scene: ir.Scene, W: torch.Tensor, spp: int, depth: int, seeds: int, h: float):
     t = scene.objects[3].pose.translation
     ad, fd, times = [], [], []
     t.requires_grad_(True)
@@ -70,16 +71,16 @@ def invrender_rows(scene: ir.Scene, W: torch.Tensor, spp: int, depth: int, seeds
             for c in range(3):
                 sums = []
                 for sign in (1.0, -1.0):
-                    t[c] += sign * H
+                    t[c] += sign * h
                     sums.append(float((ir.render(scene, integrator="path", spp=spp, seed=seed, max_depth=depth)
                                        * W).sum()))
-                    t[c] -= sign * H
-                row.append((sums[0] - sums[1]) / (2 * H))
+                    t[c] -= sign * h
+                row.append((sums[0] - sums[1]) / (2 * h))
             fd.append(row)
     return ad, fd, float(np.median(times))
 
 
-def mitsuba_rows(scene: ir.Scene, W: torch.Tensor, spp: int, depth: int, seeds: int):
+def mitsuba_rows(scene: ir.Scene, W: torch.Tensor, spp: int, depth: int, seeds: int, h: float):
     import drjit as dr
 
     mi = load_mitsuba()
@@ -113,12 +114,12 @@ def mitsuba_rows(scene: ir.Scene, W: torch.Tensor, spp: int, depth: int, seeds: 
             sums = []
             for sign in (1.0, -1.0):
                 X = base.copy()
-                X[:, c] += sign * H
+                X[:, c] += sign * h
                 params[key] = mi.Float(X.ravel().astype(np.float32))
                 params.update()
                 img = np.array(mi.render(forward, params, spp=spp * MITSUBA_FD_SPP, seed=seed))
                 sums.append(float((img * W.numpy()).sum()))
-            row.append((sums[0] - sums[1]) / (2 * H))
+            row.append((sums[0] - sums[1]) / (2 * h))
         fd.append(row)
     return ad, fd, float(np.median(times))
 
@@ -132,13 +133,14 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=48)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--step", type=float, default=STEP, help="central differences' step (m)")
     args = ap.parse_args()
     rows = []
     for name, (build, depth) in SCENES.items():
         scene = build(args.size)
         W = smooth_weights((args.size, args.size, 3))
-        ad, fd, t_ir = invrender_rows(scene, W, args.spp, depth, args.seeds)
-        m_ad, m_fd, t_mi = mitsuba_rows(scene, W, args.spp, depth, args.seeds)
+        ad, fd, t_ir = invrender_rows(scene, W, args.spp, depth, args.seeds, args.step)
+        m_ad, m_fd, t_mi = mitsuba_rows(scene, W, args.spp, depth, args.seeds, args.step)
         row = {"scene": name, "depth": depth}
         for key, value in (("ad", ad), ("fd", fd), ("mitsuba_fd", m_fd), ("mitsuba_projective", m_ad)):
             row[key], row[key + "_se"] = _mean_se(value)
@@ -148,14 +150,14 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     meta = {"date": datetime.date.today().isoformat(), "machine": platform.processor() or platform.machine(),
-            "cpus": torch.get_num_threads(), "size": args.size, "spp": args.spp, "seeds": args.seeds, "h": H,
+            "cpus": torch.get_num_threads(), "size": args.size, "spp": args.spp, "seeds": args.seeds, "h": args.step,
             "mitsuba_fd_spp": args.spp * MITSUBA_FD_SPP}
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "bench_path_geometry.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     fmt = lambda v, e: "(" + ", ".join(f"{a:.3g}" for a in v) + ") ± (" + ", ".join(f"{b:.2g}" for b in e) + ")"  # noqa: E731
     lines = [f"# Path tracer: pose gradient through bounces ({meta['date']}, {meta['machine']}, "
              f"{meta['cpus']} threads)",
-             "", f"{args.size}x{args.size}, {args.spp} spp, {args.seeds} seeds, FD step {H} m (Mitsuba's FD at "
+             "", f"{args.size}x{args.size}, {args.spp} spp, {args.seeds} seeds, FD step {args.step} m (Mitsuba's FD at "
              f"{meta['mitsuba_fd_spp']} spp). Command: `.venv/bin/python benchmarks/bench_path_geometry.py`", "",
              "| scene | depth | invrender autodiff | invrender FD | Mitsuba `path` FD | Mitsuba `prb_projective` | "
              "error vs Mitsuba FD (invrender / prb_projective) | fwd+bwd s (invrender / prb_projective) |",

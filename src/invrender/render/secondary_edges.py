@@ -27,6 +27,7 @@ from .sampling import frame, pixel_samples, uniform
 from .world import World, camera_rays, trace
 
 STREAM_SECONDARY = 0x5EED0006
+GRAZING = 1e-4  # cosine above x's plane below which a direction is taken as in it (f cos is below that there)
 STREAM_SKY = 0x5EED0008  # the direct integrator's sky contours
 SKY_CONTOUR_SPP = 8  # camera samples per pixel that carry them (their own): they cost a trace or two each
 
@@ -92,7 +93,8 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
         m = torch.linalg.cross(B - A, A - x)  # the plane through the edge and x: a contour where both faces fold
         contour = (F[:, 1] < 0) | (dot(m, thirds[0] - A) * dot(m, thirds[1] - A) >= 0)
         eps = world.ray_eps
-        keep = (contour & (dot(ng, w) > 0) & (dot(ns, w) > 0) & (dist > 4 * eps)).nonzero()[:, 0]
+        # above x (by more than GRAZING: the edges of x's own triangle lie in its plane and pass the fold test)
+        keep = (contour & (dot(ng, w) > GRAZING) & (dot(ns, w) > 0) & (dist > 4 * eps)).nonzero()[:, 0]
         # rays from x's offset origin through the edge point itself (a ray parallel to x -> q would pass beside
         # the edge, inside the occluder on one side of it)
         o = x + ng * eps
