@@ -71,9 +71,11 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
     P0, P1 = torch.zeros(N, 3), torch.zeros(N, 3)
     F = torch.full((N, 2), -1, dtype=torch.int64)
     thirds = torch.zeros(2, N, 3)
-    groups = torch.unique(torch.stack([j_e, b], -1), dim=0).tolist()
-    for j, bj in groups:  # end points (differentiable), faces and their third corners
-        rows = ((j_e == j) & (b == bj)).nonzero()[:, 0]
+    views = int(b.max()) + 1 if N else 1
+    key = j_e * views + b  # (object, view) as one code: a 1-D unique (unique over rows, dim=0, is slow)
+    for code in torch.unique(key).tolist():  # end points (differentiable), faces and their third corners
+        j, bj = divmod(code, views)
+        rows = (key == code).nonzero()[:, 0]
         ow = world.objects[j]
         edges, adj = ow.mesh.edges()
         V = view_vertices(world, j, bj)
