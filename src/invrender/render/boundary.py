@@ -57,8 +57,8 @@ def all_samples(world: World, job) -> list[EdgeSamples]:
     """Every boundary estimator's samples: occluding contours, pixel borders, shading horizons, then the shadow
     edges of each point/directional light and the soft shadows of each area light. For a path-traced job the
     jumps across contours, borders and horizons are paths' estimates, and the shadow edges those of the direct
-    light at the camera rays' hits; the contours seen from the path's vertices are path.py's (secondary_edges.py),
-    and point and directional lights' shadows seen through bounces carry no term."""
+    light at the camera rays' hits; the contours and shadows seen from the path's later vertices are added by
+    path.py's replay (secondary_edges.py, secondary_shadows.py)."""
     M = job.boundary_samples if job.boundary_samples is not None else 4 * job.spp * (world.H + world.W)
     if M == 0:
         return []

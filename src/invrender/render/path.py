@@ -251,15 +251,12 @@ def trace_paths(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                     return trace_paths(world, bs, os, ds, cs, (seed ^ STREAM_PAST) + k, rest, first_hits=hits,
                                        first_area_emission=k > 0)[0]
 
-                rows, coef, motion = contour_samples(world, bj, S, wo, material, mp, cj, (seed ^ STREAM_SECONDARY) + k,
-                                                     past)
-                w_c = (adjoint.g[a[rows]] * beta[idx][rows] * front[rows, None] * coef).sum(-1).detach()
-                loss = loss + (w_c * motion).sum()
-                for l_idx, (kind, _, _) in enumerate(world.lights):  # shadows seen from x_k: at a vertex after it
-                    if kind not in ("point", "directional") or k + 3 > settings.max_depth:
-                        continue
-                    rows, coef, motion = shadow_samples(world, bj, S, wo, material, mp, cj,
-                                                        (seed ^ STREAM_SHADOW_SEEN) + 64 * k + l_idx, l_idx)
+                terms = [contour_samples(world, bj, S, wo, material, mp, cj, (seed ^ STREAM_SECONDARY) + k, past)]
+                terms += [shadow_samples(world, bj, S, wo, material, mp, cj, (seed ^ STREAM_SHADOW_SEEN) + 64 * k + li,
+                                         li)  # the lights' shadows on a later vertex
+                          for li, (kind, _, _) in enumerate(world.lights)
+                          if kind in ("point", "directional") and k + 3 <= settings.max_depth]
+                for rows, coef, motion in terms:  # sum stopgrad(g beta_k coef) motion
                     w_c = (adjoint.g[a[rows]] * beta[idx][rows] * front[rows, None] * coef).sum(-1).detach()
                     loss = loss + (w_c * motion).sum()
             # the next direction w_k ~ p_k, the throughput beta_{k+1} (its derivative: the next step's g_k), RR

@@ -20,14 +20,13 @@ from .direct import background, shade
 from .fused import shade_fused, supported
 from .interaction import surface
 from .path import Adjoint, PathSettings, trace_paths
-from .sampling import pixel_samples
+from .sampling import pixel_points
 from .world import World, build_world, camera_rays, project, trace
 
 AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
 INTEGRATORS = ("direct", "path")
-# the light parameters differentiated in a scene with an area light (and every material value); geometry, poses,
-# cameras and light positions move its soft shadows, whose boundary term is not estimated yet
-AREA_SCENE_LIGHT_PARAMETERS = ("intensity", "irradiance", "radiance")
+# light parameters that scale a light without moving anything it lights or shadows (no boundary term)
+INTENSITY_PARAMETERS = ("intensity", "irradiance", "radiance")
 
 
 class RenderOutput(dict):
@@ -84,11 +83,8 @@ class RenderJob:
         pixels = torch.arange(p0, p1)
         b_pix = pixels // HW
         p_pix = pixels - b_pix * HW  # the pixel within its view: every view of a batch replays the same numbers
-        u, v = pixel_samples(self.seed, p_pix, spp)
-        x = (p_pix % world.W).to(torch.float32)[:, None] + u
-        y = (p_pix // world.W).to(torch.float32)[:, None] + v
         cut = slice(i0 - p0 * spp, i1 - p0 * spp)
-        px = torch.stack([x.reshape(-1)[cut], y.reshape(-1)[cut]], -1)
+        px = pixel_points(self.seed, p_pix, world.W, spp)[cut]
         i = (p_pix[:, None] * spp + torch.arange(spp)[None]).reshape(-1)[cut]  # the counter within the view
         b = b_pix[:, None].expand(-1, spp).reshape(-1)[cut]
         pix = pixels[:, None].expand(-1, spp).reshape(-1)[cut]
@@ -167,8 +163,7 @@ class RenderJob:
         triangles (the material form). `hits`: the rays' nearest hits (s, obj, prim, b12) if known. A path-traced
         job traces paths from the rays instead (render/path.py; no record, the camera-hit surfaces)."""
         if self.integrator == "path":
-            L, record, surfaces = trace_paths(world, b, o, d, i, seed, self.path, first_hits=hits)
-            return L, record, surfaces
+            return trace_paths(world, b, o, d, i, seed, self.path, first_hits=hits)
         if cached is None:  # a forward pass: shade the query's own hits (the replays re-evaluate them)
             s, obj, prim, b12 = trace(world, b, o, d, barycentrics=True) if hits is None else hits
         else:
@@ -205,7 +200,7 @@ def moves_visibility(name: str) -> bool:
     """Whether the scene parameter `name` can move the image's visibility curves (geometry, poses, cameras, light
     positions and directions), i.e. has a boundary term; material values and light intensities have none."""
     kind, _, key = (name.split(".") + ["", ""])[:3]
-    return not (kind == "objects" and key == "material" or kind == "lights" and key in AREA_SCENE_LIGHT_PARAMETERS)
+    return not (kind == "objects" and key == "material" or kind == "lights" and key in INTENSITY_PARAMETERS)
 
 
 def moved_objects(names) -> tuple[int, ...] | None:

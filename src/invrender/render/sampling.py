@@ -93,6 +93,15 @@ def pixel_samples(seed: int, pixel: torch.Tensor, spp: int) -> tuple[torch.Tenso
     return u - torch.floor(u), v - torch.floor(v)
 
 
+def pixel_points(seed: int, pixel: torch.Tensor, width: int, spp: int) -> torch.Tensor:
+    """Image-plane points [P spp, 2] (pixels) of the `pixel_samples` of pixels [P] (flat index within a view of
+    `width` columns), each pixel's spp samples in a row."""
+    u, v = pixel_samples(seed, pixel, spp)
+    x = (pixel % width).to(torch.float32)[:, None] + u
+    y = (pixel // width).to(torch.float32)[:, None] + v
+    return torch.stack([x.reshape(-1), y.reshape(-1)], -1)
+
+
 def pixel_shifts(seed: int, pixel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The Cranley-Patterson shifts (du, dv) [P] of `pixel_samples` for pixels [P] (random dimensions 0, 1)."""
     return uniform(seed, pixel, 0), uniform(seed, pixel, 1)

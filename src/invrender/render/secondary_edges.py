@@ -23,7 +23,7 @@ import torch
 from ..vecmath import dot, normalize
 from .edges import DEPTH_TOL, own_face, third_vertex, trace_past, turned_normal, view_vertices
 from .interaction import Surface, attached_points, surface
-from .sampling import frame, pixel_samples, uniform
+from .sampling import frame, pixel_points, uniform
 from .world import World, camera_rays, trace
 
 STREAM_SECONDARY = 0x5EED0006
@@ -190,9 +190,7 @@ def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     for p0 in range(0, world.B * HW, per_chunk):  # pixels over all views, n stratified samples each
         pixels = torch.arange(p0, min(world.B * HW, p0 + per_chunk))
         b_pix, p_pix = pixels // HW, pixels % HW
-        u, v = pixel_samples(seed, p_pix, n)
-        px = torch.stack([((p_pix % world.W)[:, None] + u).reshape(-1), ((p_pix // world.W)[:, None] + v).reshape(-1)],
-                         -1)
+        px = pixel_points(seed, p_pix, world.W, n)
         b, pix = b_pix.repeat_interleave(n), pixels.repeat_interleave(n)
         i = (p_pix[:, None] * n + torch.arange(n)[None]).reshape(-1)
         o, d = camera_rays(world, b, px)
