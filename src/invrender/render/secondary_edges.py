@@ -68,26 +68,25 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
                            right=True).clamp_max(cdf.numel() - 1)
     j_e, t = obj_of[e], uniform(seed, counter, 1)[:, None]
     N = S.x.shape[0]
-    P0, P1 = torch.zeros(N, 3), torch.zeros(N, 3)
+    A, B = torch.zeros(N, 3), torch.zeros(N, 3)  # the edges' end points (detached)
+    E = torch.zeros(N, 2, dtype=torch.int64)
     F = torch.full((N, 2), -1, dtype=torch.int64)
     thirds = torch.zeros(2, N, 3)
     views = int(b.max()) + 1 if N else 1
     key = j_e * views + b  # (object, view) as one code: a 1-D unique (unique over rows, dim=0, is slow)
-    for code in torch.unique(key).tolist():  # end points (differentiable), faces and their third corners
-        j, bj = divmod(code, views)
-        rows = (key == code).nonzero()[:, 0]
-        ow = world.objects[j]
-        edges, adj = ow.mesh.edges()
-        V = view_vertices(world, j, bj)
-        E, Fj = edges[local_of[e[rows]]], adj[local_of[e[rows]], :2]
-        P0, P1 = P0.index_copy(0, rows, V[E[:, 0]]), P1.index_copy(0, rows, V[E[:, 1]])
-        F[rows] = Fj
-        Vd = V.detach()
-        for c in range(2):
-            thirds[c, rows] = third_vertex(Vd[ow.faces[Fj[:, c].clamp_min(0)]], Vd[E[:, 0]], Vd[E[:, 1]])
-    q = P0 + t * (P1 - P0)  # the contour point, moving with its edge
     with torch.no_grad():
-        x, qd, A, B = S.x.detach(), q.detach(), P0.detach(), P1.detach()
+        for code in torch.unique(key).tolist():  # end points, faces and their third corners
+            j, bj = divmod(code, views)
+            rows = (key == code).nonzero()[:, 0]
+            ow = world.objects[j]
+            edges, adj = ow.mesh.edges()
+            V = view_vertices(world, j, bj).detach()
+            E[rows], F[rows] = edges[local_of[e[rows]]], adj[local_of[e[rows]], :2]
+            A[rows], B[rows] = V[E[rows, 0]], V[E[rows, 1]]
+            for c in range(2):
+                thirds[c, rows] = third_vertex(V[ow.faces[F[rows, c].clamp_min(0)]], A[rows], B[rows])
+        x = S.x.detach()
+        qd = A + t * (B - A)
         ng, ns = S.ng.detach(), S.ns.detach()
         v = qd - x
         dist = v.norm(dim=-1).clamp_min(1e-30)
@@ -113,9 +112,16 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
     empty = (torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3), torch.zeros(0))
     if keep.numel() == 0:
         return empty
+    k = keep
+    q = torch.zeros(k.numel(), 3)  # the kept contour points, moving with their edges (differentiable)
+    for code in torch.unique(key[k]).tolist():
+        j, bj = divmod(code, views)
+        r = (key[k] == code).nonzero()[:, 0]
+        V = view_vertices(world, j, bj)
+        P0, P1 = V[E[k[r], 0]], V[E[k[r], 1]]
+        q = q.index_copy(0, r, P0 + t[k[r]] * (P1 - P0))
     rows_out, coefs, motions = [], [], []
     with torch.no_grad():
-        k = keep
         t1, t2 = frame(w[k])
         e_u = torch.stack([dot(B[k] - A[k], t1), dot(B[k] - A[k], t2)], -1) / dist[k][:, None]
         n_u = turned_normal(e_u)
@@ -140,7 +146,7 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
             coef = -sigma * f[r] * L_B * weight[r][:, None]
         # n . (u_C - (u_B - stopgrad u_B)) in the virtual image of the moving vertex x(theta)
         xr = S.x[kr]
-        u_C = virtual_image(xr, w[kr], t1[r], t2[r], q[kr])
+        u_C = virtual_image(xr, w[kr], t1[r], t2[r], q[r])
         Y, hit = attached_points(world, b[kr], hits[1], hits[2], hits[3])
         u_Y = virtual_image(xr, w[kr], t1[r], t2[r], torch.where(hit[:, None], Y, xr.detach() + w[kr]))
         u_B = torch.where(hit[:, None], u_Y - u_Y.detach(), torch.zeros_like(u_Y))
