@@ -29,7 +29,7 @@ from .world import World, camera_rays, trace
 STREAM_SECONDARY = 0x5EED0006
 GRAZING = 1e-4  # cosine above x's plane below which a direction is taken as in it (f cos is below that there)
 STREAM_SKY = 0x5EED0008  # the direct integrator's sky contours
-SKY_CONTOUR_SPP = 8  # camera samples per pixel that carry them (their own): they cost a trace or two each
+SKY_CONTOUR_SPP = 16  # camera samples per pixel that carry them (their own): they cost a trace or two each
 
 
 def edge_table(world: World) -> tuple[torch.Tensor, ...]:
