@@ -481,5 +481,5 @@ def test_shading_horizon_of_a_backlit_smooth_sphere():
                                 ir.Pose(ir.Rotation.from_axis_angle([0.3, 0.2, 0.1]), [0.2, 0.1, 0.0]))],
                      [ir.DirectionalLight((-0.77 * s, 0.64 * s, math.cos(math.radians(25))), 3.0)],
                      ir.Camera.look_at((0, 0, 6), (0, 0, 0), (0, 1, 0), 40.0, 48, 48))
-    _check(scene, "objects.0.pose.translation", spp=256, seeds=6, step=0.02)
+    _check(scene, "objects.0.pose.translation", spp=256, seeds=6, step=0.03)  # a third of a pixel: FD noise 0.04
     _check(scene, "objects.0.pose.rotation", spp=256, seeds=6, step=0.01)

@@ -22,8 +22,11 @@ class RayAccel(Protocol):
         with `barycentrics` the hit's (b1, b2) [N, 2] too, x = (1 - b1 - b2) v0 + b1 v1 + b2 v2."""
         ...
 
-    def occluded(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None) -> torch.Tensor:
-        """o, d [N, 3] -> bool [N]: something is hit with 0 < s < s_max."""
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None,
+                 start_eps: float = 0.0) -> torch.Tensor:
+        """o, d [N, 3] -> bool [N]: something is hit with 0 < s < s_max. start_eps > 0 (m): the rays leave a
+        surface at o, and the faces whose plane passes within start_eps of o are not counted (the surface itself,
+        its coplanar twins, the faces of its edge: a ray meets such a plane only at o)."""
         ...
 
 

@@ -12,6 +12,12 @@ A packet (RTCRay16 / RTCRayHit16, structure of arrays, 64-byte aligned) as float
 org_x 0, org_y 16, org_z 32, tnear 48, dir_x 64, dir_y 80, dir_z 96, time 112, tfar 128, mask 144, id 160,
 flags 176; the hit: Ng 192 .. 239, u 240, v 256, primID 272, geomID 288, instID 304. A miss leaves geomID at
 RTC_INVALID_GEOMETRY_ID; an occluded ray has tfar set to -inf.
+
+Shadow rays start on the surface they leave, with no offset: `occlusion_args(start_eps)` passes Embree a filter
+(`_leaving_filter`) that ignores every face whose plane passes within start_eps of the ray's origin. A ray crosses
+a plane once, so such a face is met at the origin itself: the face the ray leaves, its coplanar twins and the
+faces of its edge. A normal offset instead starts the ray inside any part that touches or crosses the surface
+within the offset, and such rays falsely see that part (issue 12).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ INVALID_ID = 0xFFFFFFFF
 _GEOMETRY_TRIANGLE, _BUFFER_INDEX, _BUFFER_VERTEX = 0, 0, 1
 _FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
 _SCENE_ROBUST = 4  # RTC_SCENE_FLAG_ROBUST
+_SCENE_ARGUMENT_FILTER = 8  # RTC_SCENE_FLAG_FILTER_FUNCTION_IN_ARGUMENTS: a query's own filter runs on every face
 _PACKET_WORDS = 512  # RTCRayHit16 is 320 words; room for optional hit fields of other builds, and alignment
 
 
@@ -93,13 +100,13 @@ class EmbreeAccel:
         self._V = np.zeros((V.shape[0] + 1, 3), np.float32)
         self._V[:-1] = V
         self._F = np.ascontiguousarray(faces.detach().cpu().numpy(), dtype=np.uint32)
-        self.handle = self._scene(_SCENE_ROBUST)
+        self.handle = self._scene(_SCENE_ROBUST | _SCENE_ARGUMENT_FILTER)
         self._shading_handle = None
 
     @property
     def shading_handle(self) -> int:
         if self._shading_handle is None:
-            self._shading_handle = self._scene(0)
+            self._shading_handle = self._scene(_SCENE_ARGUMENT_FILTER)
         return self._shading_handle
 
     def _scene(self, flags: int) -> int:
@@ -143,13 +150,31 @@ class EmbreeAccel:
         out = torch.from_numpy(s).to(o.device), torch.from_numpy(prim).to(o.device)
         return (*out, torch.from_numpy(b12).to(o.device)) if barycentrics else out
 
-    def occluded(self, o, d, s_max=None):
+    def occluded(self, o, d, s_max=None, start_eps=0.0):
         on, dn, sm = self._inputs(o, d, s_max)
         hit = np.empty(on.shape[0], np.bool_)
         s, prim, b12 = np.empty(0, np.float32), np.empty(0, np.int64), np.empty((0, 2), np.float32)
-        map_rows(lambda r: _query16(self.occluded16, self.handle, on[r], dn[r], sm[r], False, s, prim, b12, hit[r]),
-                 on.shape[0])
+        args = occlusion_args(start_eps)
+        map_rows(lambda r: _query16(self.occluded16, self.handle, on[r], dn[r], sm[r], False, s, prim, b12, hit[r],
+                                    args), on.shape[0])
         return torch.from_numpy(hit).to(o.device)
+
+
+def occlusion_args(start_eps: float) -> np.ndarray:
+    """The RTCOccludedArguments of a shadow-ray query (uint64 [24], its address for the query's last argument):
+    with start_eps > 0 the filter `_leaving_filter` ignores the faces whose plane passes within start_eps (m, the
+    scene's units) of a ray's origin; with 0 no filter (Embree's defaults). Words 0-4 are the arguments (flags
+    incoherent and, with the filter, invoke it on every geometry; every feature; the context, the filter, no user-geometry callback, no curve width), 8-15 the ray
+    query context (no instances: zeros), word 16 start_eps (float64) where the filter reads it, 64 bytes after the
+    context, past every build's instance stacks."""
+    args = np.zeros(24, np.uint64)
+    args[0] = np.uint64(0xFFFFFFFF) << np.uint64(32)  # flags = RTC_RAY_QUERY_FLAG_INCOHERENT, feature_mask = all
+    if start_eps > 0 and _leaving_filter is not None:
+        args[0] |= np.uint64(2)  # RTC_RAY_QUERY_FLAG_INVOKE_ARGUMENT_FILTER: on every geometry
+        args[1] = args.ctypes.data + 64
+        args[2] = _leaving_filter.address
+        args.view(np.float64)[16] = start_eps
+    return args
 
 
 def available() -> bool:
@@ -168,20 +193,51 @@ if njit is not None:
     from llvmlite import ir as llvm_ir
     from numba.extending import intrinsic
 
-    @intrinsic
-    def call_packet(typingctx, fn, valid, scene, packet):
-        """Call the C function at address fn with (valid, scene, packet, NULL): all four are pointers."""
-        from numba.core import types
+    from numba import carray, cfunc
+    from numba.core import types
 
-        def codegen(context, builder, signature, args):
+    @intrinsic
+    def call_packet(typingctx, fn, valid, scene, packet, args):
+        """Call the C function at address fn with (valid, scene, packet, args): all five are addresses (args 0:
+        the query's defaults)."""
+        def codegen(context, builder, signature, params):
             i64 = llvm_ir.IntType(64)
             fnty = llvm_ir.FunctionType(llvm_ir.VoidType(), [i64] * 4)
-            builder.call(builder.inttoptr(args[0], fnty.as_pointer()), [*args[1:], i64(0)])
+            builder.call(builder.inttoptr(params[0], fnty.as_pointer()), list(params[1:]))
             return context.get_dummy_value()
 
-        return types.void(fn, valid, scene, packet), codegen
+        return types.void(fn, valid, scene, packet, args), codegen
+
+    def _pointer(kind):
+        @intrinsic
+        def at(typingctx, address):
+            """The int64 address as a pointer to `kind`, for carray."""
+            def codegen(context, builder, signature, params):
+                return builder.inttoptr(params[0], context.get_value_type(signature.return_type))
+
+            return types.CPointer(kind)(types.int64), codegen
+        return at
+
+    _f32_at, _f64_at, _i32_at = _pointer(types.float32), _pointer(types.float64), _pointer(types.int32)
+
+    @cfunc(types.void(types.CPointer(types.int64)), cache=True, error_model="numpy")
+    def _leaving_filter(fargs):  # pragma: no cover - compiled, called by Embree
+        """RTCFilterFunctionN: reject the hits whose face's plane passes within start_eps of the ray's origin,
+        |t (d . N_g)| <= start_eps |N_g| (t the hit's distance, in the ray's tfar; N_g the unnormalised face
+        normal). The arguments (RTCFilterFunctionNArguments): valid, user pointer, context, ray, hit, N; the rays
+        and hits N-wide structures of arrays."""
+        a = carray(fargs, 6)
+        n = a[5] & 0xFFFFFFFF
+        valid, ray, hit = carray(_i32_at(a[0]), n), carray(_f32_at(a[3]), 12 * n), carray(_f32_at(a[4]), 3 * n)
+        start_eps = carray(_f64_at(a[2] + 64), 1)[0]
+        for i in range(n):
+            if valid[i] != 0:
+                g0, g1, g2 = hit[i], hit[n + i], hit[2 * n + i]
+                along = ray[8 * n + i] * (ray[4 * n + i] * g0 + ray[5 * n + i] * g1 + ray[6 * n + i] * g2)
+                if abs(along) <= start_eps * np.sqrt(g0 * g0 + g1 * g1 + g2 * g2):
+                    valid[i] = 0
 else:  # pragma: no cover - numba is a dependency
-    call_packet = None
+    call_packet = _leaving_filter = None
 
 
 @compiled
@@ -214,18 +270,19 @@ def _fill(packet, words, valid, o, d, s_max, start, m):  # pragma: no cover - co
 
 
 @compiled
-def _query16(fn, scene, o, d, s_max, nearest, s, prim, b12, hit):  # pragma: no cover - compiled
+def _query16(fn, scene, o, d, s_max, nearest, s, prim, b12, hit, args=None):  # pragma: no cover - compiled
     """The rays 16 at a time through the query at address fn: with `nearest` (rtcIntersect16) the hits into s,
-    prim, b12, else (rtcOccluded16) whether anything is hit into `hit`."""
+    prim, b12, else (rtcOccluded16, with the arguments `occlusion_args`) whether anything is hit into `hit`."""
     packet, words, valid = new_packet()
     packet_at, valid_at = packet.ctypes.data, valid.ctypes.data  # addresses for the queries, taken once
+    args_at = np.int64(0) if args is None else np.int64(args.ctypes.data)
     # _fill's arrays as borrowed views (no reference counting per packet)
     packet_b, words_b, valid_b, o_b, d_b, s_max_b = (borrowed(packet), borrowed(words), borrowed(valid), borrowed(o),
                                                      borrowed(d), borrowed(s_max))
     for start in range(0, o.shape[0], 16):
         m = min(16, o.shape[0] - start)
         _fill(packet_b, words_b, valid_b, o_b, d_b, s_max_b, start, m)
-        call_packet(fn, valid_at, scene, packet_at)
+        call_packet(fn, valid_at, scene, packet_at, args_at)
         for k in range(m):
             if not nearest:
                 hit[start + k] = packet[128 + k] < 0

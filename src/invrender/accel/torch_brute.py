@@ -17,9 +17,10 @@ class BruteForceAccel:
         self.v0 = tri[:, 0]
         self.e1 = tri[:, 1] - tri[:, 0]
         self.e2 = tri[:, 2] - tri[:, 0]
+        self.n_norm = torch.linalg.cross(self.e1, self.e2).norm(dim=-1)  # |e1 x e2| [F]
         self.block = block
 
-    def _nearest(self, o, d, s_max):
+    def _nearest(self, o, d, s_max, start_eps=0.0):
         N, F = o.shape[0], self.v0.shape[0]
         s_best = torch.full((N,), float("inf"), dtype=o.dtype, device=o.device)
         i_best = torch.full((N,), -1, dtype=torch.int64, device=o.device)
@@ -37,6 +38,8 @@ class BruteForceAccel:
             b2 = (dd * q).sum(-1) * inv
             s = (self.e2[None] * q).sum(-1) * inv
             ok = (det.abs() > 1e-20) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (s > 0) & (s < limit[a:a + rows, None])
+            if start_eps > 0:  # faces whose plane passes within start_eps of the origin (embree.occlusion_args)
+                ok &= (s * det).abs() > start_eps * self.n_norm[None]
             s = torch.where(ok, s, torch.full_like(s, float("inf")))
             smin, imin = s.min(1)
             s_best[a:a + rows] = smin
@@ -48,5 +51,5 @@ class BruteForceAccel:
         s, prim, b12 = self._nearest(o, d, s_max)
         return (s, prim, b12) if barycentrics else (s, prim)
 
-    def occluded(self, o, d, s_max=None):
-        return self._nearest(o, d, s_max)[1] >= 0
+    def occluded(self, o, d, s_max=None, start_eps=0.0):
+        return self._nearest(o, d, s_max, start_eps)[1] >= 0

@@ -54,18 +54,17 @@ def area_ray(world: World, l_idx: int, S: Surface, u0: torch.Tensor, u1: torch.T
 
 
 def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
-    """V(x, wi) [N] bool for shadow rays leaving x on the side of its geometric normal that faces wi; False
-    without a ray where wi lies below the shading horizon (n_s . wi < 0), where f cos+ is 0 whatever V is."""
+    """V(x, wi) [N] bool for shadow rays leaving x itself, past the faces whose plane passes through x
+    (world.occluded's `from_surface`); False without a ray where wi lies below the shading horizon (n_s . wi < 0),
+    where f cos+ is 0 whatever V is."""
     with torch.no_grad():
-        eps = world.ray_eps
-        side = torch.where(dot(S.ng, wi)[:, None] >= 0, 1.0, -1.0)
-        origin = S.x.detach() + S.ng.detach() * side * eps
-        s_max = torch.where(torch.isfinite(dist), dist.detach() - 2 * eps, torch.full_like(dist, 1e30))
+        origin = S.x.detach()
+        s_max = torch.where(torch.isfinite(dist), dist.detach() - 2 * world.ray_eps, torch.full_like(dist, 1e30))
         above = dot(S.ns.detach(), wi.detach()) >= 0
         if bool(above.all()):
-            return ~occluded(world, b, origin, wi.detach(), s_max)
+            return ~occluded(world, b, origin, wi.detach(), s_max, from_surface=True)
         v = torch.zeros_like(above)
-        v[above] = ~occluded(world, b[above], origin[above], wi.detach()[above], s_max[above])
+        v[above] = ~occluded(world, b[above], origin[above], wi.detach()[above], s_max[above], from_surface=True)
         return v
 
 

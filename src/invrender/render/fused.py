@@ -11,7 +11,7 @@ triangle prim:
 
     x = o + s d,  n_g = cof(R) (e1 x e2) / |.| (per face and pose, before the loop),
     n_s = R sum_c b_c n_c / |.|  (smooth) or n_g, both flipped towards the ray (interaction.surface);
-    per light: w_i, L_i, the shadow ray from x + eps n_g on the side of w_i (direct.shadow_ray, direct.visible)
+    per light: w_i, L_i, the shadow ray from x past x's own planes (direct.shadow_ray, direct.visible)
     against every object (world.occluded: the merged world-space BVH, or each object's own BVH with the ray
     taken to its frame, x_o = R^-1 (x - t));
     then L = sum_l f(w_i, w_o) cos(theta_i) L_i V_l (Material.eval).
@@ -24,7 +24,7 @@ import math
 import numpy as np
 import torch
 
-from ..accel.embree import EmbreeAccel, call_packet, new_packet
+from ..accel.embree import EmbreeAccel, call_packet, new_packet, occlusion_args
 from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
@@ -108,13 +108,13 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     n_g = as_f32(normalize(ow.object_face_normals @ ow.cofactor))  # [Bp, F, 3] world, as ObjectWorld.face_normals
     map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_g, vn, smooth,
                               kinds, lvec, lpow, world.ray_eps, kind, base, rough, metal, spec, material.two_sided,
-                              query, handles, A, t, rows[r], L_n, vis_n), n)
+                              query, handles, A, t, occlusion_args(world.ray_eps), rows[r], L_n, vis_n), n)
     return L, vis
 
 
 @compiled
 def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow, eps, kind, base,
-           rough, metal, spec, two_sided, query, handles, A, t, rows, L, vis):  # pragma: no cover - compiled
+           rough, metal, spec, two_sided, query, handles, A, t, args, rows, L, vis):  # pragma: no cover - compiled
     """The samples 16 at a time, as a structure of arrays over the 16 lanes: gathered (x, w_o, n_g, n_s), then
     every step a branch-free loop over the lanes that the compiler turns into vector instructions (normals
     flipped towards the ray; per light w_i, L_i and the shadow ray, one occlusion packet; the BRDF), and the
@@ -124,15 +124,15 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
     packet, _, valid = new_packet()
     X, Wo, G, Ns, Lacc = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
                           np.zeros((3, 16)))
-    Wi, Li, Org = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
+    Wi, Li = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
     s_max, lit = np.zeros((nl, 16)), np.zeros((nl, 16))
     back, views, hit = np.zeros(16, np.bool_), np.zeros(16, np.int64), np.zeros(16, np.bool_)
     # what the helper takes per packet, as borrowed views (no reference counting per call), and the buffers'
     # addresses for the queries, taken once
     handles_b, A_b, t_b, views_b = borrowed(handles), borrowed(A), borrowed(t), borrowed(views)
-    Org_b, Wi_b, s_max_b = borrowed(Org), borrowed(Wi), borrowed(s_max)
+    X_b, Wi_b, s_max_b = borrowed(X), borrowed(Wi), borrowed(s_max)
     packet_b, valid_b, hit_b = borrowed(packet), borrowed(valid), borrowed(hit)
-    packet_at, valid_at = packet.ctypes.data, valid.ctypes.data
+    packet_at, valid_at, args_at = packet.ctypes.data, valid.ctypes.data, np.int64(args.ctypes.data)
     for start in range(0, idx.shape[0], 16):
         m = min(16, idx.shape[0] - start)
         for lane in range(m):  # gather: x = o + s d, w_o = -d, n_g, and n_s = R sum_c b_c n_c (not yet unit)
@@ -174,16 +174,12 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                     for c in range(3):
                         Wi[lt, c, lane], Li[lt, c, lane] = lvec[lt, c], lpow[lt, c]
                     s_max[lt, lane] = 1e30
-            for lane in range(16):  # the shadow ray leaves x + eps n_g on the side of w_i
-                cos_g = G[0, lane] * Wi[lt, 0, lane] + G[1, lane] * Wi[lt, 1, lane] + G[2, lane] * Wi[lt, 2, lane]
-                side = eps if cos_g >= 0 else -eps
-                for c in range(3):
-                    Org[lt, c, lane] = X[c, lane] + G[c, lane] * side
+            for lane in range(16):  # the shadow ray leaves x itself (the query passes x's own planes: `args`);
                 # below the shading horizon (n_s . w_i < 0) f cos+ is 0 whatever V: no ray, V = 0
                 hit[lane] = (Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane]
                              + Ns[2, lane] * Wi[lt, 2, lane]) < 0
-            _occlusion(query, handles_b, A_b, t_b, Org_b[lt], Wi_b[lt], s_max_b[lt], views_b, m, packet_b, packet_at,
-                       valid_b, valid_at, hit_b)
+            _occlusion(query, handles_b, A_b, t_b, X_b, Wi_b[lt], s_max_b[lt], views_b, m, packet_b, packet_at,
+                       valid_b, valid_at, args_at, hit_b)
             for lane in range(m):
                 lit[lt, lane] = 0.0 if hit[lane] else 1.0
                 vis[rows[start + lane], lt] = not hit[lane]
@@ -213,10 +209,11 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
 
 
 @compiled
-def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, packet_at, valid, valid_at, hit
+def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, packet_at, valid, valid_at, args_at, hit
                ):  # pragma: no cover - compiled
     """hit[k] for the m lanes' segments org + s dirs (org, dirs [3, 16]), 0 < s < s_max, against every handle
-    (in its frame); lanes that enter with hit[k] set cast no ray. packet_at, valid_at: the buffers' addresses."""
+    (in its frame); lanes that enter with hit[k] set cast no ray. packet_at, valid_at, args_at: the buffers' and
+    the query arguments' (embree.occlusion_args) addresses."""
     for h in range(handles.shape[0]):
         if A.shape[0] == 0:  # the world-space BVH: the lanes as they are
             for c in range(3):
@@ -236,7 +233,7 @@ def _occlusion(query, handles, A, t, org, dirs, s_max, views, m, packet, packet_
             valid[k] = -1 if k < m and not hit[k] else 0
             any_lane = any_lane or valid[k] != 0
         if any_lane:
-            call_packet(query, valid_at, handles[h], packet_at)
+            call_packet(query, valid_at, handles[h], packet_at, args_at)
             for k in range(m):
                 if valid[k] and packet[128 + k] < 0:
                     hit[k] = True

@@ -17,7 +17,7 @@ import math
 import numpy as np
 import torch
 
-from ..accel.embree import INVALID_ID, EmbreeAccel, call_packet, new_packet
+from ..accel.embree import INVALID_ID, EmbreeAccel, call_packet, new_packet, occlusion_args
 from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import F0_PER_SPECULAR, Diffuse, Microfacet
@@ -143,7 +143,7 @@ def trace_paths_fused(world: World, o: torch.Tensor, d: torch.Tensor, counter: t
                               world.ray_eps, accel.intersect16, accel.handle, accel.occluded16, accel.shading_handle,
                               faces, owner, n_g, smooth, vn, kind, base, rough, metal, spec, two_sided, emission,
                               emitter, kinds, lvec, lpow, tris, cdfs, lnormals, first, areas, sky, sky_cdf,
-                              sky_density, sky_cos, L[r]), N)
+                              sky_density, sky_cos, occlusion_args(world.ray_eps), L[r]), N)
     return torch.from_numpy(L)
 
 
@@ -321,8 +321,9 @@ def _power(a, b):  # pragma: no cover - compiled
 
 
 @compiled
-def _query(fn, handle, packet, packet_at, valid, valid_at, org, dirs, tfar, active, m):  # pragma: no cover
-    """One packet of the lanes with `active` set: org, dirs [3, 16], tfar [16] -> the packet after the query."""
+def _query(fn, handle, packet, packet_at, valid, valid_at, args_at, org, dirs, tfar, active, m):  # pragma: no cover
+    """One packet of the lanes with `active` set: org, dirs [3, 16], tfar [16] -> the packet after the query (with
+    the arguments at args_at, 0 for the defaults)."""
     any_lane = False
     for k in range(16):
         for c in range(3):
@@ -331,23 +332,23 @@ def _query(fn, handle, packet, packet_at, valid, valid_at, org, dirs, tfar, acti
         valid[k] = -1 if k < m and active[k] else 0
         any_lane = any_lane or valid[k] != 0
     if any_lane:
-        call_packet(fn, valid_at, handle, packet_at)
+        call_packet(fn, valid_at, handle, packet_at, args_at)
     return any_lane
 
 
 @compiled
 def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle, occluded, shading_handle,
            faces, owner, n_g, smooth, vn, kind, base, rough, metal, spec, two_sided, emission, emitter,
-           kinds, lvec, lpow, tris, cdfs, lnormals, first, areas, sky, sky_cdf, sky_density, sky_cos, L
+           kinds, lvec, lpow, tris, cdfs, lnormals, first, areas, sky, sky_cdf, sky_density, sky_cos, args, L
            ):  # pragma: no cover - compiled
     """The walks of rays (o, d) [N, 3], 16 at a time (render/path.trace_paths, step by step), into L [N, 3]."""
     nl = kinds.shape[0]
     packet, words, valid = new_packet()
-    packet_at, valid_at = packet.ctypes.data, valid.ctypes.data
+    packet_at, valid_at, args_at = packet.ctypes.data, valid.ctypes.data, np.int64(args.ctypes.data)
     packet_b, valid_b = borrowed(packet), borrowed(valid)  # for the query helper; indexed here: the owners, so
     # that they live to the end (a borrowed view keeps nothing alive, and the queries write into the buffer)
     O, D, beta, acc = np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16))
-    X, G, Ns, Wi, Org = np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16))
+    X, G, Ns, Wi = np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16))
     tfar, p_prev, Lw = np.zeros(16), np.zeros(16), np.zeros((3, 16))
     alive, front, cast = np.zeros(16, np.bool_), np.zeros(16, np.bool_), np.zeros(16, np.bool_)
     obj_of, light_p = np.zeros(16, np.int64), np.zeros(16)
@@ -364,7 +365,7 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
             for k in range(16):
                 tfar[k] = np.inf
                 words[288 + k], words[304 + k] = INVALID_ID, INVALID_ID  # geomID, instID: no hit yet
-            if not _query(intersect, handle, packet_b, packet_at, valid_b, valid_at, O, D, tfar, alive, m):
+            if not _query(intersect, handle, packet_b, packet_at, valid_b, valid_at, 0, O, D, tfar, alive, m):
                 break
             for k in range(m):
                 if not alive[k]:
@@ -472,11 +473,9 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                         tfar[k] = 1e30
                     if not front[k] or Ns[0, k] * Wi[0, k] + Ns[1, k] * Wi[1, k] + Ns[2, k] * Wi[2, k] < 0:
                         continue  # below the shading horizon (or the dark side of a one-sided face): f = 0
-                    side = eps if G[0, k] * Wi[0, k] + G[1, k] * Wi[1, k] + G[2, k] * Wi[2, k] >= 0 else -eps
-                    for c in range(3):
-                        Org[c, k] = X[c, k] + G[c, k] * side
-                    cast[k] = True
-                if _query(occluded, shading_handle, packet_b, packet_at, valid_b, valid_at, Org, Wi, tfar, cast, m):
+                    cast[k] = True  # from x itself, past x's own planes (`args`)
+                if _query(occluded, shading_handle, packet_b, packet_at, valid_b, valid_at, args_at, X, Wi, tfar, cast,
+                          m):
                     for k in range(m):
                         if cast[k] and packet[128 + k] >= 0:  # not occluded
                             j = obj_of[k]

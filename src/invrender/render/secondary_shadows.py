@@ -88,7 +88,7 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
         k = keep[r_obj[keep] == r]
         tri = world.objects[r].triangles(b[k], r_prim[k])  # receiver triangles, differentiable
         origin, dirn, s_q = light_rays(kind, params, q[k])
-        y, s_y, beyond = cast_onto(origin, dirn, tri, s_q, eps)  # the shadow curve point, differentiable
+        y, s_y, beyond = cast_onto(origin, dirn, tri, s_q)  # the shadow curve point, differentiable
         with torch.no_grad():
             yd, x = y.detach(), S.x[k].detach()
             v = yd - x
@@ -121,8 +121,7 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
                 p = p - dot(nr, p - tri_d[:, 0])[:, None] * nr  # onto the receiver's plane
                 to_l = (params["position"].detach() - p) if kind == "point" else -dd
                 reach = to_l.norm(dim=-1) if kind == "point" else torch.full_like(p[:, 0], 1e30)
-                side_n = torch.where(dot(nr, to_l) >= 0, 1.0, -1.0)[:, None]
-                lit.append(~occluded(world, b[ks], p + nr * side_n * eps, normalize(to_l), reach - 2 * eps))
+                lit.append(~occluded(world, b[ks], p, normalize(to_l), reach - 2 * eps, from_surface=True))
             one = lit[0] ^ lit[1]
             m3 = n_u[:, :1] * t1 + n_u[:, 1:] * t2  # n_u as a world direction
             lit_side = torch.where(lit[0], 1.0, -1.0) * torch.sign(dot(m3, across)) * one  # +1: lit along +n_u

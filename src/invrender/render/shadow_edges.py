@@ -131,7 +131,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         tri = world.objects[r].triangles(bv[ridx], prim[ridx])  # receiver triangles, differentiable
         origin, dirn, s_q = light_rays(kind, params, q[ridx])
         # receiver point, differentiable in light, occluder and receiver
-        y, sr, beyond = cast_onto(origin, dirn, tri, s_q, eps)
+        y, sr, beyond = cast_onto(origin, dirn, tri, s_q)
         x, z = project(world, bv[ridx], y)
         with torch.no_grad():
             nr = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).detach()
@@ -179,19 +179,13 @@ def cast_tangent(e: torch.Tensor, nr: torch.Tensor, dd: torch.Tensor, s: torch.T
     return s[:, None] * (e - dot(nr, e)[:, None] / denom * dd)
 
 
-def cast_onto(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: float, eps: float):
-    """Where the light ray origin + s dirn [N, 3] through an occluder point (at s = s_q) casts the edge of the
-    forward pass's shadows onto receiver triangles tri [N, 3, 3]. A receiver point's shadow ray leaves it eps along
-    its geometric normal on the light's side (direct.visible), so its shadow test grazes the occluder point where
-    the light ray meets the receiver's plane raised by eps: the shadow edge is that point lowered back onto the
-    plane (on sheets a few eps apart the shift is a large part of the shadow's width).
-    -> (y [N, 3] differentiable, s [N], beyond [N] bool: the raised plane lies past the occluder point; where it
-    does not, the receiver's shadow rays start beyond the occluder and the forward pass casts no shadow there)."""
-    ng = triangle_normal(tri)
-    unit = normalize(ng).to(tri.dtype)
-    lift = (-eps * torch.sign(dot(unit, dirn)).detach())[:, None] * unit  # eps towards the light
-    s = ray_plane(origin, dirn, tri[:, 0] + lift, ng)
-    return origin + s[:, None] * dirn - lift, s, s.detach() > s_q
+def cast_onto(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: float):
+    """Where the light ray origin + s dirn [N, 3] through an occluder point (at s = s_q) meets the planes of
+    receiver triangles tri [N, 3, 3]: the edge of the forward pass's shadows there (a receiver point's shadow ray
+    starts at the point itself, direct.visible). -> (y [N, 3] differentiable, s [N], beyond [N] bool: the receiver
+    lies past the occluder point along the light ray; where it does not, the occluder casts no shadow on it)."""
+    s = ray_plane(origin, dirn, tri[:, 0], triangle_normal(tri))
+    return origin + s[:, None] * dirn, s, s.detach() > s_q
 
 
 @torch.no_grad()

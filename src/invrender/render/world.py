@@ -284,15 +284,17 @@ def trace(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max
 
 
 @torch.no_grad()
-def occluded(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None
-             ) -> torch.Tensor:
-    """bool [N]: the segment o + s d, 0 < s < s_max, hits any object."""
+def occluded(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, s_max: torch.Tensor | None = None,
+             from_surface: bool = False) -> torch.Tensor:
+    """bool [N]: the segment o + s d, 0 < s < s_max, hits any object. `from_surface`: the rays leave surface
+    points o (no offset) and the faces whose plane passes within ray_eps of o are not counted (RayAccel.occluded)."""
+    start_eps = world.ray_eps if from_surface else 0.0
     if world.merged is not None:
-        return world.merged[0].occluded(o.detach(), d.detach(), s_max)
+        return world.merged[0].occluded(o.detach(), d.detach(), s_max, start_eps)
     hit = torch.zeros(o.shape[0], dtype=torch.bool, device=o.device)
     for ow in world.objects:
         oo, dd = _to_object(ow, b, o.detach(), d.detach())
-        hit |= ow.accel.occluded(oo, dd, s_max)
+        hit |= ow.accel.occluded(oo, dd, s_max, start_eps)
     return hit
 
 
