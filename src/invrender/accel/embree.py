@@ -161,12 +161,13 @@ class EmbreeAccel:
 
 
 def occlusion_args(start_eps: float) -> np.ndarray:
-    """The RTCOccludedArguments of a shadow-ray query (uint64 [24], its address for the query's last argument):
-    with start_eps > 0 the filter `_leaving_filter` ignores the faces whose plane passes within start_eps (m, the
-    scene's units) of a ray's origin; with 0 no filter (Embree's defaults). Words 0-4 are the arguments (flags
-    incoherent and, with the filter, invoke it on every geometry; every feature; the context, the filter, no user-geometry callback, no curve width), 8-15 the ray
-    query context (no instances: zeros), word 16 start_eps (float64) where the filter reads it, 64 bytes after the
-    context, past every build's instance stacks."""
+    """The RTCOccludedArguments of a shadow-ray query (uint64 [24]; its address is the query's last argument).
+    With start_eps > 0 the filter `_leaving_filter` ignores the faces whose plane passes within start_eps (m, the
+    scene's units) of a ray's origin; with 0 there is no filter (Embree's defaults). Words 0-4: the arguments
+    (flags: incoherent, and with the filter, invoke it on every geometry; every feature; the context; the filter;
+    no user-geometry callback; no curve width); 8-15: the ray query context (no instances: zeros); word 16:
+    start_eps (float64) where the filter reads it, 64 bytes after the context, past every build's instance
+    stacks."""
     args = np.zeros(24, np.uint64)
     args[0] = np.uint64(0xFFFFFFFF) << np.uint64(32)  # flags = RTC_RAY_QUERY_FLAG_INCOHERENT, feature_mask = all
     if start_eps > 0 and _leaving_filter is not None:
@@ -191,10 +192,9 @@ def available() -> bool:
 
 if njit is not None:
     from llvmlite import ir as llvm_ir
-    from numba.extending import intrinsic
-
     from numba import carray, cfunc
     from numba.core import types
+    from numba.extending import intrinsic
 
     @intrinsic
     def call_packet(typingctx, fn, valid, scene, packet, args):
