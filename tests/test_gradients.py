@@ -446,14 +446,27 @@ def test_small_object_in_front_of_a_larger_one():
     _check(_box_before_a_sphere(), "objects.0.pose.translation", seeds=4, step=0.02)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect: a face seen exactly edge-on, its plane through the camera (issue 12)")
 def test_a_face_seen_exactly_edge_on():
     """The same box at x = 0.3: its left face (x = 0) lies in a plane through the camera (x = 0), so its front and
-    back edges project onto one line. The image has a kink there (moving +x hides the face, -x shows it), central
-    differences see the mean of the two one-sided derivatives, and autodiff counts the jump of both edges:
-    x -56 against FD +8.6 (y, z within 3 %; at x = 0.35 all pass)."""
-    _check(_box_before_a_sphere(0.3), "objects.0.pose.translation", seeds=4, step=0.02)
+    back edges project onto one line. The image has a kink there (moving +x shows the face, -x hides it), and the
+    gradient is the mean of the two one-sided derivatives: each edge of the face counts 1/2 (edges.fold_weights),
+    and the rays beside them pass on the side where they are contours (primary_edges._edge_on; in the face's
+    plane they grazed the box's back face, black, and the contour's jump vanished). Counting both edges in full
+    gave x -56 against FD +4.1. The loss curves within a tenth of a pixel here: FD over 0.02 / 0.01 / 0.005 /
+    0.0025 m gives 7.9 / 4.8 / 4.1 / 2.0 (+- 2), so the check's step is 0.005."""
+    _check(_box_before_a_sphere(0.3), "objects.0.pose.translation", spp=64, seeds=6, step=0.005)
+
+
+def test_a_sun_along_the_side_faces_of_a_box():
+    """A sun straight down on an axis-aligned box above a floor: the box's side faces are edge-on to the light, so
+    their top and bottom edges cast the shadow's outline onto one line (each counts 1/2, edges.fold_weights), and
+    the light rays through them lie in the side faces' planes. Traced there, they met the face's other edge and
+    every sample was dropped: AD (56, -87) against FD (-34, -18) for x, y. Now they leave from off the plane, on
+    the side where the edge casts the shadow (shadow_edges._shadow_samples)."""
+    scene = ir.Scene([ir.Object(box(0.6), ir.Diffuse(0.5), ir.Pose(translation=torch.tensor([0.1, 0.2, 0.5]))),
+                      ir.Object(backdrop((6.0, 6.0)), ir.Diffuse(0.8))], [ir.DirectionalLight((0.0, 0.0, -1.0), 3.0)],
+                     ir.Camera.look_at((2.0, -3.0, 4.0), (0, 0, 0.3), (0, 0, 1), 35.0, 48, 48))
+    _check(scene, "objects.0.pose.translation", seeds=6, step=0.02)
 
 
 def test_shadow_side_where_the_light_grazes_the_receiver():

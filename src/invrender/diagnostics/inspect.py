@@ -432,7 +432,7 @@ def _segments(world: World, j: int, b: int, eye: torch.Tensor):
     """Object j's mesh edges that bound a discontinuity seen from `eye` in view b (creases included) and its
     self-intersection curves -> end points P0, P1 [E, 3], adjacent faces [E, K] (-1 pads), intersection curve [E]."""
     ow = world.objects[j]
-    E, F = candidate_edges(world, j, b, eye=eye, creases=True)
+    E, F, _ = candidate_edges(world, j, b, eye=eye, creases=True)
     V = view_vertices(world, j, b)
     cuts = self_intersections(ow.mesh, ow.vertices, ow.accel)
     Q0, Q1 = cuts.endpoints(V, ow.faces)

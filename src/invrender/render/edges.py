@@ -16,6 +16,7 @@ from .world import World, project, trace
 
 DEPTH_TOL = 2e-6  # relative depth within which a surface is at an edge point, neither in front of it nor behind
 EDGE_DENSITY = 8.0  # default edge samples per pixel of candidate curve in the image (complex CAD meshes)
+EDGE_ON = 1e-6  # |sin| of the angle between a face and the plane through its edge and the viewer: seen edge-on
 
 
 def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Tensor
@@ -75,16 +76,61 @@ def facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direc
     return n, dot(n, view) > 0
 
 
+def fold_weights(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor,
+                 eye: torch.Tensor | None, direction: torch.Tensor | None) -> torch.Tensor:
+    """[E] float: how much each edge counts as a fold of its first two faces adj[:, :2] seen from `eye` (or along
+    `direction`). 1 where both faces lie on the same side of the plane through the edge and the viewer (the
+    surface folds back there: a silhouette), 0 where they lie on opposite sides. Unlike a comparison of which
+    sides the two faces show, this does not depend on their winding, which CAD models do not keep consistent.
+
+    A face within EDGE_ON of that plane is seen edge-on and lies on neither side: the image has a kink there, the
+    edge a silhouette for the viewer moved one way and not the other, so it counts 1/2, the mean of the two
+    one-sided derivatives (what central differences measure). Two faces both seen edge-on fold (1) where they
+    lie on one side of the edge within the plane and are flat (0) where they lie on opposite sides."""
+    P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
+    r = [third_vertex(V[faces[adj[:, c].clamp_min(0)]], P0, P1) - P0 for c in range(2)]
+    side, on = zip(*(view_side(P0, P1, P0 + r_c, eye, direction) for r_c in r))
+    e = normalize(P1 - P0)
+    across = [r_c - dot(r_c, e)[:, None] * e for r_c in r]  # the third vertices off the edge's line
+    both = (dot(across[0], across[1]) > 0).to(V.dtype)
+    strict = (side[0] * side[1] > 0).to(V.dtype)
+    return torch.where(on[0] & on[1], both, torch.where(on[0] | on[1], torch.full_like(strict, 0.5), strict))
+
+
+def view_side(P0: torch.Tensor, P1: torch.Tensor, p: torch.Tensor, eye: torch.Tensor | None,
+              direction: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which side of the plane through the segments P0 P1 [N, 3] and the viewer (`eye`, or along `direction`) the
+    points p [N, 3] lie on -> (signed distance times |m| [N], bool [N]: within EDGE_ON of the plane, i.e. the face
+    of the segment and p is seen edge-on)."""
+    m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
+    r = p - P0
+    side = dot(m, r)
+    return side, side.abs() <= EDGE_ON * m.norm(dim=-1) * r.norm(dim=-1)
+
+
+def edge_on_faces(tri: torch.Tensor, F: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor, eye: torch.Tensor | None,
+                  direction: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which faces F [N, K] (-1 pads; triangles tri [N, K, 3, 3]) of edges P0 P1 [N, 3] are seen edge-on from
+    `eye` [N, 3] (or along `direction`) while the edge's other face is not -> (bool [N, K], and the unit normal
+    [N, 3] of the first such face turned away from the other face, 0 where there is none). Rays through such an
+    edge lie in that face's plane and graze its far edges; in the one-sided limit where the edge is a contour
+    (weight 1/2, `fold_weights`) they pass on the plane's side away from the other face."""
+    third = tri.sum(-2) - P0[:, None] - P1[:, None]
+    on = torch.stack([view_side(P0, P1, third[:, c], eye, direction)[1] for c in range(F.shape[1])], -1) & (F >= 0)
+    swap = [1, 0, *range(2, F.shape[1])]  # the first two faces: each other's other face
+    normal = normalize(torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :]))
+    away = -torch.sign(dot(normal, third[:, swap] - tri[..., 0, :]))
+    on &= (away != 0) & ~on[:, swap] & (F[:, swap] >= 0)
+    first = on.to(torch.int64).argmax(-1)
+    outward = (normal * away[..., None]).gather(1, first[:, None, None].expand(-1, 1, 3))[:, 0]
+    return on, outward * on.any(-1, keepdim=True)
+
+
 def folds(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor, eye: torch.Tensor | None,
           direction: torch.Tensor | None) -> torch.Tensor:
-    """bool [E]: seen from `eye` (or along `direction`), the first two faces adj[:, :2] of each edge lie on the
-    same side of the plane through the edge and the viewer, i.e. the surface folds back there (a silhouette).
-    Unlike a comparison of which sides the two faces show, it does not depend on their winding, which CAD models
-    do not keep consistent. A face seen edge-on (on the plane) counts as folding."""
-    P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
-    m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
-    side = [dot(m, third_vertex(V[faces[adj[:, c].clamp_min(0)]], P0, P1) - P0) for c in range(2)]
-    return side[0] * side[1] >= 0
+    """bool [E]: the edge is a fold seen from `eye` (or along `direction`) for the viewer moved at least one way
+    (`fold_weights` > 0)."""
+    return fold_weights(V, faces, edges, adj, eye, direction) > 0
 
 
 def third_vertex(tri: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor) -> torch.Tensor:
@@ -99,17 +145,19 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
     normals differ; smooth shading: seams, where split vertices carry different normals or UVs, and the
     terminators, the silhouettes seen from each point or directional light: smooth normals still light the
     faces turned away from the light, which their own mesh shadows, so the radiance jumps across an edge whose
-    normals are shared); with their adjacent faces [E', K] (-1: none). Edges of more than two faces (parts
-    meeting along them) are always kept."""
+    normals are shared); with their adjacent faces [E', K] (-1: none) and the weight [E'] their boundary term
+    carries (1, or 1/2 for a silhouette with a face seen edge-on: `fold_weights`). Edges of more than two faces
+    (parts meeting along them) are always kept."""
     ow = world.objects[j]
     mesh = ow.mesh
     edges, adj = mesh.edges()
     with torch.no_grad():
         V = view_vertices(world, j, b).detach()
         f0, f1 = adj[:, 0], adj[:, 1]
-        keep = (f1 < 0) | folds(V, ow.faces, edges, adj, eye, direction)
+        w = torch.where(f1 < 0, torch.ones((), dtype=V.dtype), fold_weights(V, ow.faces, edges, adj, eye, direction))
         if adj.shape[1] > 2:
-            keep |= adj[:, 2] >= 0
+            w = torch.where(adj[:, 2] >= 0, torch.ones((), dtype=V.dtype), w)
+        keep = w > 0
         if creases and mesh.shading == "flat":
             tri = V[ow.faces]
             n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -122,7 +170,7 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
                     keep |= folds(V, ow.faces, edges, adj, params["position"].detach(), None)
                 elif kind == "directional":
                     keep |= folds(V, ow.faces, edges, adj, None, params["direction"].detach())
-    return edges[keep], adj[keep]
+    return edges[keep], adj[keep], torch.where(w[keep] > 0, w[keep], torch.ones((), dtype=V.dtype))
 
 
 def turned_normal(tangent: torch.Tensor) -> torch.Tensor:

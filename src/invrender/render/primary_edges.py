@@ -19,6 +19,7 @@ from .edges import (
     EdgeSamples,
     candidate_edges,
     clip_near_and_image,
+    edge_on_faces,
     inside_image,
     own_face,
     stratified_pick,
@@ -38,16 +39,16 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
     out = []
     for b in range(world.B):
         eye = world.centers[b].detach()
-        segs = []  # (object j, end points, faces, clipped 3D params, image params, image length)
+        segs = []  # (object j, end points, faces, weights, clipped 3D params, image params, image length)
         for j in range(len(world.objects)):
-            E, F = candidate_edges(world, j, b, eye=eye)
+            E, F, w = candidate_edges(world, j, b, eye=eye)
             if E.shape[0] == 0:
                 continue
             V = view_vertices(world, j, b)
             P0, P1 = V[E[:, 0]], V[E[:, 1]]
             with torch.no_grad():
                 keep, beta, alpha, length = clip_near_and_image(world, b, P0.detach(), P1.detach())
-            segs.append((j, P0[keep], P1[keep], F[keep], beta, alpha, length))
+            segs.append((j, P0[keep], P1[keep], F[keep], w[keep], beta, alpha, length))
         if not segs:
             continue
         lengths = torch.cat([s[-1] for s in segs])
@@ -61,7 +62,7 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
         seed = job.seed ^ STREAM_PRIMARY
         pick, u = stratified_pick(lengths, M_b, seed, counter)
         starts = torch.cumsum(torch.tensor([0] + [s[1].shape[0] for s in segs]), 0)
-        for k, (j, P0, P1, F, beta, alpha, _) in enumerate(segs):
+        for k, (j, P0, P1, F, w, beta, alpha, _) in enumerate(segs):
             sel = (pick >= starts[k]) & (pick < starts[k + 1])
             if not bool(sel.any()):
                 continue
@@ -78,7 +79,8 @@ def primary_boundary(world: World, job, M: int) -> list[EdgeSamples]:
                                                         x.detach(), n, counter[sel], seed):
                 # f_sigma (v_C - v_sigma) . n_out: the contour moves over the surface seen past it
                 motion = attached_motion(world, bv[idx], *hits[1:])
-                out.append(EdgeSamples(bv[idx], x[idx] - motion, n[idx], -sigma * L * (total_len / M_b)))
+                weight = w[e][idx, None] * (total_len / M_b)  # w: 1/2 at a face seen edge-on
+                out.append(EdgeSamples(bv[idx], x[idx] - motion, n[idx], -sigma * L * weight))
     return out
 
 
@@ -101,20 +103,24 @@ def _uncovered_sides(world: World, job, b, j, P0, P1, F, x, n, counter, seed):
     d_, e_ = dot(d, w0), dot(u, w0)
     den = (a_ * c_ - b_ * b_).clamp_min(1e-30)
     s_e = (b_ * e_ - c_ * d_) / den
+    faces = world.objects[j].faces
+    # a face of the edge seen edge-on (the kink of edges.fold_weights): the camera rays through the edge lie in
+    # its plane and graze its far edges; where the edge is a contour they pass on the plane's far side, so they are
+    # cast from the camera moved DEPTH_TOL of the depth that way
+    edge_on, outward = edge_on_faces(V[faces[F.clamp_min(0)]], F, P0, P1, world.centers[b].detach(), None)
+    o = o + (4 * DEPTH_TOL * s_e.abs())[:, None] * outward
     s_hit, obj_hit, prim_hit = trace(world, b, o, d)
     adjacent = own_face(world, j, obj_hit, prim_hit, F)
     # visible: the ray through x first meets one of the edge's own faces, or nothing before the edge (a sliver of
     # another face a hair in front still hides it, so the depth tolerance is tight)
     ok &= (s_e > 0) & (adjacent | (s_hit >= s_e * (1 - DEPTH_TOL)))
-    faces = world.objects[j].faces
     X_e = o + s_e[:, None] * d
     covered = {-1.0: torch.zeros(N, dtype=torch.bool), 1.0: torch.zeros(N, dtype=torch.bool)}
-    for c in range(F.shape[1]):  # the side of each adjacent face: that of its third vertex
-        f = F[:, c].clamp_min(0)
-        p3, _ = project(world, b, third_vertex(V[faces[f]], P0, P1))
+    for c in range(F.shape[1]):  # the side of each adjacent face: that of its third vertex; none seen edge-on
+        p3, _ = project(world, b, third_vertex(V[faces[F[:, c].clamp_min(0)]], P0, P1))
         side = torch.sign(((p3 - x) * n).sum(-1))
         for sigma in (-1.0, 1.0):
-            covered[sigma] |= (F[:, c] >= 0) & (side == sigma)
+            covered[sigma] |= (F[:, c] >= 0) & (side == sigma) & ~edge_on[:, c]
     out = []
     for sigma in (-1.0, 1.0):
         k = (ok & ~covered[sigma]).nonzero()[:, 0]

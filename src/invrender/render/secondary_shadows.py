@@ -26,7 +26,7 @@ from .edges import own_face, turned_normal
 from .interaction import Surface, attached_points, ray_triangle, surface
 from .sampling import frame, uniform
 from .secondary_edges import virtual_image
-from .shadow_edges import cast_onto, cast_tangent, light_rays, silhouette_segments
+from .shadow_edges import cast_onto, cast_tangent, light_rays, off_edge_on, silhouette_segments
 from .world import World, occluded, trace
 
 STREAM_SHADOW_SEEN = 0x5EED0009
@@ -37,24 +37,27 @@ SIDE_PROBE = 1e-3
 
 def light_silhouettes(world: World, l_idx: int) -> tuple[torch.Tensor, ...]:
     """Every object's segments that cast shadow edges of light l_idx (view 0), made once per world: (object [E],
-    end points P0, P1 [E, 3] (differentiable), faces [E, 2], cumulative length share [E] float64, total length)."""
+    end points P0, P1 [E, 3] (differentiable), faces [E, 2], weights [E] and edge-on normals [E, 3]
+    (silhouette_segments), cumulative length share [E] float64, total length)."""
     key = ("light silhouettes", l_idx)
     if key not in world.memo:
         kind, params, _ = world.lights[l_idx]
         eye = params["position"].detach() if kind == "point" else None
         direction = params["direction"].detach() if kind == "directional" else None
-        obj, P0s, P1s, Fs = [], [], [], []
+        obj, P0s, P1s, Fs, ws, outs = [], [], [], [], [], []
         for j in range(len(world.objects)):
-            P0, P1, F, _ = silhouette_segments(world, j, 0, eye, direction)
+            P0, P1, F, _, w, outward = silhouette_segments(world, j, 0, eye, direction)
             obj.append(torch.full((P0.shape[0],), j, dtype=torch.int64))
             P0s.append(P0)
             P1s.append(P1)
             Fs.append(F)
+            ws.append(w)
+            outs.append(outward)
         P0, P1 = torch.cat(P0s), torch.cat(P1s)
         length = (P1 - P0).detach().norm(dim=-1).double()
         total = float(length.sum())
         cdf = torch.cumsum(length, 0) / max(total, 1e-300)
-        world.memo[key] = (torch.cat(obj), P0, P1, torch.cat(Fs), cdf, total)
+        world.memo[key] = (torch.cat(obj), P0, P1, torch.cat(Fs), torch.cat(ws), torch.cat(outs), cdf, total)
     return world.memo[key]
 
 
@@ -64,7 +67,7 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
     """One sample of light l_idx's shadow curves per vertex S [N] (attached, of one object, views b [N], seen from
     wo, with `material` and its values mp), keyed by (seed, counter [N]) -> (rows [m], coef [m, 3] detached,
     normal motion [m]): the term is sum coef * motion (see the module docstring)."""
-    obj_of, P0_all, P1_all, F_all, cdf, total = light_silhouettes(world, l_idx)
+    obj_of, P0_all, P1_all, F_all, w_all, out_all, cdf, total = light_silhouettes(world, l_idx)
     empty = (torch.zeros(0, dtype=torch.int64), torch.zeros(0, 3), torch.zeros(0))
     if total <= 0 or bool((b > 0).any()):  # batched views: not sampled (the silhouettes are view 0's)
         return empty
@@ -77,7 +80,7 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
     with torch.no_grad():
         qd = q.detach()
         w_l = normalize(light_rays(kind, params, qd)[1].detach())
-        _, r_obj, r_prim, _ = trace(world, b, qd + w_l * eps, w_l, barycentrics=True)
+        _, r_obj, r_prim, _ = trace(world, b, off_edge_on(world, qd, out_all[e]) + w_l * eps, w_l, barycentrics=True)
         cast = r_obj >= 0
         for j in torch.unique(obj_of[e]).tolist():  # a ray into one of the edge's own faces casts no edge
             rows = (obj_of[e] == j).nonzero()[:, 0]
@@ -111,7 +114,7 @@ def shadow_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor, 
             t1, t2 = frame(w[sub])
             e_u = torch.stack([dot(dy, t1), dot(dy, t2)], -1) / dist[sub][:, None]
             n_u = turned_normal(e_u)
-            weight = e_u.norm(dim=-1) / e3.norm(dim=-1).clamp_min(1e-30) * total
+            weight = e_u.norm(dim=-1) / e3.norm(dim=-1).clamp_min(1e-30) * total * w_all[e[ks]]
             # which side is lit: the light's visibility from two receiver points beside y, across the curve
             across = normalize(torch.linalg.cross(nr, dy))
             probe = SIDE_PROBE * world.extent

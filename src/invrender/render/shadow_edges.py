@@ -13,6 +13,7 @@ from .edges import (
     DEPTH_TOL,
     EdgeSamples,
     candidate_edges,
+    edge_on_faces,
     facing,
     own_face,
     spread_over_segments,
@@ -74,16 +75,16 @@ def shadow_boundary(world: World, job, M: int, l_idx: int, skip: int | None = No
         for j in range(len(world.objects)):
             if j == skip:
                 continue
-            P0, P1, F, implicit = silhouette_segments(world, j, b, eye, direction)
+            P0, P1, F, implicit, w, outward = silhouette_segments(world, j, b, eye, direction)
             if P0.shape[0]:
-                segs.append((j, P0, P1, F, implicit))
+                segs.append((j, P0, P1, F, implicit, w, outward))
         # at least EDGE_DENSITY per pixel of the occluders' outline as the camera sees it
         seed = job.seed ^ STREAM_SHADOW
         for k, e, u, inv_pdf, counter in spread_over_segments(world, job, b, M, [(s[1], s[2]) for s in segs], seed,
                                                               l_idx << 32 if stream is None else stream):
-            j, P0, P1, F, implicit = segs[k]
-            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], u[:, None], inv_pdf,
-                                   counter, seed)
+            j, P0, P1, F, implicit, w, outward = segs[k]
+            out += _shadow_samples(world, job, b, l_idx, j, P0[e], P1[e], F[e], implicit[e], outward[e], u[:, None],
+                                   inv_pdf * w[e], counter, seed)
     return out
 
 
@@ -92,22 +93,37 @@ def silhouette_segments(world: World, j: int, b: int, eye, direction):
     the light, and the self-intersection curves whose two faces face the light differently. -> end points
     P0, P1 [E, 3] (world, differentiable), two of their faces [E, 2] and whether the lit side must be found by
     tracing both light paths [E]: intersection curves, and edges where more than two faces meet (their third
-    vertices do not tell which side the shadow falls on)."""
+    vertices do not tell which side the shadow falls on), the weight [E] of their term (candidate_edges: 1/2
+    where a face is seen edge-on from the light) and the normal [E, 3] of that face, turned to the side where the
+    edge casts the shadow (edges.edge_on_faces; 0 where no face is edge-on)."""
     ow = world.objects[j]
-    E, F = candidate_edges(world, j, b, eye=eye, direction=direction)
+    E, F, w = candidate_edges(world, j, b, eye=eye, direction=direction)
     V = view_vertices(world, j, b)
     cuts = self_intersections(ow.mesh, ow.vertices, ow.accel)
     Q0, Q1 = cuts.endpoints(V, ow.faces)
     with torch.no_grad():
         _, lit = facing(V.detach(), ow.faces, eye, direction)
         turn = lit[cuts.faces[:, 0]] != lit[cuts.faces[:, 1]]
+        _, outward = edge_on_faces(V.detach()[ow.faces[F[:, :2].clamp_min(0)]], F[:, :2], V.detach()[E[:, 0]],
+                                   V.detach()[E[:, 1]], eye, direction)
+    n_cut = int(turn.sum())
     many = F[:, 2] >= 0 if F.shape[1] > 2 else torch.zeros(E.shape[0], dtype=torch.bool)
-    implicit = torch.cat([many, torch.ones(int(turn.sum()), dtype=torch.bool)])
+    implicit = torch.cat([many, torch.ones(n_cut, dtype=torch.bool)])
     return (torch.cat([V[E[:, 0]], Q0[turn]]), torch.cat([V[E[:, 1]], Q1[turn]]),
-            torch.cat([F[:, :2], cuts.faces[turn]]), implicit)
+            torch.cat([F[:, :2], cuts.faces[turn]]), implicit, torch.cat([w, torch.ones(n_cut)]),
+            torch.cat([outward, torch.zeros(n_cut, 3)]))
 
 
-def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, counter, seed) -> list[EdgeSamples]:
+def off_edge_on(world: World, q: torch.Tensor, outward: torch.Tensor) -> torch.Tensor:
+    """Where the light rays through occluder points q [N, 3] are traced from: q itself, or where a face of its
+    edge is seen edge-on from the light (the rays lie in its plane and would graze its far edge), q moved off that
+    plane by the closest distance float precision resolves, along `outward` [N, 3] (silhouette_segments): to the
+    side where the edge casts the shadow."""
+    return q + (4 * DEPTH_TOL * (world.extent + q.norm(dim=-1)))[:, None] * outward
+
+
+def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, outward, a, inv_pdf, counter, seed
+                    ) -> list[EdgeSamples]:
     """Samples at q = P0 + a (P1 - P0) [N, 3] of occluder segments of object j (faces F [N, 2])."""
     kind, params, _ = world.lights[l_idx]
     n = P0.shape[0]
@@ -117,7 +133,8 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         qd = q.detach()
         w = normalize(light_rays(kind, params, qd)[1].detach())
         eps = world.ray_eps
-        s, obj, prim = trace(world, bv, qd + w * eps, w)
+        q_ray = off_edge_on(world, qd, outward)
+        s, obj, prim = trace(world, bv, q_ray + w * eps, w)
         # a ray that grazes into one of the edge's own faces (a concave edge) casts no shadow edge
         hit = (obj >= 0) & ~own_face(world, j, obj, prim, F[:, :2])
     if not bool(hit.any()):
@@ -152,7 +169,7 @@ def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, a, inv_pdf, co
         V = view_vertices(world, j, b).detach()
         # the faces' third vertices: where the edge's faces lie (meaningless for an intersection curve)
         thirds = [third_vertex(V[faces[F[k, c].clamp_min(0)]], P0[k].detach(), P1[k].detach()) for c in range(2)]
-        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], e3[sub], j, F[k], thirds, implicit[k],
+        dL = _shadow_jump(world, bs, l_idx, r, prim[k], qd[k], q_ray[k], e3[sub], j, F[k], thirds, implicit[k],
                           tri[sub].detach(), x[sub].detach(), n, counter[k], seed)
         # the material form: the shadow edge moves over the receiver, whose attached points move too
         with torch.no_grad():
@@ -189,7 +206,7 @@ def cast_onto(origin: torch.Tensor, dirn: torch.Tensor, tri: torch.Tensor, s_q: 
 
 
 @torch.no_grad()
-def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, implicit, tri_r, x, n, counter,
+def _shadow_jump(world: World, b, l_idx, r, prim_r, q, q_ray, edge, j, F, thirds, implicit, tri_r, x, n, counter,
                  seed) -> torch.Tensor:
     """L- - L+ [N, 3] across the shadow that the point q [N, 3] of an occluder edge (direction edge [N, 3], faces
     F [N, 2] of object j) casts on receiver triangles tri_r (object r), seen at image points x with normals n:
@@ -244,14 +261,14 @@ def _shadow_jump(world: World, b, l_idx, r, prim_r, q, edge, j, F, thirds, impli
         return to_light & (s_r >= ray_plane(q_out, w, tri_r[:, 0], nr) * (1 - 1e-3) - 4 * eps)
 
     def free_beside(sign):
-        q_out = q + sign * across * near[:, None]
+        q_out = q_ray + sign * across * near[:, None]
         to_light = ~occluded(world, b, q_out, -w, None if dist_l is None else dist_l - 2 * eps)
         return lit_path(q_out, to_light, trace(world, b, q_out, w)[0])
 
     def free_through_q():
-        s_l = trace_past(world, b, q - near[:, None] * w, -w, j, F, near)[0]
+        s_l = trace_past(world, b, q_ray - near[:, None] * w, -w, j, F, near)[0]
         to_light = s_l >= (float("inf") if dist_l is None else dist_l - 2 * eps)
-        return lit_path(q, to_light, trace_past(world, b, q + near[:, None] * w, w, j, F, near)[0] + near)
+        return lit_path(q_ray, to_light, trace_past(world, b, q_ray + near[:, None] * w, w, j, F, near)[0] + near)
 
     # mesh edges: the shadowed side from the faces' cast third vertices; the lit path passes on the other side
     offsets = [screen_side(t) for t in thirds]
