@@ -101,7 +101,7 @@ def test_environment_map_of_a_sphere(one_thread):
     assert res.history[-1]["total"] < 0.1 * res.history[0]["total"]
 
 
-def _small_fit(out, iterations, interrupt_at=None, spp=2):
+def _small_fit(out, iterations, interrupt_at=None, spp=2, control_variate=False):
     truth = _sphere_scene(ir.Diffuse((0.7, 0.5, 0.3)), [ir.DirectionalLight(SUN, 3.0)], views=1, size=16)
     scene = _sphere_scene(ir.Diffuse(0.5), [ir.DirectionalLight((0.0, -0.4, -1.0), 3.0)], views=1, size=16)
 
@@ -110,17 +110,19 @@ def _small_fit(out, iterations, interrupt_at=None, spp=2):
             raise KeyboardInterrupt
 
     return scene, fit(scene, _targets(truth, 16), ["albedo", "sun"], FitSettings(iterations=iterations, spp=spp,
-                                                                                   checkpoint_every=2),
+                                                                                   checkpoint_every=2,
+                                                                                   control_variate=control_variate),
                       out=out, resume=out is not None and interrupt_at is None, on_checkpoint=stop)
 
 
-def test_a_resumed_fit_ends_where_the_uninterrupted_one_does(tmp_path, one_thread):
-    whole, _ = _small_fit(None, 6)
+@pytest.mark.parametrize("control_variate", [False, True], ids=["plain", "control_variate"])
+def test_a_resumed_fit_ends_where_the_uninterrupted_one_does(tmp_path, one_thread, control_variate):
+    whole, _ = _small_fit(None, 6, control_variate=control_variate)
     with pytest.raises(FitInterrupted) as stop:
-        _small_fit(tmp_path, 6, interrupt_at=4)
+        _small_fit(tmp_path, 6, interrupt_at=4, control_variate=control_variate)
     assert stop.value.result.iterations == 4 and stop.value.result.interrupted
     assert (tmp_path / "checkpoint.pt").is_file()
-    resumed, res = _small_fit(tmp_path, 6)
+    resumed, res = _small_fit(tmp_path, 6, control_variate=control_variate)
     assert res.iterations == 6 and len(res.history) == 6
     assert [h["iteration"] for h in res.history] == list(range(6))
     a, b = whole.objects[0].material.albedo, resumed.objects[0].material.albedo

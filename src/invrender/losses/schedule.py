@@ -128,6 +128,15 @@ class Objective:
         return {name: schedule(k) for name, (_, schedule) in self.terms.items()}
 
     def __call__(self, k: int, *args, **kwargs) -> torch.Tensor:
+        total, values, lam = self._evaluate(k, *args, **kwargs)
+        self.history.append({"iteration": k, "total": float(total.detach()), "terms": values, "weights": lam})
+        return total
+
+    def value(self, k: int, *args, **kwargs) -> torch.Tensor:
+        """L(k) as a call gives it, without a record in `history` (a second evaluation in one iteration)."""
+        return self._evaluate(k, *args, **kwargs)[0]
+
+    def _evaluate(self, k: int, *args, **kwargs) -> tuple[torch.Tensor, dict[str, float], dict[str, float]]:
         lam = self.weights(_iteration(k))
         total, values = None, {}
         for name, (loss, _) in self.terms.items():
@@ -144,5 +153,4 @@ class Objective:
             total = lam[name] * value if total is None else total + lam[name] * value
         if total is None:
             raise ValueError(f"every weight is 0 at iteration {k}: nothing to minimise")
-        self.history.append({"iteration": k, "total": float(total.detach()), "terms": values, "weights": lam})
-        return total
+        return total, values, lam

@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 
 from ..losses import Cosine, Objective, huber, l1, l2, ssim_loss
+from ..optim.control_variates import RecursiveControlVariate
 from ..render.render import render
 from ..scene.checks import check_settings
 from ..scene.light import DirectionalLight, EnvironmentLight
@@ -59,7 +60,9 @@ class FitSettings:
     linear radiance; ssim / smoothness: weights of 1 - SSIM and of the total variation of fitted textures;
     texture_size: T of a fitted albedo texture (T x T texels); environment_size: (h, w) of a fitted sky;
     learning_rate: a factor on LEARNING_RATES; checkpoint_every: iterations between checkpoints (0: none);
-    views: views rendered per iteration, a random subset drawn from seed + k (0: all)."""
+    views: views rendered per iteration, a random subset drawn from seed + k (0: all); control_variate: each
+    iteration also renders the previous iteration's values with its own seed, and Adam takes the recursive
+    control variate's gradient (optim/control_variates.py): two renders an iteration."""
 
     iterations: int = 200
     spp: int = 8
@@ -72,10 +75,13 @@ class FitSettings:
     learning_rate: float = 1.0
     checkpoint_every: int = 25
     views: int = 0
+    control_variate: bool = False
 
     def check(self) -> None:
         check_settings(self, {"iterations": 0, "spp": 1, "texture_size": 1, "checkpoint_every": 0, "seed": 0,
                               "views": 0}, ("ssim", "smoothness", "learning_rate"), ("learning_rate",))
+        if not isinstance(self.control_variate, bool):
+            raise ValueError(f"control_variate: expected True or False, got {self.control_variate!r}")
         if self.loss not in PHOTOMETRIC:
             raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
         h, w = self.environment_size
@@ -211,9 +217,21 @@ def fingerprint(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], s:
 
 
 def _save(path: Path, k: int, variables: list[_Variable], opt: torch.optim.Optimizer, history: list[dict],
-          run_digest: str) -> None:
+          run_digest: str, cv: RecursiveControlVariate | None) -> None:
     save_checkpoint(path, {"iteration": k, "history": history, "optimizer": opt.state_dict(),
-                           "variables": {v.name: v.u.detach().clone() for v in variables}}, run_digest)
+                           "variables": {v.name: v.u.detach().clone() for v in variables},
+                           "control_variate": None if cv is None else cv.state_dict()}, run_digest)
+
+
+def _gradients(variables: list[_Variable], objective: Objective, k: int, view_scene: Scene,
+               view_targets: torch.Tensor, s: FitSettings, log: bool = True) -> list[torch.Tensor]:
+    """d L(theta; k) / d u for every variable at their current values, rendered with seed + k."""
+    for v in variables:
+        v.u.grad = None
+    write_values(variables)
+    img = render(view_scene, spp=s.spp, seed=s.seed + k)
+    (objective if log else objective.value)(k, img, view_targets).backward()
+    return [v.u.grad if v.u.grad is not None else torch.zeros_like(v.u) for v in variables]
 
 
 def write_values(variables: list[_Variable], detach: bool = False) -> None:
@@ -254,6 +272,7 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
     opt = torch.optim.Adam([{"params": [v.u], "lr": v.lr, "name": v.name} for v in variables])
     objective = _objective(s, variables)
     decay = Cosine(1.0, LR_FINAL, max(s.iterations, 1))
+    cv = RecursiveControlVariate() if s.control_variate else None
     start = 0
     path = Path(out) / CHECKPOINT if out is not None else None
     if resume:
@@ -268,6 +287,8 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
                     v.u.copy_(state["variables"][v.name])
             opt.load_state_dict(state["optimizer"])
             objective.history = list(state["history"])
+            if cv is not None and state.get("control_variate") is not None:
+                cv.load_state_dict(state["control_variate"])
             start = int(state["iteration"])
         else:
             notes.append(f"resume: no checkpoint in {str(path.parent)!r}, started from the beginning")
@@ -281,25 +302,36 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
         while k < s.iterations:
             for group, v in zip(opt.param_groups, variables):  # Adam's step length on a cosine to a tenth
                 group["lr"] = v.lr * decay(k)
-            write_values(variables)
             view_scene, view_targets = _views_of(scene, targets, s, k)
-            img = render(view_scene, spp=s.spp, seed=s.seed + k)
-            loss = objective(k, img, view_targets)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
+            F = _gradients(variables, objective, k, view_scene, view_targets, s)
+            if cv is not None:  # the previous values with this iteration's random numbers
+                here = [v.u.detach().clone() for v in variables]
+                H = None
+                if cv.previous is not None:
+                    with torch.no_grad():
+                        for v, p in zip(variables, cv.previous):
+                            v.u.copy_(p)
+                    H = _gradients(variables, objective, k, view_scene, view_targets, s, log=False)
+                    with torch.no_grad():
+                        for v, p in zip(variables, here):
+                            v.u.copy_(p)
+                F = cv.combine(F, H)
+                cv.remember(here)
+            for v, g in zip(variables, F):
+                v.u.grad = g
             opt.step()
             k += 1
             bar.update(1)
             bar.set_postfix(loss=f"{objective.history[-1]['total']:.3e}")
             if path is not None and s.checkpoint_every and (k % s.checkpoint_every == 0 or k == s.iterations):
-                _save(path, k, variables, opt, objective.history, run_digest)
+                _save(path, k, variables, opt, objective.history, run_digest, cv)
                 if on_checkpoint is not None:
                     write_values(variables, detach=True)
                     on_checkpoint(k, scene)
     except KeyboardInterrupt:
         del objective.history[k:]  # an iteration cut short leaves no record
         if path is not None:
-            _save(path, k, variables, opt, objective.history, run_digest)
+            _save(path, k, variables, opt, objective.history, run_digest, cv)
         write_values(variables, detach=True)
         raise FitInterrupted(FitResult(scene, objective.history, k, True, notes,
                                        time.perf_counter() - clock)) from None

@@ -59,6 +59,9 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--lr", type=float, default=1.0, help="a factor on every learning rate (default 1)")
     parser.add_argument("--checkpoint-every", type=int, default=25, help="iterations between checkpoints")
     parser.add_argument("--views", type=int, default=0, help="views rendered per iteration (default 0: all)")
+    parser.add_argument("--control-variate", action="store_true",
+                        help="recursive control variate: the previous values also rendered with each iteration's "
+                             "seed (two renders an iteration, a less noisy gradient late in the run)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -116,7 +119,7 @@ def load_fit_inputs(args: argparse.Namespace) -> tuple[Scene, torch.Tensor, list
         raise ValueError(f"fit: expected comma-separated unknowns from {', '.join(UNKNOWNS)}, got {args.fit!r}")
     settings = FitSettings(args.iterations, args.spp, args.seed, args.loss, args.ssim, args.smoothness,
                            args.texture_size, _size(args.environment_size), args.lr, args.checkpoint_every,
-                           args.views)
+                           args.views, args.control_variate)
     settings.check()
     try:
         mesh = load_mesh(args.mesh)
