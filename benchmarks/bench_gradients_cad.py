@@ -32,8 +32,9 @@ filling about 90 % of the image height.
 
 Also: forward render time with `ir.render(..., clean=True)` and `clean=False` (medians after a warm-up, in
 alternation; the first clean render, which pays the one-time cleaning, is reported on its own), and the exact
-feature Jacobian's column cosines and norm ratios against central differences on the ISS pose scene
-(bench_jacobian.jacobian_columns). Writes benchmarks/results/bench_gradients_cad.json and .md.
+feature Jacobian's column cosines and norm ratios against central differences (over half a pixel, 8 render
+seeds) on the ISS pose scene (bench_jacobian.jacobian_columns). Writes benchmarks/results/bench_gradients_cad.json
+and .md.
 
     .venv/bin/python benchmarks/bench_gradients_cad.py [--models iss,cubesat,atlas_v]
         [--views sunlit,pose,backlit,point] [--seeds N] [--spp 16] [--fd-spp 256] [--size 128]
@@ -70,6 +71,7 @@ from invrender.tasks.pose import pixel_steps
 ROOT = Path(__file__).resolve().parent
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 MODELS = ("iss", "cubesat", "atlas_v")
+JACOBIAN_STEP_PX, JACOBIAN_SEEDS = 0.5, 8  # the ISS Jacobian check's FD step (px at level 1) and render seeds
 VIEWS = ("sunlit", "pose", "backlit", "point")
 FOV_DEG = 30.0
 ALBEDO = 0.6
@@ -469,7 +471,8 @@ def markdown(meta: dict, rows: list[dict], forward: list[dict], jacobian: dict |
     if jacobian is not None:
         s = jacobian["settings"]
         lines += ["", f"Exact feature Jacobian vs central differences, ISS pose scene ({s['size']} px, level "
-                  f"{s['level']}, {s['spp']} spp; bench_jacobian.jacobian_columns):", "",
+                  f"{s['level']}, {s['spp']} spp, FD over {s.get('step_px', 1)} px, mean over "
+                  f"{s.get('render_seeds', 1)} render seeds; bench_jacobian.jacobian_columns):", "",
                   "| axis | " + " | ".join(jacobian["axes"]) + " |", "|---" * (1 + len(jacobian["axes"])) + "|",
                   "| cosine | " + " | ".join(f"{c:.3f}" for c in jacobian["cosine"]) + " |",
                   "| norm ratio | " + " | ".join(f"{c:.3f}" for c in jacobian["norm_ratio"]) + " |"]
@@ -540,11 +543,13 @@ def run(args: argparse.Namespace) -> tuple[list[dict], list[dict], dict | None, 
                              f"seeds (t {_pct(row['noise']['t'])}, rot {_pct(row['noise']['w'])})")
     if not args.no_jacobian and "iss" in args.models.split(","):
         size = args.pose_size
-        res = jacobian_columns("iss", size=size, level=1, spp=8)
+        # half a pixel (a one-pixel FD is a secant across the ISS's struts) and the seeds its noise needs
+        res = jacobian_columns("iss", size=size, level=1, spp=8, step_px=JACOBIAN_STEP_PX, render_seeds=JACOBIAN_SEEDS)
         if res is None:
             notes.append("ISS Jacobian check skipped: the ISS model is absent")
         else:
-            jacobian = {**res, "settings": {"size": size, "level": 1, "spp": 8, "seed": 0}}
+            jacobian = {**res, "settings": {"size": size, "level": 1, "spp": 8, "seed": 0,
+                                            "step_px": JACOBIAN_STEP_PX, "render_seeds": JACOBIAN_SEEDS}}
             print(json.dumps(jacobian), flush=True)
     return rows, forward, jacobian, notes
 
