@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -102,7 +103,7 @@ def run(args: argparse.Namespace) -> dict:
             tex = scene.objects[0].material.albedo
             errs.append(float((tex[1:15, 1:15] - checker[1:15, 1:15]).pow(2).mean().sqrt()))
         final["control_variate" if cv_on else "plain_2spp"] = errs
-    return {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {platform.processor()}",
+    return {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "torch": torch.__version__, "iterations": args.iterations, "runs": args.runs, "spp": args.spp,
             "rows": rows, "seconds_per_estimate": {"control_variate": seconds_cv, "plain_2spp": seconds_plain},
             "fit_texture_rmse": final}
