@@ -10,6 +10,7 @@ that check out.
 
 from __future__ import annotations
 
+import importlib
 import math
 
 import pytest
@@ -455,6 +456,22 @@ def test_a_face_seen_exactly_edge_on():
     gave x -56 against FD +4.1. The loss curves within a tenth of a pixel here: FD over 0.02 / 0.01 / 0.005 /
     0.0025 m gives 7.9 / 4.8 / 4.1 / 2.0 (+- 2), so the check's step is 0.005."""
     _check(_box_before_a_sphere(0.3), "objects.0.pose.translation", spp=64, seeds=6, step=0.005)
+
+
+def test_fold_weights_of_a_box_with_a_face_in_the_viewers_plane():
+    """Seen from a point in the plane x = 0 of the box's left face: that face's four edges count 1/2 (each a
+    silhouette for the viewer moved one way), its diagonal 0 (two faces in the plane, on opposite sides of it),
+    and a silhouette of two faces off the plane 1."""
+    edges_mod = importlib.import_module("invrender.render.edges")
+    mesh = box(0.6, (0.3, 0.0, 0.0))
+    E, adj = mesh.edges()
+    V = mesh.vertices.double()
+    w = edges_mod.fold_weights(V, mesh.faces, E, adj, torch.tensor([0.0, 0.1, 3.0], dtype=torch.float64), None)
+    P0, P1 = V[E[:, 0]], V[E[:, 1]]
+    in_plane = (P0[:, 0].abs() < 1e-9) & (P1[:, 0].abs() < 1e-9)
+    diagonal = in_plane & ((P0 - P1).abs() > 1e-9).sum(-1).eq(2)
+    assert set(w[in_plane & ~diagonal].tolist()) == {0.5} and set(w[diagonal].tolist()) == {0.0}
+    assert 1.0 in set(w[~in_plane].tolist())  # the silhouette edges of the far side
 
 
 def test_a_sun_along_the_side_faces_of_a_box():
