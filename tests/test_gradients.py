@@ -486,6 +486,18 @@ def test_a_sun_along_the_side_faces_of_a_box():
     _check(scene, "objects.0.pose.translation", seeds=6, step=0.02)
 
 
+def test_a_point_light_in_the_plane_of_a_face():
+    """A point light level with a box's top face: moving the box down lights the face at grazing incidence, up
+    leaves it dark, so cos(theta_i) has a kink there. The derivative is half the lit side's (vecmath.positive_part)
+    and the lit side's shadow rays, which run along the face and met its far edge, leave from half ray_eps above
+    it (direct.visible): AD z -136 against FD -137 +- 4 over 1 cm; before, z -101, the dark side's alone (the
+    lit side's, 1 mm lower, -171)."""
+    scene = ir.Scene([ir.Object(box(0.6), ir.Diffuse(0.5), ir.Pose(translation=torch.tensor([0.1, 0.2, 0.5]))),
+                      ir.Object(backdrop((6.0, 6.0)), ir.Diffuse(0.8))], [ir.PointLight((-1.5, 0.2, 0.8), 20.0)],
+                     ir.Camera.look_at((2.0, -3.0, 4.0), (0, 0, 0.3), (0, 0, 1), 35.0, 48, 48))
+    _check(scene, "objects.0.pose.translation", spp=64, seeds=8, step=0.01)
+
+
 def test_shadow_side_where_the_light_grazes_the_receiver():
     """A sheet leaning towards a sun that grazes the floor (8.5 degrees): the shadow of its top edge falls behind
     the camera. Which side of the lower edge's shadow is lit is read from the sheet's face cast onto the floor

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import torch
 
+EDGE_ON = 1e-6  # |sin| of the angle under which a face counts as seen edge-on (from a viewer or a light)
+
 
 def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """a . b over the last dimension (size 3) -> [...]."""
@@ -40,3 +42,11 @@ def triangle_normal(tri: torch.Tensor) -> torch.Tensor:
     product of a sliver's nearly parallel edges keeps few digits of its direction."""
     t = tri.double()
     return torch.linalg.cross(t[..., 1, :] - t[..., 0, :], t[..., 2, :] - t[..., 0, :])
+
+
+def positive_part(x: torch.Tensor, band: float = EDGE_ON) -> torch.Tensor:
+    """max(x, 0) whose derivative is 1/2 where |x| <= band: at a kink that float rounding puts on either side
+    (cos(theta_i) of a face exactly edge-on to a light), the mean of the two one-sided derivatives, which central
+    differences measure; 1 above the band, 0 below."""
+    slope = torch.where(x > band, 1.0, torch.where(x < -band, 0.0, 0.5)).to(x.dtype).detach()
+    return x.clamp_min(0).detach() + slope * (x - x.detach())

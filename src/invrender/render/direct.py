@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from ..vecmath import dot, normalize
+from ..vecmath import EDGE_ON, dot, normalize
 from .interaction import Surface, surface
 from .sampling import frame, square_to_cosine_hemisphere, uniform
 from .world import World, occluded
@@ -55,16 +55,21 @@ def area_ray(world: World, l_idx: int, S: Surface, u0: torch.Tensor, u1: torch.T
 
 def visible(world: World, b: torch.Tensor, S: Surface, wi: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
     """V(x, wi) [N] bool for shadow rays leaving x itself, past the faces whose plane passes through x
-    (world.occluded's `from_surface`); False without a ray where wi lies below the shading horizon (n_s . wi < 0),
-    where f cos+ is 0 whatever V is."""
+    (world.occluded's `from_surface`); False without a ray where wi lies below the shading horizon (n_s . wi <
+    -EDGE_ON), where f cos+ is 0 whatever V is. A light in x's plane (|n_g . wi| <= EDGE_ON: a kink, where the
+    derivative is half the lit side's, Diffuse.eval) is seen as on the lit side: the ray leaves half ray_eps
+    above the plane, on the shading normal's side, and passes over the face's far edge."""
     with torch.no_grad():
-        origin = S.x.detach()
+        ng, ns, w = S.ng.detach(), S.ns.detach(), wi.detach()
+        in_plane = dot(ng, w).abs() <= EDGE_ON
+        up = torch.where(dot(ng, ns) >= 0, 0.5, -0.5) * world.ray_eps * in_plane
+        origin = S.x.detach() + up[:, None] * ng
         s_max = torch.where(torch.isfinite(dist), dist.detach() - 2 * world.ray_eps, torch.full_like(dist, 1e30))
-        above = dot(S.ns.detach(), wi.detach()) >= 0
+        above = dot(ns, w) >= -EDGE_ON
         if bool(above.all()):
-            return ~occluded(world, b, origin, wi.detach(), s_max, from_surface=True)
+            return ~occluded(world, b, origin, w, s_max, from_surface=True)
         v = torch.zeros_like(above)
-        v[above] = ~occluded(world, b[above], origin[above], wi.detach()[above], s_max[above], from_surface=True)
+        v[above] = ~occluded(world, b[above], origin[above], w[above], s_max[above], from_surface=True)
         return v
 
 

@@ -10,13 +10,12 @@ from dataclasses import dataclass
 
 import torch
 
-from ..vecmath import dot, normalize
+from ..vecmath import EDGE_ON, dot, normalize
 from .sampling import uniform
 from .world import World, project, trace
 
 DEPTH_TOL = 2e-6  # relative depth within which a surface is at an edge point, neither in front of it nor behind
 EDGE_DENSITY = 8.0  # default edge samples per pixel of candidate curve in the image (complex CAD meshes)
-EDGE_ON = 1e-6  # |sin| of the angle between a face and the plane through its edge and the viewer: seen edge-on
 
 
 def stratified_pick(lengths: torch.Tensor, M: int, seed: int, counter: torch.Tensor

@@ -28,7 +28,7 @@ from ..accel.embree import EmbreeAccel, call_packet, new_packet, occlusion_args
 from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
-from ..vecmath import normalize
+from ..vecmath import EDGE_ON, normalize
 from .world import World
 
 DIFFUSE, MICROFACET = 0, 1
@@ -122,15 +122,15 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
     nl = kinds.shape[0]
     per_view = n_g.shape[0] > 1
     packet, _, valid = new_packet()
-    X, Wo, G, Ns, Lacc = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
-                          np.zeros((3, 16)))
+    X, Wo, G, Ns, Lacc, Org = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
+                               np.zeros((3, 16)), np.zeros((3, 16)))
     Wi, Li = np.zeros((nl, 3, 16)), np.zeros((nl, 3, 16))
     s_max, lit = np.zeros((nl, 16)), np.zeros((nl, 16))
     back, views, hit = np.zeros(16, np.bool_), np.zeros(16, np.int64), np.zeros(16, np.bool_)
     # what the helper takes per packet, as borrowed views (no reference counting per call), and the buffers'
     # addresses for the queries, taken once
     handles_b, A_b, t_b, views_b = borrowed(handles), borrowed(A), borrowed(t), borrowed(views)
-    X_b, Wi_b, s_max_b = borrowed(X), borrowed(Wi), borrowed(s_max)
+    Org_b, Wi_b, s_max_b = borrowed(Org), borrowed(Wi), borrowed(s_max)
     packet_b, valid_b, hit_b = borrowed(packet), borrowed(valid), borrowed(hit)
     packet_at, valid_at, args_at = packet.ctypes.data, valid.ctypes.data, np.int64(args.ctypes.data)
     for start in range(0, idx.shape[0], 16):
@@ -174,11 +174,19 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
                     for c in range(3):
                         Wi[lt, c, lane], Li[lt, c, lane] = lvec[lt, c], lpow[lt, c]
                     s_max[lt, lane] = 1e30
-            for lane in range(16):  # the shadow ray leaves x itself (the query passes x's own planes: `args`);
-                # below the shading horizon (n_s . w_i < 0) f cos+ is 0 whatever V: no ray, V = 0
+            for lane in range(16):  # the shadow ray leaves x itself (the query passes x's own planes: `args`),
+                # or, a light in x's plane, half eps above it on n_s's side (direct.visible); below the shading
+                # horizon (n_s . w_i < -EDGE_ON) f cos+ is 0 whatever V: no ray, V = 0
+                cos_g = G[0, lane] * Wi[lt, 0, lane] + G[1, lane] * Wi[lt, 1, lane] + G[2, lane] * Wi[lt, 2, lane]
+                up = 0.0
+                if abs(cos_g) <= EDGE_ON:
+                    same = G[0, lane] * Ns[0, lane] + G[1, lane] * Ns[1, lane] + G[2, lane] * Ns[2, lane] >= 0
+                    up = 0.5 * eps if same else -0.5 * eps
+                for c in range(3):
+                    Org[c, lane] = X[c, lane] + G[c, lane] * up
                 hit[lane] = (Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane]
-                             + Ns[2, lane] * Wi[lt, 2, lane]) < 0
-            _occlusion(query, handles_b, A_b, t_b, X_b, Wi_b[lt], s_max_b[lt], views_b, m, packet_b, packet_at,
+                             + Ns[2, lane] * Wi[lt, 2, lane]) < -EDGE_ON
+            _occlusion(query, handles_b, A_b, t_b, Org_b, Wi_b[lt], s_max_b[lt], views_b, m, packet_b, packet_at,
                        valid_b, valid_at, args_at, hit_b)
             for lane in range(m):
                 lit[lt, lane] = 0.0 if hit[lane] else 1.0

@@ -21,7 +21,7 @@ from ..accel.embree import INVALID_ID, EmbreeAccel, call_packet, new_packet, occ
 from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import F0_PER_SPECULAR, Diffuse, Microfacet
-from ..vecmath import normalize
+from ..vecmath import EDGE_ON, normalize
 from .bsdf import SPECULAR_SHARE
 from .fused import _f_cos
 from .path import DIM_PATH, RR_MAX_SURVIVAL, PathSettings
@@ -348,7 +348,7 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
     packet_b, valid_b = borrowed(packet), borrowed(valid)  # for the query helper; indexed here: the owners, so
     # that they live to the end (a borrowed view keeps nothing alive, and the queries write into the buffer)
     O, D, beta, acc = np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16))
-    X, G, Ns, Wi = np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16))
+    X, G, Ns, Wi, Org = np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16))
     tfar, p_prev, Lw = np.zeros(16), np.zeros(16), np.zeros((3, 16))
     alive, front, cast = np.zeros(16, np.bool_), np.zeros(16, np.bool_), np.zeros(16, np.bool_)
     obj_of, light_p = np.zeros(16, np.int64), np.zeros(16)
@@ -471,11 +471,17 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                         Lw[0, k], Lw[1, k], Lw[2, k] = e0, e1, e2
                         light_p[k] = p
                         tfar[k] = 1e30
-                    if not front[k] or Ns[0, k] * Wi[0, k] + Ns[1, k] * Wi[1, k] + Ns[2, k] * Wi[2, k] < 0:
+                    if not front[k] or Ns[0, k] * Wi[0, k] + Ns[1, k] * Wi[1, k] + Ns[2, k] * Wi[2, k] < -EDGE_ON:
                         continue  # below the shading horizon (or the dark side of a one-sided face): f = 0
-                    cast[k] = True  # from x itself, past x's own planes (`args`)
-                if _query(occluded, shading_handle, packet_b, packet_at, valid_b, valid_at, args_at, X, Wi, tfar, cast,
-                          m):
+                    cast[k] = True  # from x itself, past x's own planes (`args`); a light in x's plane: from
+                    up = 0.0  # half eps above it, on n_s's side (direct.visible)
+                    if abs(G[0, k] * Wi[0, k] + G[1, k] * Wi[1, k] + G[2, k] * Wi[2, k]) <= EDGE_ON:
+                        same = G[0, k] * Ns[0, k] + G[1, k] * Ns[1, k] + G[2, k] * Ns[2, k] >= 0
+                        up = 0.5 * eps if same else -0.5 * eps
+                    for c in range(3):
+                        Org[c, k] = X[c, k] + G[c, k] * up
+                if _query(occluded, shading_handle, packet_b, packet_at, valid_b, valid_at, args_at, Org, Wi, tfar,
+                          cast, m):
                     for k in range(m):
                         if cast[k] and packet[128 + k] >= 0:  # not occluded
                             j = obj_of[k]

@@ -10,7 +10,7 @@ import math
 
 import torch
 
-from ..vecmath import dot, normalize
+from ..vecmath import dot, normalize, positive_part
 from .checks import TensorLike, as_channel, as_rgb
 
 F0_PER_SPECULAR = 0.08  # dielectric F0 = 0.08 specular
@@ -74,7 +74,7 @@ class Diffuse:
         """f(wi, wo) cos(theta_i) for unit shading normal n_s [N, 3], light direction wi, view direction wo
         (both pointing away from the surface) -> [N, 3]. params: tensors replacing parameters() (the renderer's
         replay passes fresh leaves)."""
-        cos_i = dot(n_s, wi)[:, None].clamp_min(0)
+        cos_i = positive_part(dot(n_s, wi)[:, None])  # a face edge-on to the light: half the slope
         return self.albedo_at(uv, n_s.shape[0], params) * (cos_i / math.pi)
 
 
