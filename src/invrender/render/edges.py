@@ -75,8 +75,17 @@ def facing(V: torch.Tensor, faces: torch.Tensor, eye: torch.Tensor | None, direc
     return n, dot(n, view) > 0
 
 
+def edge_frame(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor
+               ) -> tuple[torch.Tensor, ...]:
+    """What `fold_weights` needs of the geometry, whatever the viewer: the edges' end points P0, P1 [E, 3] and
+    their first two faces' third vertices less P0, r0, r1 [E, 3]."""
+    P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
+    return (P0, P1, *(third_vertex(V[faces[adj[:, c].clamp_min(0)]], P0, P1) - P0 for c in range(2)))
+
+
 def fold_weights(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor,
-                 eye: torch.Tensor | None, direction: torch.Tensor | None) -> torch.Tensor:
+                 eye: torch.Tensor | None, direction: torch.Tensor | None,
+                 frame: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
     """[E] float: how much each edge counts as a fold of its first two faces adj[:, :2] seen from `eye` (or along
     `direction`). 1 where both faces lie on the same side of the plane through the edge and the viewer (the
     surface folds back there: a silhouette), 0 where they lie on opposite sides. Unlike a comparison of which
@@ -85,15 +94,21 @@ def fold_weights(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj:
     A face within EDGE_ON of that plane is seen edge-on and lies on neither side: the image has a kink there, the
     edge a silhouette for the viewer moved one way and not the other, so it counts 1/2, the mean of the two
     one-sided derivatives (what central differences measure). Two faces both seen edge-on fold (1) where they
-    lie on one side of the edge within the plane and are flat (0) where they lie on opposite sides."""
-    P0, P1 = V[edges[:, 0]], V[edges[:, 1]]
-    r = [third_vertex(V[faces[adj[:, c].clamp_min(0)]], P0, P1) - P0 for c in range(2)]
-    side, on = zip(*(view_side(P0, P1, P0 + r_c, eye, direction) for r_c in r))
-    e = normalize(P1 - P0)
-    across = [r_c - dot(r_c, e)[:, None] * e for r_c in r]  # the third vertices off the edge's line
-    both = (dot(across[0], across[1]) > 0).to(V.dtype)
-    strict = (side[0] * side[1] > 0).to(V.dtype)
-    return torch.where(on[0] & on[1], both, torch.where(on[0] | on[1], torch.full_like(strict, 0.5), strict))
+    lie on one side of the edge within the plane and are flat (0) where they lie on opposite sides. `frame`:
+    edge_frame(V, faces, edges, adj), when known."""
+    P0, P1, *r = edge_frame(V, faces, edges, adj) if frame is None else frame
+    m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
+    band = EDGE_ON * EDGE_ON * dot(m, m)
+    side = [dot(m, r_c) for r_c in r]
+    on = [s_c * s_c <= band * dot(r_c, r_c) for s_c, r_c in zip(side, r)]  # view_side's test
+    w = (side[0] * side[1] > 0).to(V.dtype)
+    w = torch.where(on[0] ^ on[1], torch.full_like(w, 0.5), w)
+    both = (on[0] & on[1]).nonzero()[:, 0]
+    if both.numel():  # two faces in the plane: folded onto one side of the edge (1) or flat (0)
+        e = normalize(P1[both] - P0[both])
+        across = [r_c[both] - dot(r_c[both], e)[:, None] * e for r_c in r]
+        w[both] = (dot(across[0], across[1]) > 0).to(V.dtype)
+    return w
 
 
 def view_side(P0: torch.Tensor, P1: torch.Tensor, p: torch.Tensor, eye: torch.Tensor | None,
@@ -104,7 +119,7 @@ def view_side(P0: torch.Tensor, P1: torch.Tensor, p: torch.Tensor, eye: torch.Te
     m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
     r = p - P0
     side = dot(m, r)
-    return side, side.abs() <= EDGE_ON * m.norm(dim=-1) * r.norm(dim=-1)
+    return side, side * side <= EDGE_ON * EDGE_ON * dot(m, m) * dot(r, r)
 
 
 def edge_on_faces(tri: torch.Tensor, F: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor, eye: torch.Tensor | None,
@@ -126,10 +141,10 @@ def edge_on_faces(tri: torch.Tensor, F: torch.Tensor, P0: torch.Tensor, P1: torc
 
 
 def folds(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj: torch.Tensor, eye: torch.Tensor | None,
-          direction: torch.Tensor | None) -> torch.Tensor:
+          direction: torch.Tensor | None, frame: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
     """bool [E]: the edge is a fold seen from `eye` (or along `direction`) for the viewer moved at least one way
     (`fold_weights` > 0)."""
-    return fold_weights(V, faces, edges, adj, eye, direction) > 0
+    return fold_weights(V, faces, edges, adj, eye, direction, frame) > 0
 
 
 def third_vertex(tri: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor) -> torch.Tensor:
@@ -153,7 +168,11 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
     with torch.no_grad():
         V = view_vertices(world, j, b).detach()
         f0, f1 = adj[:, 0], adj[:, 1]
-        w = torch.where(f1 < 0, torch.ones((), dtype=V.dtype), fold_weights(V, ow.faces, edges, adj, eye, direction))
+        if ("edge frame", j, b) not in world.memo:  # shared by the camera's and each light's candidates
+            world.memo["edge frame", j, b] = edge_frame(V, ow.faces, edges, adj)
+        frame = world.memo["edge frame", j, b]
+        w = torch.where(f1 < 0, torch.ones((), dtype=V.dtype),
+                        fold_weights(V, ow.faces, edges, adj, eye, direction, frame))
         if adj.shape[1] > 2:
             w = torch.where(adj[:, 2] >= 0, torch.ones((), dtype=V.dtype), w)
         keep = w > 0
@@ -166,9 +185,9 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
             keep |= mesh.seams()
             for kind, params, _ in world.lights:
                 if kind == "point":
-                    keep |= folds(V, ow.faces, edges, adj, params["position"].detach(), None)
+                    keep |= folds(V, ow.faces, edges, adj, params["position"].detach(), None, frame)
                 elif kind == "directional":
-                    keep |= folds(V, ow.faces, edges, adj, None, params["direction"].detach())
+                    keep |= folds(V, ow.faces, edges, adj, None, params["direction"].detach(), frame)
     return edges[keep], adj[keep], torch.where(w[keep] > 0, w[keep], torch.ones((), dtype=V.dtype))
 
 

@@ -35,6 +35,19 @@ def available(world: World) -> bool:
     return njit is not None and world.objects[0].vertices.device.type == "cpu"
 
 
+FACES_PER_SAMPLE = 0.15  # the binning pays below this many faces per camera sample, tracing the BVH above
+
+
+def pays(world: World, spp: int) -> bool:
+    """Whether binning the triangles finds the camera rays' hits faster than tracing them through the objects'
+    BVHs: the binning sets up every triangle once per render (about 5e-7 s each on a 2-core VM), a BVH ray costs
+    about 1e-7 s more per sample than a binned one, so binning wins while faces <= FACES_PER_SAMPLE samples
+    (measured on a smooth icosphere of 20k to 1.3M faces at 256 and 1024 px, 4 and 16 spp:
+    benchmarks/bench_scale.py)."""
+    faces = sum(ow.faces.shape[0] for ow in world.objects)
+    return faces <= FACES_PER_SAMPLE * world.B * world.H * world.W * spp
+
+
 def camera_samples(world: World, seed: int, i0: int, i1: int, spp: int, ids: bool = True
                    ) -> tuple[torch.Tensor | None, ...]:
     """RenderJob.samples and world.camera_rays of the chunk i0 .. i1 - 1 in one compiled loop over the cores: the
@@ -114,17 +127,21 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
     HW = world.H * world.W
     views = range(i0 // (HW * spp), (i0 + N - 1) // (HW * spp) + 1)
-    # every object's world-space vertices in every view of the chunk, faces renumbered into them
-    Vw = np.concatenate([np.broadcast_to(ow.world_vertices.detach().double().numpy(),
-                                         (world.B, *ow.world_vertices.shape[1:]))[views.start:views.stop]
-                         for ow in world.objects], axis=1)
-    first = np.cumsum([0] + [ow.world_vertices.shape[1] for ow in world.objects])
-    faces = np.concatenate([ow.faces.numpy() + first[j] for j, ow in enumerate(world.objects)])
-    owner = np.concatenate([np.full(ow.faces.shape[0], j, np.int64) for j, ow in enumerate(world.objects)])
-    local = np.concatenate([np.arange(ow.faces.shape[0]) for ow in world.objects])
-    tri, box, tri_view, tri_face = _setup(Vw, faces, views.start, C, R_c, t_c, K, world.H, world.W)
     bands = -(-world.H // BAND)
-    start, rows = _bin(box, tri_view - views.start, len(views), bands, np.argsort(tri[:, 19]))
+    key = ("raster", views.start, views.stop)
+    if key not in world.memo:  # the triangles' setup and bins, once per render for every chunk of these views
+        # every object's world-space vertices in every view of the chunk, faces renumbered into them
+        Vw = np.concatenate([np.broadcast_to(ow.world_vertices.detach().double().numpy(),
+                                             (world.B, *ow.world_vertices.shape[1:]))[views.start:views.stop]
+                             for ow in world.objects], axis=1)
+        first = np.cumsum([0] + [ow.world_vertices.shape[1] for ow in world.objects])
+        faces = np.concatenate([ow.faces.numpy() + first[j] for j, ow in enumerate(world.objects)])
+        owner = np.concatenate([np.full(ow.faces.shape[0], j, np.int64) for j, ow in enumerate(world.objects)])
+        local = np.concatenate([np.arange(ow.faces.shape[0]) for ow in world.objects])
+        tri, box, tri_view, tri_face = _setup(Vw, faces, views.start, C, R_c, t_c, K, world.H, world.W)
+        start, rows = _bin(box, tri_view - views.start, len(views), bands, np.argsort(tri[:, 19]))
+        world.memo[key] = (tri, box, tri_face, start, rows, owner, local)
+    tri, box, tri_face, start, rows, owner, local = world.memo[key]
     dn = as_f32(d)
     map_rows(lambda r: _test_bands(tri, box, tri_face, start, rows, owner, local, views.start, bands, world.H,
                                    world.W, spp, i0 + r.start, dn[r], s[r], obj[r], prim[r], b12[r]), N)

@@ -141,7 +141,7 @@ class RenderJob:
                 return path_fused.trace_paths_fused(world, o, d, i, self.seed, self.path), record, {}
             return trace_paths(world, b, o, d, i, self.seed, self.path)
         hits = None
-        if cached is None and first is not None and raster.available(world):
+        if cached is None and first is not None and raster.available(world) and raster.pays(world, self.spp):
             hits = raster.primary_hits(world, first, self.spp, d)
         return self.radiance_from(world, i, b, o, d, self.seed, cached, surfaces=bool(self.aovs), hits=hits)
 
