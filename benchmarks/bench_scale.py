@@ -6,7 +6,8 @@ point light (models.scenes.sphere_on_backdrop), 16 spp, at 256 and 1024 px. Per 
 forward + backward of a translation gradient with visibility terms (Mitsuba's `direct_projective`). The first
 render of the largest mesh in a fresh process (mesh built, scene loaded, acceleration structure, compiled loops;
 numba's on-disk cache warm, as after an install's first run) and that process's peak memory are measured in
-subprocesses. Writes benchmarks/results/bench_scale.json, .md and a log-log plot bench_scale.png.
+subprocesses: invrender's with its mesh cache (scene/mesh_cache.py) empty, then filled by that first process.
+Writes benchmarks/results/bench_scale.json, .md and a log-log plot bench_scale.png.
 
     .venv/bin/python benchmarks/bench_scale.py [--subdivisions 5,6,7,8] [--sizes 256,1024] [--repeats 3]
 """
@@ -21,6 +22,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from bench_direct import _paired_times, invrender_runner, mitsuba_runner
@@ -44,10 +46,12 @@ print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxr
 """
 
 
-def first_render(who: str, sub: int, size: int, spp: int) -> dict:
-    """Seconds from a fresh interpreter's first import to the first image, and its peak RSS (MiB)."""
+def first_render(who: str, sub: int, size: int, spp: int, cache: str) -> dict:
+    """Seconds from a fresh interpreter's first import to the first image, and its peak RSS (MiB); `cache`: its
+    INVRENDER_CACHE folder."""
     code = FIRST_RENDER.format(who=who, sub=sub, size=size, spp=spp)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT,
+                         env={**os.environ, "INVRENDER_CACHE": cache})
     seconds, rss = out.stdout.split()[-2:]
     return {"seconds": float(seconds), "peak_rss_mib": float(rss)}
 
@@ -100,7 +104,10 @@ def main() -> None:
         for sub in subs:
             rows.append(row(sub, size, args.spp, args.repeats, backward=size <= 256))
             print(json.dumps(rows[-1]), flush=True)
-    first = {who: first_render(who, max(subs), 256, args.spp) for who in ("invrender", "mitsuba")}
+    with tempfile.TemporaryDirectory() as cache:
+        first = {"invrender_cold": first_render("invrender", max(subs), 256, args.spp, cache),
+                 "invrender": first_render("invrender", max(subs), 256, args.spp, cache),
+                 "mitsuba": first_render("mitsuba", max(subs), 256, args.spp, cache)}
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
     date = datetime.date.today().isoformat()
     lines = [f"# Forward time against faces ({date})", "",
@@ -114,9 +121,10 @@ def main() -> None:
         lines.append(f"| {r['faces']:,} | {r['size']} | {r['forward_s']['invrender']:.3f} s | "
                      f"{r['forward_s']['mitsuba']:.3f} s | {r['forward_ratio']:.2f}x | {fb} |")
     lines += ["", f"First render of the {rows[-1]['faces']:,}-face mesh at 256 px in a fresh process (import, mesh, "
-              f"scene, acceleration structure, image): invrender {first['invrender']['seconds']:.2f} s (peak "
-              f"{first['invrender']['peak_rss_mib']:.0f} MiB), Mitsuba {first['mitsuba']['seconds']:.2f} s (peak "
-              f"{first['mitsuba']['peak_rss_mib']:.0f} MiB): "
+              f"scene, acceleration structure, image): invrender {first['invrender']['seconds']:.2f} s with its "
+              f"mesh cache filled by an earlier process ({first['invrender_cold']['seconds']:.2f} s with it empty; "
+              f"peak {first['invrender']['peak_rss_mib']:.0f} MiB), Mitsuba {first['mitsuba']['seconds']:.2f} s "
+              f"(peak {first['mitsuba']['peak_rss_mib']:.0f} MiB): "
               f"{first['invrender']['seconds'] / first['mitsuba']['seconds']:.2f}x.", ""]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -11,3 +11,12 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _mesh_cache_in_a_temporary_folder(tmp_path_factory):
+    """The on-disk mesh cache (scene/mesh_cache.py) of the test run lives in a folder of its own, not the user's."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("INVRENDER_CACHE", str(tmp_path_factory.mktemp("invrender-cache")))
+    yield
+    mp.undo()

@@ -287,6 +287,11 @@ def write_checkpoint(path: str | Path, state: dict) -> Path:
     return atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
+def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Write named arrays as one uncompressed .npz (no pickled objects), atomically."""
+    return atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
+
+
 def write_ply(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor) -> Path:
     """Write a triangle mesh (vertices [V, 3], faces [F, 3]) as binary PLY, atomically."""
     import trimesh

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from ..scene.mesh import unique_rows
+
 
 def subdivide(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Midpoint subdivision: vertices [V, 3], faces [F, 3] -> vertices [V + E, 3], faces [4F, 3] (E the edges;
@@ -20,7 +22,7 @@ def subdivide(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor
         raise ValueError(f"faces: expected a non-empty integer tensor [F, 3], got {list(faces.shape)}")
     F = faces.long()
     e = torch.cat([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])                 # [3F, 2]: edges ab, bc, ca
-    edges, inverse = torch.unique(e.sort(dim=1).values, dim=0, return_inverse=True)
+    edges, inverse, _ = unique_rows(e.sort(dim=1).values)
     midpoints = 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]])
     m = inverse.reshape(3, -1).T + vertices.shape[0]                             # [F, 3]: m_ab, m_bc, m_ca
     a, b, c = F.T

@@ -30,13 +30,16 @@ gradients is rendered as given (see `needs_cleaning`).
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from .mesh import WELD_TOL, Mesh
+from . import mesh_cache
+from .mesh import WELD_TOL, Mesh, unique_rows
 
 CONTACT_TOL = 1e-5  # closed parts this close (times the model size) touch: each is inflated by it before the union
 
@@ -82,7 +85,7 @@ def face_parts(welded_faces: torch.Tensor) -> torch.Tensor:
     F = welded_faces.shape[0]
     e = torch.cat([welded_faces[:, [0, 1]], welded_faces[:, [1, 2]], welded_faces[:, [2, 0]]]).sort(1).values
     face_of = torch.arange(F).repeat(3)
-    _, edge_id = torch.unique(e, dim=0, return_inverse=True)
+    _, edge_id, _ = unique_rows(e)
     # faces and edges as the two node sets of one graph: a face's part is its connected component
     n = F + int(edge_id.max()) + 1
     g = coo_matrix((np.ones(3 * F), (face_of.numpy(), (F + edge_id).numpy())), shape=(n, n))
@@ -97,8 +100,8 @@ def closed_parts(welded_faces: torch.Tensor, part: torch.Tensor) -> tuple[torch.
     directed = torch.cat([welded_faces[:, [0, 1]], welded_faces[:, [1, 2]], welded_faces[:, [2, 0]]])
     face_part = part.repeat(3)
     undirected = directed.sort(1).values
-    _, uid, ucount = torch.unique(undirected, dim=0, return_inverse=True, return_counts=True)
-    _, did, dcount = torch.unique(directed, dim=0, return_inverse=True, return_counts=True)
+    _, uid, ucount = unique_rows(undirected)
+    _, did, dcount = unique_rows(directed)
     open_edge = ucount[uid] != 2
     twisted = dcount[did] != 1
     closed = torch.ones(P, dtype=torch.bool).index_put((face_part[open_edge],), torch.tensor(False))
@@ -132,7 +135,7 @@ def retriangulated_faces(mesh: Mesh, cos_tol: float = 1e-4) -> torch.Tensor:
     out = torch.zeros(mesh.num_faces, dtype=torch.bool)
     if quads.shape[0] < 2:
         return out
-    _, key, count = torch.unique(quads, dim=0, return_inverse=True, return_counts=True)
+    _, key, count = unique_rows(quads)
     first = torch.full((count.shape[0],), quads.shape[0], dtype=torch.int64).scatter_reduce(
         0, key, torch.arange(quads.shape[0]), reduce="amin")
     faces_of = torch.stack([f0, f1], 1)
@@ -244,8 +247,33 @@ def clean_mesh(mesh: Mesh) -> CleanedMesh:
     cached = getattr(mesh, "_cleaned", None)
     if cached is not None and cached[0] == key:
         return cached[1]
-    out = _clean(mesh)
+    out = _clean_on_disk(mesh) if mesh.num_faces >= mesh_cache.MIN_FACES else _clean(mesh)
     mesh._cleaned = (key, out)
+    return out
+
+
+def _clean_on_disk(mesh: Mesh) -> CleanedMesh:
+    """`_clean`, through the on-disk cache (scene/mesh_cache.py): keyed by the mesh's arrays and this code."""
+    code = [Path(__file__), Path(__file__).with_name("mesh.py")]
+    key = mesh_cache.content_key("clean", [mesh.vertices, mesh.faces, mesh.uv, mesh.normals,
+                                           torch.tensor([mesh.shading == "smooth"])], code)
+    fields = [f.name for f in dataclasses.fields(CleaningReport)]
+    stored = mesh_cache.load("clean", key)
+    if stored is not None and {"report", "unchanged"} <= set(stored):
+        report = CleaningReport(**dict(zip(fields, (int(v) for v in stored["report"]))))
+        if bool(stored["unchanged"]):
+            return CleanedMesh(mesh, report)
+        if {"vertices", "faces"} <= set(stored):
+            optional = {k: torch.from_numpy(stored[k]) if k in stored else None for k in ("uv", "normals")}
+            return CleanedMesh(Mesh(torch.from_numpy(stored["vertices"]), torch.from_numpy(stored["faces"]),
+                                    optional["uv"], optional["normals"], shading=mesh.shading), report)
+    out = _clean(mesh)
+    arrays = {"report": np.array([getattr(out.report, f) for f in fields], np.int64),
+              "unchanged": np.array(out.mesh is mesh)}
+    if out.mesh is not mesh:
+        arrays.update(vertices=out.mesh.vertices.numpy(), faces=out.mesh.faces.numpy())
+        arrays.update({k: getattr(out.mesh, k).numpy() for k in ("uv", "normals") if getattr(out.mesh, k) is not None})
+    mesh_cache.store("clean", key, arrays)
     return out
 
 

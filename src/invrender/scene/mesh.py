@@ -112,7 +112,7 @@ class Mesh:
             F, V = self.faces.shape[0], int(self.vertices.shape[0])
             same_position = _weld_groups(self.vertices.detach(), WELD_TOL)
             faces_w = _first_of_group(same_position)[self.faces]                  # welded vertex indices
-            same_face = _row_ids(faces_w.sort(1).values, V)
+            same_face = unique_rows(faces_w.sort(1).values)[1]
             first_copy = _first_of_group(same_face)
             collapsed = (faces_w[:, 0] == faces_w[:, 1]) | (faces_w[:, 1] == faces_w[:, 2]) | (
                 faces_w[:, 2] == faces_w[:, 0])                                 # two corners at one point
@@ -279,11 +279,23 @@ def _part(m, T: np.ndarray) -> dict:
             "normals": normals}
 
 
-def _row_ids(rows: torch.Tensor, base: int) -> torch.Tensor:
-    """int64 [N]: equal rows of rows [N, 3] (entries in [0, base)) get equal ids, in the order of
-    torch.unique(rows, dim=0, return_inverse=True), by a 1-D unique of the code (a base + b) base + c (unique
-    over rows compares them one pair at a time in a Python-speed loop: 90 ms for 20k faces)."""
-    if base ** 3 >= 2 ** 63:
-        return torch.unique(rows, dim=0, return_inverse=True)[1]
-    code = (rows[:, 0] * base + rows[:, 1]) * base + rows[:, 2]
-    return torch.unique(code, return_inverse=True)[1]
+def unique_rows(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """torch.unique(rows, dim=0, return_inverse=True, return_counts=True) for non-negative integer rows [N, K],
+    in the same (lexicographic) order, by a 1-D unique of one code per row, sum_k rows[:, k] base^(K-1-k) with
+    base = max + 1 (unique over rows compares them in a slow path: 15 s of a 1.3M-face mesh's cleaning). Where
+    that code would not fit in 62 bits, the first two columns are replaced by their pairs' ids (in the same
+    order) first. -> (unique rows [U, K], inverse [N], counts [U])."""
+    base = int(rows.max()) + 1 if rows.shape[0] else 1
+    if rows.shape[0] == 0 or (rows.shape[1] <= 2 and base ** rows.shape[1] >= 2 ** 62):
+        return torch.unique(rows, dim=0, return_inverse=True, return_counts=True)
+    if base ** rows.shape[1] >= 2 ** 62:  # pair up the first two columns (ids below 2^31 always pair)
+        _, pair, _ = unique_rows(rows[:, :2])
+        _, inverse, counts = unique_rows(torch.cat([pair[:, None], rows[:, 2:]], 1))
+    else:
+        code = rows[:, 0].clone()
+        for k in range(1, rows.shape[1]):
+            code = code * base + rows[:, k]
+        _, inverse, counts = torch.unique(code, return_inverse=True, return_counts=True)
+    first = torch.full((counts.shape[0],), rows.shape[0], dtype=torch.int64).scatter_reduce(
+        0, inverse, torch.arange(rows.shape[0]), reduce="amin")
+    return rows[first], inverse, counts
