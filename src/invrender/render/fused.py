@@ -9,7 +9,7 @@ Covered: Diffuse and Microfacet materials with constant values, point and direct
 queries (the others, and textures, take the torch path). Per sample, with the query's hit (s, b1, b2) of
 triangle prim:
 
-    x = o + s d,  n_g = cof(R) (e1 x e2) / |.| (per face and pose, before the loop),
+    x = o + s d,  n_g = cof(R) (e1 x e2) / |.| (per hit, from the object frame's vertices),
     n_s = R sum_c b_c n_c / |.|  (smooth) or n_g, both flipped towards the ray (interaction.surface);
     per light: w_i, L_i, the shadow ray from x past x's own planes (direct.shadow_ray, direct.visible)
     against every object (world.occluded: the merged world-space BVH, or each object's own BVH with the ray
@@ -28,7 +28,7 @@ from ..accel.embree import EmbreeAccel, call_packet, new_packet, occlusion_args
 from ..jit import as_f32, borrowed, compiled, njit
 from ..parallel import map_rows
 from ..scene.material import Diffuse, Microfacet
-from ..vecmath import EDGE_ON, normalize
+from ..vecmath import EDGE_ON
 from .world import World
 
 DIFFUSE, MICROFACET = 0, 1
@@ -80,8 +80,11 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
     and `out` is returned."""
     ow = world.objects[j]
     smooth = ow.vertex_normals is not None
-    # R n_c of every vertex and pose [Bp, V, 3]: the interpolation commutes with the rotation
-    vn = as_f32(ow.vertex_normals @ ow.R.detach().transpose(-1, -2)) if smooth else np.zeros((1, 1, 3), np.float32)
+    # the object frame's vertices and normals, and per pose the maps to world normals, applied per hit in the loop:
+    # n_g = cof(R) (e1 x e2) (as ObjectWorld.face_normals), n_s = R sum_c b_c n_c (the sum commutes with R)
+    Vo = as_f32(ow.vertices)
+    vn = as_f32(ow.vertex_normals) if smooth else np.zeros((1, 3), np.float32)
+    cof, Rm = ow.cofactor.double().numpy(), ow.R.detach().double().numpy()
     kinds = np.array([POINT if kind == "point" else DIRECTIONAL for kind, _, _ in world.lights], np.int64)
     lvec = np.stack([as_f32(p["position"]) if kind == "point" else as_f32(-p["direction"] / p["direction"].norm())
                      for kind, p, _ in world.lights]).reshape(-1, 3)
@@ -105,22 +108,21 @@ def shade_fused(world: World, j: int, idx: torch.Tensor, b: torch.Tensor, o: tor
         (L, vis), rows = out, idx_n
     L_n, vis_n = L.numpy(), vis.numpy()
     faces = ow.faces.numpy()
-    n_g = as_f32(normalize(ow.object_face_normals @ ow.cofactor))  # [Bp, F, 3] world, as ObjectWorld.face_normals
-    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, n_g, vn, smooth,
+    map_rows(lambda r: _shade(idx_n[r], o_n, d_n, b_n, prim_n, s_n, b12_n, faces, Vo, cof, Rm, vn, smooth,
                               kinds, lvec, lpow, world.ray_eps, kind, base, rough, metal, spec, material.two_sided,
                               query, handles, A, t, occlusion_args(world.ray_eps), rows[r], L_n, vis_n), n)
     return L, vis
 
 
 @compiled
-def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow, eps, kind, base,
+def _shade(idx, o, d, b, prim, s, b12, faces, Vo, cof, Rm, vn, smooth, kinds, lvec, lpow, eps, kind, base,
            rough, metal, spec, two_sided, query, handles, A, t, args, rows, L, vis):  # pragma: no cover - compiled
     """The samples 16 at a time, as a structure of arrays over the 16 lanes: gathered (x, w_o, n_g, n_s), then
     every step a branch-free loop over the lanes that the compiler turns into vector instructions (normals
     flipped towards the ray; per light w_i, L_i and the shadow ray, one occlusion packet; the BRDF), and the
     radiance and bits scattered to L, vis [rows]."""
     nl = kinds.shape[0]
-    per_view = n_g.shape[0] > 1
+    per_view = cof.shape[0] > 1
     packet, _, valid = new_packet()
     X, Wo, G, Ns, Lacc, Org = (np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)), np.zeros((3, 16)),
                                np.zeros((3, 16)), np.zeros((3, 16)))
@@ -140,16 +142,24 @@ def _shade(idx, o, d, b, prim, s, b12, faces, n_g, vn, smooth, kinds, lvec, lpow
             v = b[i] if per_view else 0
             views[lane] = b[i]
             f = prim[i]
+            fa, fb, fc = faces[f, 0], faces[f, 1], faces[f, 2]
+            e10, e11, e12 = Vo[fb, 0] - Vo[fa, 0], Vo[fb, 1] - Vo[fa, 1], Vo[fb, 2] - Vo[fa, 2]
+            e20, e21, e22 = Vo[fc, 0] - Vo[fa, 0], Vo[fc, 1] - Vo[fa, 1], Vo[fc, 2] - Vo[fa, 2]
+            m0, m1, m2 = e11 * e22 - e12 * e21, e12 * e20 - e10 * e22, e10 * e21 - e11 * e20  # e1 x e2
             for c in range(3):
                 X[c, lane] = o[i, c] + s[i] * d[i, c]
                 Wo[c, lane] = -d[i, c]
-                G[c, lane] = n_g[v, f, c]
+                G[c, lane] = m0 * cof[v, 0, c] + m1 * cof[v, 1, c] + m2 * cof[v, 2, c]
+            inv_g = 1.0 / max(math.sqrt(G[0, lane] ** 2 + G[1, lane] ** 2 + G[2, lane] ** 2), 1e-30)
+            for c in range(3):
+                G[c, lane] *= inv_g
             if smooth:
                 c1, c2 = b12[i, 0], b12[i, 1]
                 c0 = 1.0 - c1 - c2
-                fa, fb, fc = faces[f, 0], faces[f, 1], faces[f, 2]
+                n0, n1, n2 = (c0 * vn[fa, 0] + c1 * vn[fb, 0] + c2 * vn[fc, 0], c0 * vn[fa, 1] + c1 * vn[fb, 1]
+                              + c2 * vn[fc, 1], c0 * vn[fa, 2] + c1 * vn[fb, 2] + c2 * vn[fc, 2])
                 for c in range(3):
-                    Ns[c, lane] = c0 * vn[v, fa, c] + c1 * vn[v, fb, c] + c2 * vn[v, fc, c]
+                    Ns[c, lane] = Rm[v, c, 0] * n0 + Rm[v, c, 1] * n1 + Rm[v, c, 2] * n2
         for lane in range(16):  # unit n_s; each normal flipped towards the ray by its own side (n . w_o >= 0)
             n0, n1, n2 = (Ns[0, lane], Ns[1, lane], Ns[2, lane]) if smooth else (G[0, lane], G[1, lane], G[2, lane])
             inv = 1.0 / max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-30) if smooth else 1.0
