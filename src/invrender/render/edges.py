@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..accel.base import fingerprint
 from ..vecmath import EDGE_ON, dot, normalize
 from .sampling import uniform
 from .world import World, project, trace
@@ -168,11 +169,23 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
     with torch.no_grad():
         V = view_vertices(world, j, b).detach()
         f0, f1 = adj[:, 0], adj[:, 1]
-        if ("edge frame", j, b) not in world.memo:  # shared by the camera's and each light's candidates
-            world.memo["edge frame", j, b] = edge_frame(V, ow.faces, edges, adj)
-        frame = world.memo["edge frame", j, b]
+        # the folds in the object frame, where the edges' geometry stays put while only the pose changes (kept on
+        # the mesh across renders): the viewer there is R^-1 (eye - t), R^-1 direction (side products keep their
+        # signs under any invertible R)
+        Vo = ow.vertices.detach()
+        key = fingerprint(Vo)
+        if getattr(mesh, "_edge_frame", (None,))[0] != key:
+            mesh._edge_frame = (key, edge_frame(Vo, ow.faces, edges, adj))
+        frame = mesh._edge_frame[1]
+        pose = b if ow.R.shape[0] > 1 else 0
+        R_inv, t = torch.linalg.inv(ow.R.detach()[pose]), ow.t.detach()[pose]
+
+        def in_object(eye_w, direction_w):
+            return (None if eye_w is None else R_inv @ (eye_w - t),
+                    None if direction_w is None else R_inv @ direction_w)
+
         w = torch.where(f1 < 0, torch.ones((), dtype=V.dtype),
-                        fold_weights(V, ow.faces, edges, adj, eye, direction, frame))
+                        fold_weights(Vo, ow.faces, edges, adj, *in_object(eye, direction), frame))
         if adj.shape[1] > 2:
             w = torch.where(adj[:, 2] >= 0, torch.ones((), dtype=V.dtype), w)
         keep = w > 0
@@ -185,9 +198,9 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
             keep |= mesh.seams()
             for kind, params, _ in world.lights:
                 if kind == "point":
-                    keep |= folds(V, ow.faces, edges, adj, params["position"].detach(), None, frame)
+                    keep |= folds(Vo, ow.faces, edges, adj, *in_object(params["position"].detach(), None), frame)
                 elif kind == "directional":
-                    keep |= folds(V, ow.faces, edges, adj, None, params["direction"].detach(), frame)
+                    keep |= folds(Vo, ow.faces, edges, adj, *in_object(None, params["direction"].detach()), frame)
     return edges[keep], adj[keep], torch.where(w[keep] > 0, w[keep], torch.ones((), dtype=V.dtype))
 
 
