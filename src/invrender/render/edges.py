@@ -170,8 +170,8 @@ def candidate_edges(world: World, j: int, b: int, eye=None, direction=None, crea
         V = view_vertices(world, j, b).detach()
         f0, f1 = adj[:, 0], adj[:, 1]
         # the folds in the object frame, where the edges' geometry stays put while only the pose changes (kept on
-        # the mesh across renders): the viewer there is R^-1 (eye - t), R^-1 direction (side products keep their
-        # signs under any invertible R)
+        # the mesh across renders: 48 bytes an edge): the viewer there is R^-1 (eye - t), R^-1 direction (side
+        # products keep their signs under any invertible R)
         Vo = ow.vertices.detach()
         key = fingerprint(Vo)
         if getattr(mesh, "_edge_frame", (None,))[0] != key:

@@ -124,7 +124,8 @@ def off_edge_on(world: World, q: torch.Tensor, outward: torch.Tensor) -> torch.T
 
 def _shadow_samples(world, job, b, l_idx, j, P0, P1, F, implicit, outward, a, inv_pdf, counter, seed
                     ) -> list[EdgeSamples]:
-    """Samples at q = P0 + a (P1 - P0) [N, 3] of occluder segments of object j (faces F [N, 2])."""
+    """Samples at q = P0 + a (P1 - P0) [N, 3] of occluder segments of object j (faces F [N, 2]; `outward`
+    [N, 3]: the normals of faces seen edge-on from the light, off whose plane the light rays start, off_edge_on)."""
     kind, params, _ = world.lights[l_idx]
     n = P0.shape[0]
     bv = torch.full((n,), b, dtype=torch.int64)
