@@ -59,7 +59,7 @@ def first_render(who: str, sub: int, size: int, spp: int, cache: str) -> dict:
 def row(sub: int, size: int, spp: int, repeats: int, backward: bool) -> dict:
     runners = {"invrender": invrender_runner(sphere_on_backdrop(size, size, subdivisions=sub), spp, 1, 0.02),
                "mitsuba": mitsuba_runner(sphere_on_backdrop(size, size, subdivisions=sub), spp, 1, 0.02)}
-    faces = int(sphere_on_backdrop(8, 8, subdivisions=sub).objects[0].mesh.faces.shape[0])
+    faces = 20 * 4 ** sub  # the icosphere's
     f, f_rounds = _paired_times([runners[k][0] for k in runners], repeats)
     out = {"faces": faces, "size": size, "spp": spp, "forward_s": dict(zip(runners, f)),
            "forward_ratio": statistics.median(r[0] / r[1] for r in f_rounds)}

@@ -46,7 +46,9 @@ def test_an_unreadable_entry_is_recomputed_and_off_stores_nothing(tmp_path, monk
     again = cleaning.clean_mesh(_assembly())
     assert torch.equal(again.mesh.faces, first.mesh.faces)
     assert entry.read_bytes()[:2] == b"PK"  # written again
-    off = tmp_path / "off"
+    entry.unlink()
     monkeypatch.setenv("INVRENDER_CACHE", "off")
-    cleaning.clean_mesh(_assembly())
-    assert not off.exists() and mesh_cache.cache_dir() is None
+    assert mesh_cache.cache_dir() is None
+    off = cleaning.clean_mesh(_assembly())  # computed, not stored anywhere
+    assert torch.equal(off.mesh.faces, first.mesh.faces) and _entries(tmp_path) == []
+    assert mesh_cache.load("clean", entry.stem) is None

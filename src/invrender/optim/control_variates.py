@@ -41,7 +41,6 @@ class RecursiveControlVariate:
         self.var_G: list[torch.Tensor] | None = None
         self.stats: list[dict[str, torch.Tensor]] = []
         self.steps = 0
-        self.last_weights: list[float] = []
 
     def combine(self, F: list[torch.Tensor], H: list[torch.Tensor] | None) -> list[torch.Tensor]:
         """G_k [shapes of F] from F_k and H_k (see the module docstring)."""
@@ -52,15 +51,15 @@ class RecursiveControlVariate:
             self.G = [f.detach().clone() for f in F]
             self.var_G = [torch.full_like(f, float("inf")) for f in F]
             self.stats = [{"D": torch.zeros_like(f), "D2": torch.zeros_like(f), "E2": torch.zeros_like(f)} for f in F]
-            self.steps, self.last_weights = 0, [1.0] * len(F)
+            self.steps = 0
             return [g.clone() for g in self.G]
-        out, weights = [], []
+        out = []
+        warm = self.steps >= WARMUP
         correction = 1 - BETA ** max(self.steps, 1)
         for i, (f, h) in enumerate(zip(F, H)):
             f, h, st, G_prev, var_prev = f.detach(), h.detach(), self.stats[i], self.G[i], self.var_G[i]
-            if self.steps < WARMUP:
-                w, var_F, var_D = torch.ones((), dtype=f.dtype), None, None
-            else:  # from the iterations before this one only, summed over the tensor's elements
+            w = torch.ones((), dtype=f.dtype)
+            if warm:  # from the iterations before this one only, summed over the tensor's elements
                 var_D = (st["D2"] / correction - (st["D"] / correction) ** 2).clamp_min(0)
                 var_F = (st["E2"] / correction - var_prev).clamp_min(0)
                 var_B = var_prev + var_D
@@ -70,15 +69,13 @@ class RecursiveControlVariate:
             D, E = f - h, h - G_prev
             for name, x in (("D", D), ("D2", D * D), ("E2", E * E)):
                 st[name] = BETA * st[name] + (1 - BETA) * x
-            if var_F is None:  # warming up, G_prev a fresh estimate too: E^2 averages Var(H) + Var(G_prev)
+            if warm:
+                var_now = w * w * var_F + (1 - w) ** 2 * var_B
+            else:  # G_prev a fresh estimate too: E^2 averages Var(H) + Var(G_prev)
                 var_now = st["E2"] / (1 - BETA ** (self.steps + 1)) / 2
-            else:
-                var_now = w * w * var_F + (1 - w) ** 2 * (var_prev + var_D)
             self.G[i], self.var_G[i] = G, var_now
             out.append(G.clone())
-            weights.append(float(w))
         self.steps += 1
-        self.last_weights = weights
         return out
 
     def remember(self, params: list[torch.Tensor]) -> None:

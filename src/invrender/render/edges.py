@@ -99,9 +99,8 @@ def fold_weights(V: torch.Tensor, faces: torch.Tensor, edges: torch.Tensor, adj:
     edge_frame(V, faces, edges, adj), when known."""
     P0, P1, *r = edge_frame(V, faces, edges, adj) if frame is None else frame
     m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
-    band = EDGE_ON * EDGE_ON * dot(m, m)
     side = [dot(m, r_c) for r_c in r]
-    on = [s_c * s_c <= band * dot(r_c, r_c) for s_c, r_c in zip(side, r)]  # view_side's test
+    on = [in_plane(s_c, m, r_c) for s_c, r_c in zip(side, r)]
     w = (side[0] * side[1] > 0).to(V.dtype)
     w = torch.where(on[0] ^ on[1], torch.full_like(w, 0.5), w)
     both = (on[0] & on[1]).nonzero()[:, 0]
@@ -120,7 +119,12 @@ def view_side(P0: torch.Tensor, P1: torch.Tensor, p: torch.Tensor, eye: torch.Te
     m = torch.linalg.cross(P1 - P0, (P0 - eye) if eye is not None else direction.expand_as(P0))
     r = p - P0
     side = dot(m, r)
-    return side, side * side <= EDGE_ON * EDGE_ON * dot(m, m) * dot(r, r)
+    return side, in_plane(side, m, r)
+
+
+def in_plane(side: torch.Tensor, m: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """bool [N]: side = m . r puts r within EDGE_ON (the sine of the angle) of the plane of normal m."""
+    return side * side <= EDGE_ON * EDGE_ON * dot(m, m) * dot(r, r)
 
 
 def edge_on_faces(tri: torch.Tensor, F: torch.Tensor, P0: torch.Tensor, P1: torch.Tensor, eye: torch.Tensor | None,

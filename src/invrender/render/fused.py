@@ -187,11 +187,8 @@ def _shade(idx, o, d, b, prim, s, b12, faces, Vo, cof, Rm, vn, smooth, kinds, lv
             for lane in range(16):  # the shadow ray leaves x itself (the query passes x's own planes: `args`),
                 # or, a light in x's plane, half eps above it on n_s's side (direct.visible); below the shading
                 # horizon (n_s . w_i < -EDGE_ON) f cos+ is 0 whatever V: no ray, V = 0
-                cos_g = G[0, lane] * Wi[lt, 0, lane] + G[1, lane] * Wi[lt, 1, lane] + G[2, lane] * Wi[lt, 2, lane]
-                up = 0.0
-                if abs(cos_g) <= EDGE_ON:
-                    same = G[0, lane] * Ns[0, lane] + G[1, lane] * Ns[1, lane] + G[2, lane] * Ns[2, lane] >= 0
-                    up = 0.5 * eps if same else -0.5 * eps
+                up = shadow_lift(G[0, lane], G[1, lane], G[2, lane], Ns[0, lane], Ns[1, lane], Ns[2, lane],
+                                 Wi[lt, 0, lane], Wi[lt, 1, lane], Wi[lt, 2, lane], eps)
                 for c in range(3):
                     Org[c, lane] = X[c, lane] + G[c, lane] * up
                 hit[lane] = (Ns[0, lane] * Wi[lt, 0, lane] + Ns[1, lane] * Wi[lt, 1, lane]
@@ -224,6 +221,15 @@ def _shade(idx, o, d, b, prim, s, b12, faces, Vo, cof, Rm, vn, smooth, kinds, lv
             row, keep = rows[start + lane], two_sided or not back[lane]
             for c in range(3):
                 L[row, c] = Lacc[c, lane] if keep else 0.0
+
+
+@compiled
+def shadow_lift(g0, g1, g2, n0, n1, n2, w0, w1, w2, eps):  # pragma: no cover - compiled
+    """How far along n_g (g) the shadow ray towards w leaves x (direct.visible): 0, or for a light in x's plane
+    (|n_g . w| <= EDGE_ON) half eps to the side of the shading normal n."""
+    if abs(g0 * w0 + g1 * w1 + g2 * w2) > EDGE_ON:
+        return 0.0
+    return 0.5 * eps if g0 * n0 + g1 * n1 + g2 * n2 >= 0 else -0.5 * eps
 
 
 @compiled

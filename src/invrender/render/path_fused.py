@@ -23,7 +23,7 @@ from ..parallel import map_rows
 from ..scene.material import F0_PER_SPECULAR, Diffuse, Microfacet
 from ..vecmath import EDGE_ON, normalize
 from .bsdf import SPECULAR_SHARE
-from .fused import _f_cos
+from .fused import _f_cos, shadow_lift
 from .path import DIM_PATH, RR_MAX_SURVIVAL, PathSettings
 from .sampling import dim_key, seed_key, uniform_scalar
 from .world import World
@@ -473,11 +473,9 @@ def _paths(o, d, counter, key, dims, max_depth, rr_depth, eps, intersect, handle
                         tfar[k] = 1e30
                     if not front[k] or Ns[0, k] * Wi[0, k] + Ns[1, k] * Wi[1, k] + Ns[2, k] * Wi[2, k] < -EDGE_ON:
                         continue  # below the shading horizon (or the dark side of a one-sided face): f = 0
-                    cast[k] = True  # from x itself, past x's own planes (`args`); a light in x's plane: from
-                    up = 0.0  # half eps above it, on n_s's side (direct.visible)
-                    if abs(G[0, k] * Wi[0, k] + G[1, k] * Wi[1, k] + G[2, k] * Wi[2, k]) <= EDGE_ON:
-                        same = G[0, k] * Ns[0, k] + G[1, k] * Ns[1, k] + G[2, k] * Ns[2, k] >= 0
-                        up = 0.5 * eps if same else -0.5 * eps
+                    cast[k] = True  # from x itself, past x's own planes (`args`), or lifted (shadow_lift)
+                    up = shadow_lift(G[0, k], G[1, k], G[2, k], Ns[0, k], Ns[1, k], Ns[2, k], Wi[0, k], Wi[1, k],
+                                     Wi[2, k], eps)
                     for c in range(3):
                         Org[c, k] = X[c, k] + G[c, k] * up
                 if _query(occluded, shading_handle, packet_b, packet_at, valid_b, valid_at, args_at, Org, Wi, tfar,

@@ -121,15 +121,15 @@ def primary_hits(world: World, i0: int, spp: int, d: torch.Tensor
     N = d.shape[0]
     s, obj, prim, b12 = np.empty(N, np.float32), np.empty(N, np.int8), np.empty(N, np.int32), np.empty((N, 2),
                                                                                                       np.float32)
-    C = world.centers.detach().double().numpy()
-    R_c = world.R_c.detach().double().numpy()
-    t_c = world.t_c.detach().double().numpy()
-    K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
     HW = world.H * world.W
     views = range(i0 // (HW * spp), (i0 + N - 1) // (HW * spp) + 1)
     bands = -(-world.H // BAND)
     key = ("raster", views.start, views.stop)
     if key not in world.memo:  # the triangles' setup and bins, once per render for every chunk of these views
+        C = world.centers.detach().double().numpy()
+        R_c = world.R_c.detach().double().numpy()
+        t_c = world.t_c.detach().double().numpy()
+        K = torch.stack([world.fx, world.fy, world.cx, world.cy], -1).detach().double().numpy()
         # every object's world-space vertices in every view of the chunk, faces renumbered into them
         Vw = np.concatenate([np.broadcast_to(ow.world_vertices.detach().double().numpy(),
                                              (world.B, *ow.world_vertices.shape[1:]))[views.start:views.stop]

@@ -234,6 +234,13 @@ def _gradients(variables: list[_Variable], objective: Objective, k: int, view_sc
     return [v.u.grad if v.u.grad is not None else torch.zeros_like(v.u) for v in variables]
 
 
+@torch.no_grad()
+def _set(variables: list[_Variable], values: list[torch.Tensor]) -> None:
+    """The unconstrained leaves u set to `values`, in place (Adam's parameters stay the same tensors)."""
+    for v, value in zip(variables, values):
+        v.u.copy_(value)
+
+
 def write_values(variables: list[_Variable], detach: bool = False) -> None:
     """Write each variable's constrained value into the scene (detached: the fitted values, no graph)."""
     for v in variables:
@@ -305,16 +312,11 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
             view_scene, view_targets = _views_of(scene, targets, s, k)
             F = _gradients(variables, objective, k, view_scene, view_targets, s)
             if cv is not None:  # the previous values with this iteration's random numbers
-                here = [v.u.detach().clone() for v in variables]
-                H = None
+                here, H = [v.u.detach().clone() for v in variables], None
                 if cv.previous is not None:
-                    with torch.no_grad():
-                        for v, p in zip(variables, cv.previous):
-                            v.u.copy_(p)
+                    _set(variables, cv.previous)
                     H = _gradients(variables, objective, k, view_scene, view_targets, s, log=False)
-                    with torch.no_grad():
-                        for v, p in zip(variables, here):
-                            v.u.copy_(p)
+                    _set(variables, here)
                 F = cv.combine(F, H)
                 cv.remember(here)
             for v, g in zip(variables, F):
