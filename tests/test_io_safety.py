@@ -26,6 +26,7 @@ from invrender.imageio_utils import (
     read_image,
     save_figure,
     write_exr,
+    write_gif,
     write_json,
     write_npy,
     write_png,
@@ -63,6 +64,7 @@ WRITERS = {
     "exr": lambda p: write_exr(p, torch.rand(6, 5, 3)),
     "json": lambda p: write_json(p, {"a": [1, 2, 3]}),
     "fig": lambda p: save_figure(p, plt.figure(figsize=(1, 1))),
+    "gif": lambda p: write_gif(p, [torch.rand(6, 5, 3), torch.rand(6, 5, 3)]),
 }
 
 

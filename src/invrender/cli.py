@@ -1,4 +1,4 @@
-"""The `invrender` command: demo, render, gradcheck, pose, fit, reconstruct, inspect; each writes into --out."""
+"""The `invrender` command: demo, render, gradcheck, pose, track, fit, reconstruct, inspect; each writes into --out."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ from .tasks.demo import add_demo_arguments, run_demo
 from .tasks.fit_cli import add_fit_arguments, run_fit
 from .tasks.pose_cli import _read_json, add_pose_arguments, parse_albedo, run_pose, warnings_on_one_line
 from .tasks.reconstruct_cli import add_reconstruct_arguments, run_reconstruct
+from .tasks.track_cli import add_track_arguments, run_track
 
 BUILTIN = {"sphere": sphere_on_backdrop, "satellite": satellite_on_backdrop}
 
@@ -199,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pose", help="estimate an object's pose from one image (Gauss-Newton / LM)")
     add_pose_arguments(p)
     p.set_defaults(func=run_pose)
+    p = sub.add_parser("track", help="the pose in every image of a sequence, each frame from the last ones' motion")
+    add_track_arguments(p)
+    p.set_defaults(func=run_track)
     p = sub.add_parser("fit", help="fit materials, textures and lights of a known object to images (Adam)")
     add_fit_arguments(p)
     p.set_defaults(func=run_fit)

@@ -298,3 +298,53 @@ def write_ply(path: str | Path, vertices: torch.Tensor, faces: torch.Tensor) -> 
 
     mesh = trimesh.Trimesh(vertices.detach().double().cpu().numpy(), faces.cpu().numpy(), process=False)
     return atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
+
+
+def append_json_line(path: str | Path, data: dict) -> Path:
+    """Append `data` as one line of strict JSON to a JSON-lines file (created if missing), flushed to disk before
+    returning: one write of the whole line, so a run killed while writing leaves at most a partial last line
+    (`read_json_lines` skips it) and every earlier line intact."""
+    import json
+
+    line = (json.dumps(data, allow_nan=False) + "\n").encode()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return p
+
+
+def read_json_lines(path: str | Path, repair: bool = False) -> list[dict]:
+    """The objects of a JSON-lines file, one per complete line; a last line cut short (no newline, or not JSON)
+    and whatever follows it is left out, and with `repair` cut from the file (atomically), so that lines
+    appended next start on a line of their own."""
+    import json
+
+    out, kept = [], 0
+    text = Path(path).read_text()
+    for line in text.splitlines(keepends=True):
+        if not line.endswith("\n"):
+            break
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+        kept += len(line)
+    if repair and kept < len(text):
+        atomic_write(path, lambda tmp: Path(tmp).write_text(text[:kept]))
+    return out
+
+
+def write_gif(path: str | Path, frames: list[torch.Tensor], fps: float = 5.0) -> Path:
+    """Write linear radiance frames [H, W, 3] (one size) as a looping animated GIF of their sRGB colours,
+    atomically."""
+    import imageio.v3 as iio
+
+    encoded = np.stack([(linear_to_srgb(torch.from_numpy(_check_image(f))).numpy() * 255 + 0.5).astype(np.uint8)
+                        for f in frames])
+    return atomic_write(path, lambda tmp: iio.imwrite(tmp, encoded, extension=".gif", duration=1000.0 / fps,
+                                                       loop=0))

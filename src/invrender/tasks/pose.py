@@ -92,6 +92,15 @@ def pose_errors(x: Pose, truth: Pose) -> dict[str, float]:
             "trans_m": float((x.translation.detach().double() - truth.translation.detach().double()).norm())}
 
 
+def relative_residual(rendered: torch.Tensor, observed: torch.Tensor) -> float:
+    """‖I(x) − I‖² / ‖I‖² of a render [H, W, C] against the observed image [H, W, C]: the fraction of the image's
+    energy a fit leaves unexplained (0 for a perfect fit, about 1 or more for a render of nothing or of the
+    object elsewhere; infinite for an all-black observation)."""
+    energy = float(observed.double().pow(2).sum())
+    diff = float((rendered.double() - observed.double()).pow(2).sum())
+    return diff / energy if energy > 0 else math.inf
+
+
 def render_pose(backend: RendererBackend, pose: Pose) -> torch.Tensor:
     """The backend's image [H, W, 3] of one pose."""
     return backend.render(pose)[0]
@@ -176,7 +185,8 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
                   progress: bool = True, step_px: float = 1.0, eps_px: float = 0.02, blur_sigma: float = 2.0,
                   camera: Camera | None = None, mesh: Mesh | None = None,
                   feature_options: dict | None = None, design: str = "symmetric", total_iters: int | None = None,
-                  stall_steps: int | None = 2, stall_fraction: float = 0.05) -> PoseResult:
+                  stall_steps: int | None = 2, stall_fraction: float = 0.05,
+                  learned: list[LearnedJacobian] | None = None) -> PoseResult:
     """Estimate the pose of the backend's object in `reference_image` from `init_pose`.
 
     backend: a RendererBackend (InvrenderBackend, MitsubaPoseBackend, ExternalCommandBackend) rendering
@@ -194,6 +204,9 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
         design: the perturbation design of "lstsq" and "learned" ("symmetric", "axes", "random").
     pyramid: the feature pyramid levels, coarse first (level ℓ halves the image ℓ times), e.g. (1, 0).
     robust: None | "huber" | "cauchy".
+    learned: with jacobian="learned", a list that keeps the per-level regressors across calls (the frames of a
+        tracking sequence): an empty list is filled with this call's; a later call given the same list trains
+        them on (their finite-difference bases take that call's steps), so later frames need fewer renders.
     truth: the true pose, for rot_deg / trans_m in the history. progress: a tqdm bar with the cost per level.
     step_px: the finite-difference step, in pixels of image motion at the finest level (2^ℓ times larger at
         level ℓ); eps_px: the solver stops when its step moves the image by less than about this many pixels.
@@ -246,9 +259,17 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
 
     error_fn = None if truth is None else (lambda x: pose_errors(x, truth))
     problems, sources = [], []
-    for lv, extractor in zip(levels, extractors):
+    kept = jacobian == "learned" and learned is not None and len(learned) == len(levels)
+    for k, (lv, extractor) in enumerate(zip(levels, extractors)):
         problems.append(RenderedProblem(backend.render, extractor, pose_manifold(), error_fn=error_fn))
-        sources.append(_source(jacobian, steps * (step_px * 2 ** lv), backend, extractor, design))
+        level_steps = steps * (step_px * 2 ** lv)
+        if kept:
+            learned[k].base = LeastSquaresJacobian(PerturbationDesign(level_steps, design))
+            sources.append(learned[k])
+        else:
+            sources.append(_source(jacobian, level_steps, backend, extractor, design))
+    if jacobian == "learned" and learned is not None and not kept:
+        learned[:] = sources
     if jacobian == "learned" and isinstance(features, str) and dense:  # coarse batches seed the finer levels
         sources = [SeedsFinerLevels(source, list(zip(extractors[k + 1:], sources[k + 1:])))
                    if k + 1 < len(sources) else source for k, source in enumerate(sources)]
