@@ -8,6 +8,7 @@ import torch
 
 from ..render.render import ForwardRecord, forward_record
 from ..scene.camera import Camera
+from ..scene.light import DirectionalLight
 from ..scene.pose import Pose, Rotation
 from ..scene.scene import Object, Scene
 from .base import split_poses
@@ -73,6 +74,13 @@ class InvrenderBackend:
         kept = pose.batch_size == 1 and record.samples <= self.MAX_KEPT_SAMPLES
         self._last = (pose, record) if kept else None
         return record.image
+
+    def with_sun(self, direction: torch.Tensor) -> InvrenderBackend:
+        """The same renderer with the scene's sun (its one DirectionalLight, same irradiance) travelling along
+        `direction` [3] (world frame): what a solver that estimates the light renders its perturbations with."""
+        j = self.scene.sun_index()
+        sun = DirectionalLight(direction.detach().to(self.object.mesh.vertices.dtype), self.scene.lights[j].irradiance)
+        return InvrenderBackend(self.scene.with_light(j, sun), self.object_index, self.spp, self.seed)
 
     def record_at(self, pose: Pose) -> ForwardRecord | None:
         """The forward pass of the last render if it was of the single pose `pose` (same values), else None."""

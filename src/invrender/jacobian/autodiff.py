@@ -13,7 +13,9 @@ features f = F(I) gives the columns
     J[:, k] = ∂F/∂I · ∂I/∂δ_k,
 
 computed as one Jacobian-vector product of the (batched) feature map at the K-fold repeated image, whose
-tangent batch is the K derivative images (each image of a batch is featurised on its own).
+tangent batch is the K derivative images (each image of a batch is featurised on its own). With the light
+(`optim.LitPose`, P = 9) the sun's direction adds two tangents along the basis of the manifold's tangent plane,
+and the exposure s, as the image is s I, the column ∂F/∂I · s I.
 """
 
 from __future__ import annotations
@@ -24,8 +26,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..optim.jacobian_source import JacobianEstimate, JacobianSource, check_f0
+from ..optim.manifold import LitPose, tangent_basis
 from ..render.derivatives import render_derivatives
 from ..render.render import ForwardRecord
+from ..scene.light import DirectionalLight
 from ..scene.pose import Pose, Rotation, hat
 from ..scene.scene import Scene
 
@@ -86,18 +90,40 @@ class AutodiffJacobian(JacobianSource):
         pose = Pose(Rotation("matrix", x.R.detach().to(dtype)), x.translation.detach().to(dtype))
         return self.scene.with_pose(self.object_index, pose)
 
+    def _lit_scene(self, x: LitPose) -> tuple[Scene, list[dict[str, torch.Tensor]]]:
+        """The scene at x's pose and sun, and the 8 tangent directions of δ = (δω, δt, δa, δb): the pose's, then
+        the sun's direction along the tangent basis (e₁, e₂) of `lit_pose_manifold` (the light's direction is
+        normalised where it is used, so a unit tangent ⊥ d turns it at unit rate)."""
+        scene = self.scene_at(x.pose)
+        j = scene.sun_index()
+        dtype = self.scene.objects[self.object_index].mesh.vertices.dtype
+        sun = x.sun.detach().to(dtype)
+        scene = scene.with_light(j, DirectionalLight(sun, scene.lights[j].irradiance))
+        e1, e2 = tangent_basis(sun.double())
+        name = f"lights.{j}.direction"
+        return scene, pose_directions(scene, self.object_index) + [{name: e1.to(dtype)}, {name: e2.to(dtype)}]
+
     def __call__(self, problem: LeastSquaresProblem, x: Any, f0: torch.Tensor) -> JacobianEstimate:
         check_f0(f0)
-        if problem.num_params != 6:
-            raise ValueError(f"problem: expected a pose problem with 6 DoF, got {problem.num_params}")
-        scene = self.scene_at(x)
-        forward = None if self.forward_records is None else self.forward_records(x)
-        image, d_images = render_derivatives(scene, pose_directions(scene, self.object_index), spp=self.spp,
-                                             seed=self.seed, boundary=self.boundary,
+        lit = isinstance(x, LitPose)
+        if problem.num_params != (9 if lit else 6):
+            raise ValueError(f"problem: expected a pose problem with {9 if lit else 6} DoF, got {problem.num_params}")
+        if lit:
+            scene, directions = self._lit_scene(x)
+            forward = None
+        else:
+            scene = self.scene_at(x)
+            directions = pose_directions(scene, self.object_index)
+            forward = None if self.forward_records is None else self.forward_records(x)
+        image, d_images = render_derivatives(scene, directions, spp=self.spp, seed=self.seed, boundary=self.boundary,
                                              boundary_samples=self.boundary_samples, forward=forward)
+        image, d_images = image.detach(), d_images.detach().to(image.dtype)
+        if lit:  # the image s I: ∂(s I)/∂δ_k = s ∂I/∂δ_k, ∂(s I)/∂log s = s I
+            s = torch.exp(x.log_exposure.detach().to(image.dtype))
+            image, d_images = s * image, torch.cat([s * d_images, (s * image)[None]])
         K = d_images.shape[0]
-        primal = image.detach().expand(K, *image.shape).contiguous()    # [K, H, W, 3]
-        _, df = torch.func.jvp(self.features, (primal,), (d_images.detach().to(primal.dtype),))   # [K, M]
+        primal = image.expand(K, *image.shape).contiguous()             # [K, H, W, 3]
+        _, df = torch.func.jvp(self.features, (primal,), (d_images,))    # [K, M]
         J = df.T                                                        # J[:, k] = ∂F/∂I ∂I/∂δ_k [M, 6]
         if J.shape[0] != f0.numel():
             raise ValueError(f"features: the Jacobian has {J.shape[0]} rows, f0 {f0.numel()}")

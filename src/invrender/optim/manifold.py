@@ -4,6 +4,9 @@
   the rotation increment is the Gibbs vector of the seed paper, R ← R(g = δω) R, which agrees with exp([δω]×)
   to first order (R(g) = I + 2[g]× + O(g²)), so its Jacobian columns are twice those of the exponential map.
 - Vectors (`vector_manifold`): x ← x + δ.
+- A pose with the light (`lit_pose_manifold`): x = (pose, sun direction d ∈ S², log exposure log s), δ = (δω, δt,
+  δa, δb, δlog s) [9]: the pose as above, d ← cos|δ_d| d + sin|δ_d| δ_d / |δ_d| with δ_d = δa e₁ + δb e₂ in the
+  tangent plane of d (the exponential map of S²), log s ← log s + δlog s.
 
 Both retractions are batched: δ [B, P] gives a batch of B points (a batched ir.Pose, or x [B, P]), which is
 what `LeastSquaresProblem.features_at` renders in one call.
@@ -20,6 +23,7 @@ import torch
 from ..scene.pose import Pose
 
 POSE_PARAM_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
+LIT_PARAM_NAMES = (*POSE_PARAM_NAMES, "sun_a", "sun_b", "log_exposure")
 
 
 @dataclass(frozen=True)
@@ -65,3 +69,50 @@ def vector_manifold(num_params: int, param_names: Sequence[str] | None = None) -
         return x + delta.to(x.dtype)
 
     return Manifold(retract, names)
+
+
+def tangent_basis(d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """An orthonormal basis (e₁, e₂) [3] each of the plane ⊥ the unit vector d [3]: e₁ = d × a / |d × a| for the
+    coordinate axis a least aligned with d, e₂ = d × e₁ (a pure function of d, so every perturbation of one x
+    uses the same axes)."""
+    a = torch.zeros_like(d)
+    a[int(d.abs().argmin())] = 1
+    e1 = torch.linalg.cross(d, a)
+    e1 = e1 / e1.norm()
+    return e1, torch.linalg.cross(d, e1)
+
+
+@dataclass(frozen=True)
+class LitPose:
+    """A pose with the sun and an exposure: pose (an ir.Pose, possibly batched [B]), sun: the unit direction the
+    light travels [3] (or [B, 3]), log_exposure: log s of the image scale s (albedo times exposure relative to
+    the model's) [] (or [B]). The point of `lit_pose_manifold`."""
+
+    pose: Pose
+    sun: torch.Tensor
+    log_exposure: torch.Tensor
+
+    @property
+    def batch_size(self) -> int | None:
+        return self.pose.batch_size
+
+
+def lit_pose_manifold() -> Manifold:
+    """Poses with the sun direction and the exposure (module docstring), δ [9] in rad, scene units, rad, rad and
+    log units; x is a LitPose (a batch δ [B, 9] gives a batched LitPose)."""
+
+    def retract(x: LitPose, delta: torch.Tensor) -> LitPose:
+        if not isinstance(x, LitPose):
+            raise ValueError(f"x: expected an optim.LitPose, got {type(x).__name__}")
+        delta = delta.to(torch.float64)
+        d = x.sun.detach().to(torch.float64)
+        e1, e2 = tangent_basis(d)
+        v = delta[..., 6:7] * e1 + delta[..., 7:8] * e2                     # δ_d in the tangent plane [..., 3]
+        angle = v.norm(dim=-1, keepdim=True)
+        sinc = torch.where(angle > 1e-12, torch.sin(angle) / angle.clamp_min(1e-300), torch.ones_like(angle))
+        sun = torch.cos(angle) * d + sinc * v
+        dtype = x.pose.translation.dtype
+        return LitPose(x.pose.retract(delta[..., :6].to(dtype)), (sun / sun.norm(dim=-1, keepdim=True)).to(dtype),
+                       (x.log_exposure.to(torch.float64) + delta[..., 8]).to(dtype))
+
+    return Manifold(retract, LIT_PARAM_NAMES)

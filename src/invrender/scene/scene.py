@@ -160,6 +160,21 @@ class Scene:
         objects[index] = Object(obj.mesh, obj.material, pose)
         return Scene(objects, self.lights, self.camera, check=False)
 
+    def with_light(self, index: int, light: Light) -> Scene:
+        """A new scene in which lights[index] is `light`; the objects, the other lights and the camera are shared,
+        and this scene is left as it is."""
+        lights = list(self.lights)
+        lights[index] = light
+        return Scene(self.objects, lights, self.camera, check=False)
+
+    def sun_index(self) -> int:
+        """The index of the scene's one DirectionalLight (the sun); ValueError when it has none or several."""
+        suns = [j for j, light in enumerate(self.lights) if isinstance(light, DirectionalLight)]
+        if len(suns) != 1:
+            raise ValueError(f"lights: expected exactly one directional light (the sun) to estimate, got {len(suns)}"
+                             f" among {[type(x).__name__ for x in self.lights]}")
+        return suns[0]
+
     def parameters(self) -> dict[str, torch.Tensor]:
         """Every differentiable tensor of the scene by name, e.g. "objects.0.pose.translation"."""
         out: dict[str, torch.Tensor] = {}

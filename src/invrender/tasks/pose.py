@@ -39,11 +39,12 @@ from ..jacobian import CentralDifferenceJacobian, LearnedJacobian, LeastSquaresJ
 from ..jacobian.learned import SeedsFinerLevels
 from ..optim import JacobianSource, RenderedProblem, pose_manifold, solve_coarse_to_fine
 from ..optim.lm import METHODS
+from ..optim.manifold import LitPose, lit_pose_manifold
 from ..optim.robust import ROBUST_KINDS
 from ..scene.camera import Camera
 from ..scene.checks import box_corners, boxes_in_view
 from ..scene.mesh import Mesh
-from ..scene.pose import Pose, so3_log
+from ..scene.pose import Pose, Rotation, so3_log
 
 JACOBIANS = ("lstsq", "central", "learned", "autodiff")
 DESIGNS = ("symmetric", "axes", "random")  # the PerturbationDesign kinds that need only step sizes
@@ -57,7 +58,9 @@ class PoseResult:
     `renders`, whose others are one per trial step and one per pyramid level's start; the exact Jacobian: its
     derivative renders, not part of `renders`);
     seconds: wall time; message: why it stopped; history: one record per iteration (cost, lambda, step_norm, accepted,
-    renders, seconds, level, and rot_deg / trans_m against the truth when it was given)."""
+    renders, seconds, level, and rot_deg / trans_m against the truth when it was given); light: with the light
+    estimated, the sun as light JSON {"type": "directional", "direction", "irradiance"} (the model's irradiance
+    times the exposure s), and exposure: s (None otherwise)."""
 
     pose: Pose
     iterations: int
@@ -67,6 +70,8 @@ class PoseResult:
     message: str
     history: list[dict] = field(default_factory=list)
     perturbed_renders: int = 0
+    light: dict | None = None
+    exposure: float | None = None
 
     def to_json(self) -> dict:
         """{"pose": {"R", "t"}, "iterations", "converged", "renders", "perturbed_renders", "seconds", "message",
@@ -75,7 +80,8 @@ class PoseResult:
         return {"pose": self.pose.to_json(), "iterations": self.iterations, "converged": self.converged,
                 "renders": self.renders, "perturbed_renders": self.perturbed_renders, "seconds": self.seconds,
                 "message": self.message,
-                "history": [{k: _json_number(v) for k, v in h.items()} for h in self.history]}
+                "history": [{k: _json_number(v) for k, v in h.items()} for h in self.history],
+                **({} if self.light is None else {"light": self.light, "exposure": self.exposure})}
 
 
 def _json_number(v):
@@ -101,9 +107,40 @@ def relative_residual(rendered: torch.Tensor, observed: torch.Tensor) -> float:
     return diff / energy if energy > 0 else math.inf
 
 
-def render_pose(backend: RendererBackend, pose: Pose) -> torch.Tensor:
-    """The backend's image [H, W, 3] of one pose."""
-    return backend.render(pose)[0]
+def render_lit(backend: RendererBackend, x: LitPose) -> torch.Tensor:
+    """Images s_b I(pose_b; sun_b) [B, H, W, 3] of a (batched) LitPose: the views grouped by sun direction, each
+    group one batched call of `backend.with_sun(d)`, scaled by the exposures s_b = exp(log s_b)."""
+    B = x.batch_size or 1
+    R = x.pose.R.detach().expand(B, 3, 3)
+    t = x.pose.translation.detach().expand(B, 3)
+    sun = x.sun.detach().expand(B, 3)
+    suns, group = torch.unique(sun, dim=0, return_inverse=True)
+    images = None
+    for g in range(suns.shape[0]):
+        idx = torch.nonzero(group == g)[:, 0]
+        part = backend.with_sun(suns[g]).render(Pose(Rotation("matrix", R[idx]), t[idx]))
+        if images is None:
+            images = part.new_empty(B, *part.shape[1:])
+        images[idx] = part
+    return images * torch.exp(x.log_exposure.detach().to(images.dtype)).expand(B)[:, None, None, None]
+
+
+def sun_errors(x: LitPose, sun: torch.Tensor) -> dict[str, float]:
+    """{"sun_deg": the angle between x's sun direction and the true one `sun` [3] (deg)}."""
+    a, b = x.sun.detach().double(), sun.detach().double()
+    cos = float((a @ b) / (a.norm() * b.norm()))
+    return {"sun_deg": math.degrees(math.acos(max(-1.0, min(1.0, cos))))}
+
+
+def render_pose(backend: RendererBackend, pose: Pose, light: dict | None = None,
+                exposure: float | None = None) -> torch.Tensor:
+    """The backend's image [H, W, 3] of one pose; with an estimated sun (`PoseResult.light`, light JSON) and
+    exposure, the image under that sun scaled by the exposure."""
+    if light is None:
+        return backend.render(pose)[0]
+    x = LitPose(pose, torch.tensor(light["direction"], dtype=pose.translation.dtype),
+                torch.tensor(math.log(exposure), dtype=pose.translation.dtype))
+    return render_lit(backend, x)[0]
 
 
 # ---- validation -------------------------------------------------------------------------------------------
@@ -186,7 +223,9 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
                   camera: Camera | None = None, mesh: Mesh | None = None,
                   feature_options: dict | None = None, design: str = "symmetric", total_iters: int | None = None,
                   stall_steps: int | None = 2, stall_fraction: float = 0.05,
-                  learned: list[LearnedJacobian] | None = None) -> PoseResult:
+                  learned: list[LearnedJacobian] | None = None, estimate_light: bool = False,
+                  light_start: tuple[torch.Tensor, float] | None = None, truth_sun: torch.Tensor | None = None,
+                  sun_step_deg: float = 2.0, exposure_step: float = 0.02) -> PoseResult:
     """Estimate the pose of the backend's object in `reference_image` from `init_pose`.
 
     backend: a RendererBackend (InvrenderBackend, MitsubaPoseBackend, ExternalCommandBackend) rendering
@@ -207,6 +246,11 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
     learned: with jacobian="learned", a list that keeps the per-level regressors across calls (the frames of a
         tracking sequence): an empty list is filled with this call's; a later call given the same list trains
         them on (their finite-difference bases take that call's steps), so later frames need fewer renders.
+    estimate_light: solve for the sun's direction (two angles) and an exposure / albedo scale s with the pose
+        (`optim.lit_pose_manifold`, P = 9), from light_start = (direction [3], log s), default the backend's sun
+        and s = 1; the backend must offer `with_sun(direction)` (InvrenderBackend does). sun_step_deg and
+        exposure_step: their finite-difference steps at one pixel of step_px (scaled with it and the level);
+        truth_sun: the true direction, for sun_deg in the history.
     truth: the true pose, for rot_deg / trans_m in the history. progress: a tqdm bar with the cost per level.
     step_px: the finite-difference step, in pixels of image motion at the finest level (2^ℓ times larger at
         level ℓ); eps_px: the solver stops when its step moves the image by less than about this many pixels.
@@ -257,11 +301,33 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
     for extractor in extractors:
         extractor.set_reference(image)
 
-    error_fn = None if truth is None else (lambda x: pose_errors(x, truth))
+    if estimate_light:
+        if not callable(getattr(backend, "with_sun", None)):
+            raise ValueError(f"estimate_light: the {type(backend).__name__} backend cannot move the light; use the "
+                             "invrender backend")
+        if light_start is None:
+            scene = backend.scene
+            light_start = (scene.lights[scene.sun_index()].unit_direction.detach(), 0.0)
+        sun0 = torch.as_tensor(light_start[0], dtype=init_pose.translation.dtype)
+        if sun0.shape != (3,) or not bool(torch.isfinite(sun0).all()) or float(sun0.norm()) == 0:
+            raise ValueError(f"light_start: expected a non-zero direction [3], got {sun0.tolist()}")
+        x0 = LitPose(init_pose, sun0 / sun0.norm(), torch.tensor(float(light_start[1]), dtype=sun0.dtype))
+        manifold, render = lit_pose_manifold(), (lambda x: render_lit(backend, x))
+        light_steps = torch.tensor([math.radians(sun_step_deg)] * 2 + [exposure_step], dtype=torch.float64)
+        steps = torch.cat([steps, light_steps])
+    else:
+        x0, manifold, render = init_pose, pose_manifold(), backend.render
+
+    def error_fn(x) -> dict[str, float]:
+        errors = {} if truth is None else pose_errors(x.pose if estimate_light else x, truth)
+        if estimate_light and truth_sun is not None:
+            errors.update(sun_errors(x, truth_sun))
+        return errors
+
     problems, sources = [], []
     kept = jacobian == "learned" and learned is not None and len(learned) == len(levels)
     for k, (lv, extractor) in enumerate(zip(levels, extractors)):
-        problems.append(RenderedProblem(backend.render, extractor, pose_manifold(), error_fn=error_fn))
+        problems.append(RenderedProblem(render, extractor, manifold, error_fn=error_fn))
         level_steps = steps * (step_px * 2 ** lv)
         if kept:
             learned[k].base = LeastSquaresJacobian(PerturbationDesign(level_steps, design))
@@ -273,12 +339,21 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
     if jacobian == "learned" and isinstance(features, str) and dense:  # coarse batches seed the finer levels
         sources = [SeedsFinerLevels(source, list(zip(extractors[k + 1:], sources[k + 1:])))
                    if k + 1 < len(sources) else source for k, source in enumerate(sources)]
-    eps = float(eps_px * steps.min())
+    eps = float(eps_px * steps[:6].min())
     start = time.perf_counter()
-    res = solve_coarse_to_fine(problems, init_pose, sources, total_iters=total_iters, max_iters=max_iters, eps=eps,
+    res = solve_coarse_to_fine(problems, x0, sources, total_iters=total_iters, max_iters=max_iters, eps=eps,
                                method=method, robust=robust, progress=progress, stall_steps=stall_steps,
                                stall_fraction=stall_fraction)
     seconds = time.perf_counter() - start
-    return PoseResult(pose=res.x.detach(), iterations=res.iterations, converged=res.converged, renders=res.renders,
+    light, exposure = None, None
+    if estimate_light:
+        scene = backend.scene
+        irradiance = scene.lights[scene.sun_index()].irradiance.detach().double()
+        exposure = math.exp(float(res.x.log_exposure))
+        E = (irradiance * exposure).reshape(-1).tolist()
+        light = {"type": "directional", "direction": res.x.sun.detach().double().tolist(),
+                 "irradiance": E[0] if len(set(E)) == 1 else E}
+    pose = res.x.pose if estimate_light else res.x
+    return PoseResult(pose=pose.detach(), iterations=res.iterations, converged=res.converged, renders=res.renders,
                       seconds=seconds, message=res.message, history=res.history,
-                      perturbed_renders=res.jacobian_renders)
+                      perturbed_renders=res.jacobian_renders, light=light, exposure=exposure)

@@ -2,11 +2,12 @@
 
     invrender pose --mesh M --image I --camera cam.json --init pose.json --light light.json --albedo A --out DIR
                    [--features intensity] [--jacobian lstsq|central|learned|autodiff] [--backend invrender|mitsuba]
-                   [--max-iters N] [--spp S] [--truth pose.json]
+                   [--max-iters N] [--spp S] [--truth pose.json] [--estimate-light]
 
 writes into DIR: result.json ({"pose": {"R", "t"}, "iterations", "converged", "history": [...]}, plus renders,
-seconds, message), target.png (the input image), initial.png and final.png (renders at the initial and final
-poses), difference.png (|final − target| in false colour) and convergence.png (cost and errors per iteration).
+seconds, message, and with --estimate-light the fitted sun as light JSON under "light" and its "exposure"),
+target.png (the input image), initial.png and final.png (renders at the initial and final poses), difference.png
+(|final − target| in false colour) and convergence.png (cost and errors per iteration).
 """
 
 from __future__ import annotations
@@ -167,6 +168,8 @@ def add_pose_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--robust", default=None, choices=("huber", "cauchy"), help="robust loss (default none)")
     parser.add_argument("--truth", default=None, help="true pose JSON, to record the errors per iteration")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--estimate-light", action="store_true",
+                        help="solve for the sun direction and an exposure / albedo scale with the pose")
     parser.add_argument("--normalize", action="store_true",
                         help="standardise dense features (robust to an unknown albedo or exposure)")
     return parser
@@ -203,8 +206,10 @@ def run_pose(args: argparse.Namespace) -> int:
                            design=args.design, pyramid=pyramid,
                            robust=args.robust,
                            truth=truth, progress=not args.quiet, camera=camera, mesh=mesh,
-                           feature_options={"normalize": True} if getattr(args, "normalize", False) else None)
-    write_report(args.out, result, image, render_pose(backend, init), render_pose(backend, result.pose),
+                           feature_options={"normalize": True} if getattr(args, "normalize", False) else None,
+                           estimate_light=getattr(args, "estimate_light", False))
+    final = render_pose(backend, result.pose, result.light, result.exposure)
+    write_report(args.out, result, image, render_pose(backend, init), final,
                  title=f"{Path(args.mesh).name}: {args.features} features, {args.jacobian} Jacobian")
     if not args.quiet:
         state = "converged" if result.converged else "not converged"

@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 import torch
 
 from ..backends.base import RendererBackend
+from ..optim.manifold import LitPose
 from ..scene.camera import Camera
 from ..scene.mesh import Mesh
 from ..scene.pose import Pose, Rotation, se3_exp, se3_log
 from .multistart import multistart_pose
-from .pose import estimate_pose, pose_errors, relative_residual
+from .pose import estimate_pose, pose_errors, relative_residual, render_pose, sun_errors
 
 REACQUIRE = ("previous", "multistart", "none")
 
@@ -66,7 +67,8 @@ class FrameResult:
     of the kept attempt; residual: its relative image residual ρ; flagged: it failed (reason says why);
     start: where the kept attempt started ("init", "prediction", "previous", "multistart"); attempts: solves
     made; seconds; errors: rot_deg / trans_m against a given truth ({} without one); reacquired: a good frame
-    after a flagged one. A flagged frame's pose is the prediction (its solve is not trusted), or the best
+    after a flagged one; light, exposure: the estimated sun (light JSON) and exposure with the light estimated
+    (None otherwise). A flagged frame's pose is the prediction (its solve is not trusted), or the best
     attempt's where there is none (the first frame)."""
 
     frame: str
@@ -85,29 +87,35 @@ class FrameResult:
     seconds: float
     errors: dict = field(default_factory=dict)
     reacquired: bool = False
+    light: dict | None = None
+    exposure: float | None = None
 
     def to_json(self, light: list[dict] | None = None) -> dict:
         """The line of track.jsonl: {"frame", "pose": {"R", "t"}, "iterations", "converged", "stopped", "light",
         "seconds", ...}; a non-finite residual is written as null."""
         return {"frame": self.frame, "index": self.index, "pose": self.pose.to_json(),
                 "iterations": self.iterations, "converged": self.converged, "stopped": self.stopped,
-                "light": light or [], "seconds": self.seconds,
+                "light": [self.light] if self.light is not None else (light or []), "seconds": self.seconds,
                 "residual": self.residual if math.isfinite(self.residual) else None, "flagged": self.flagged,
                 "reason": self.reason, "start": self.start, "attempts": self.attempts, "renders": self.renders,
-                "perturbed_renders": self.perturbed_renders, "reacquired": self.reacquired, **self.errors}
+                "perturbed_renders": self.perturbed_renders, "reacquired": self.reacquired,
+                "exposure": self.exposure, **self.errors}
 
     @staticmethod
     def from_json(data: dict) -> FrameResult:
         """The inverse of `to_json` (a line of an earlier run's track.jsonl, for resuming)."""
         residual = data.get("residual")
-        errors = {k: data[k] for k in ("rot_deg", "trans_m") if k in data}
+        errors = {k: data[k] for k in ("rot_deg", "trans_m", "sun_deg") if k in data}
+        exposure = data.get("exposure")
         return FrameResult(frame=data["frame"], index=int(data["index"]), pose=Pose.from_json(data["pose"]),
                            iterations=int(data["iterations"]), converged=bool(data["converged"]),
                            stopped=str(data["stopped"]), residual=math.inf if residual is None else float(residual),
                            flagged=bool(data["flagged"]), reason=str(data["reason"]), start=str(data["start"]),
                            attempts=int(data["attempts"]), renders=int(data["renders"]),
                            perturbed_renders=int(data["perturbed_renders"]), seconds=float(data["seconds"]),
-                           errors=errors, reacquired=bool(data.get("reacquired", False)))
+                           errors=errors, reacquired=bool(data.get("reacquired", False)),
+                           light=data["light"][0] if exposure is not None else None,
+                           exposure=None if exposure is None else float(exposure))
 
 
 class Tracker:
@@ -158,13 +166,22 @@ class Tracker:
             return f"residual {residual:.3g} above {limit:.3g}"
         return ""
 
+    def light_start(self) -> tuple[torch.Tensor, float] | None:
+        """(sun direction [3], log exposure) of the last good frame that estimated them (None: the model's)."""
+        for f in reversed(self.frames):
+            if not f.flagged and f.light is not None:
+                return torch.tensor(f.light["direction"]), math.log(f.exposure)
+        return None
+
     def _attempt(self, image: torch.Tensor, x0: Pose, truth: Pose | None) -> tuple[float, object, str]:
+        light = {"light_start": self.light_start()} if self.solve_options.get("estimate_light") else {}
         try:
             res = estimate_pose(self.backend, reference_image=image, init_pose=x0, truth=truth, camera=self.camera,
-                                mesh=self.mesh, learned=self.learned, progress=False, **self.solve_options)
+                                mesh=self.mesh, learned=self.learned, progress=False, **light,
+                                **self.solve_options)
         except ValueError as exc:                   # the start (a prediction) puts the model out of view
             return math.inf, None, str(exc)
-        rho = relative_residual(self.backend.render(res.pose)[0], image)
+        rho = relative_residual(render_pose(self.backend, res.pose, res.light, res.exposure), image)
         return rho, res, self.failure(rho, res.message)
 
     def solve(self, name: str, index: int, image: torch.Tensor, init: Pose | None = None,
@@ -215,20 +232,28 @@ class Tracker:
             if not reason:
                 break
         rho, res, reason, kind, x0 = best
+        light, exposure = None, None
         if res is None:                              # every start failed before solving
             pose, iterations, converged, stopped, perturbed = x0, 0, False, reason, 0
         else:
             pose, iterations, converged, stopped = res.pose, res.iterations, res.converged, res.message
-            perturbed = res.perturbed_renders
+            perturbed, light, exposure = res.perturbed_renders, res.light, res.exposure
         if reason and predicted is not None:         # a failed solve says nothing: the track's belief is kept
             pose = predicted
+        if reason and light is not None:
+            kept = next((f for f in reversed(self.frames) if not f.flagged and f.light is not None), None)
+            light, exposure = (None, None) if kept is None else (kept.light, kept.exposure)
+        errors = {} if truth is None else pose_errors(pose, truth)
+        truth_sun = self.solve_options.get("truth_sun")
+        if light is not None and truth_sun is not None:
+            errors.update(sun_errors(LitPose(pose, torch.tensor(light["direction"]), torch.tensor(0.0)), truth_sun))
         if pose is None:
             raise ValueError(f"frame {name!r}: no pose could be found ({reason})")
         return self._record(FrameResult(
             frame=name, index=index, pose=pose.detach(), iterations=iterations, converged=converged,
             stopped=stopped, residual=rho, flagged=bool(reason), reason=reason, start=kind, attempts=attempts,
             renders=renders, perturbed_renders=perturbed, seconds=time.perf_counter() - start_time,
-            errors={} if truth is None else pose_errors(pose, truth)))
+            errors=errors, light=light, exposure=exposure))
 
     def _record(self, frame: FrameResult) -> FrameResult:
         """Append a solved frame; it is `reacquired` when it is good and the frame before it was flagged."""

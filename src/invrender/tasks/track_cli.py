@@ -4,7 +4,7 @@ constant-velocity prediction, failed frames flagged and the track re-acquired.
     invrender track --mesh M --images DIR --camera cam.json [--init pose.json] --light light.json --out OUT
                     [--albedo A] [--features intensity] [--jacobian lstsq|central|learned|autodiff]
                     [--backend invrender|mitsuba] [--pyramid 1,0] [--max-iters N] [--spp S]
-                    [--reacquire previous|multistart|none] [--truth poses.json] [--resume]
+                    [--reacquire previous|multistart|none] [--estimate-light] [--truth poses.json] [--resume]
 
 reads DIR/*.png, *.exr, *.npy in name order and writes into OUT: track.jsonl (one JSON object per frame, appended
 as it is solved: {"frame", "pose": {"R", "t"}, "iterations", "converged", "stopped", "light", "seconds",
@@ -44,7 +44,7 @@ from ..scene.mesh import Mesh, load_mesh
 from ..scene.pose import Pose, so3_log
 from ..scene.scene import Object, Scene
 from .multistart import camera_to_world, reference_depth
-from .pose import JACOBIANS
+from .pose import JACOBIANS, render_pose
 from .pose_cli import BACKENDS, _pyramid, make_backend, parse_albedo, warnings_on_one_line
 from .track import REACQUIRE, FrameResult, Tracker
 
@@ -197,6 +197,8 @@ def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--max-iters", type=int, default=10, help="LM trial steps per pyramid level and frame")
     parser.add_argument("--spp", type=int, default=8, help="samples per pixel of the renders")
     parser.add_argument("--seed", type=int, default=0, help="render seed (common random numbers)")
+    parser.add_argument("--estimate-light", action="store_true",
+                        help="solve for the sun direction and an exposure / albedo scale with the pose")
     parser.add_argument("--reacquire", default="previous", choices=REACQUIRE,
                         help="how a failed frame is retried: from the last good pose, then the multi-start search")
     parser.add_argument("--truth", default=None, help="JSON list of the true poses, one per image (errors)")
@@ -239,7 +241,8 @@ def run_track(args: argparse.Namespace) -> int:
     check_render_memory(scene, args.spp)
     backend = make_backend(args.backend, scene, args.spp, args.seed)
     tracker = Tracker(backend, camera, mesh, reacquire=args.reacquire, features=args.features,
-                      jacobian=args.jacobian, pyramid=pyramid, max_iters=args.max_iters)
+                      jacobian=args.jacobian, pyramid=pyramid, max_iters=args.max_iters,
+                      estimate_light=args.estimate_light)
     if args.resume and log.exists():
         tracker.frames = resume_frames(log, [f.name for f in files])
     light = [light_to_json(x) for x in lights]
@@ -255,7 +258,8 @@ def run_track(args: argparse.Namespace) -> int:
     if not args.no_gif:
         every = max(1, math.ceil(len(frames) / GIF_FRAMES))
         shown = [(image, f) for (_, image), f in zip(_frames(files, camera), frames)][::every]
-        write_gif(out / "overlay.gif", [overlay(image, backend.render(f.pose)[0]) for image, f in shown])
+        write_gif(out / "overlay.gif", [overlay(image, render_pose(backend, f.pose, f.light, f.exposure))
+                                        for image, f in shown])
     if not args.quiet:
         flagged = sum(f.flagged for f in frames)
         print(f"{len(frames)} frames, {flagged} flagged, {sum(f.seconds for f in frames):.1f} s; results in {out}")
