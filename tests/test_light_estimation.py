@@ -141,6 +141,9 @@ def test_light_estimation_refuses_what_it_cannot_move(mesh):
     point = ir.Scene([ir.Object(mesh, ir.Diffuse(0.7), TRUTH)], [ir.PointLight((0, 0, 0), 30.0)], camera())
     with pytest.raises(ValueError, match="lights: expected exactly one directional light"):
         estimate_pose(InvrenderBackend(point), "intensity", image, TRUTH, estimate_light=True, progress=False)
+    with pytest.raises(ValueError, match="normalize"):
+        estimate_pose(wrong_sun_backend(mesh), "intensity", image, TRUTH, estimate_light=True, progress=False,
+                      feature_options={"normalize": True})
     with pytest.raises(ValueError, match="light_start"):
         estimate_pose(wrong_sun_backend(mesh), "intensity", image, TRUTH, estimate_light=True, progress=False,
                       light_start=(torch.zeros(3), 0.0))

@@ -142,10 +142,10 @@ def _view(pose: Pose, index: int) -> tuple[torch.Tensor, torch.Tensor]:
     return views[index] if len(views) > 1 else views[0]
 
 
-def _mesh(mi, obj: Object, name: str, index: int, emitter: dict | None = None):
+def _mesh(mi, obj: Object, name: str, index: int, emitter: dict | None = None, bsdf: dict | None = None):
     """An mi.Mesh holding the object's triangles in world coordinates (pose applied), with vertex normals
     only for smooth shading (Mitsuba then shades flat meshes with their face normals); `emitter`: the dict of
-    an `area` emitter that the shape carries."""
+    an `area` emitter that the shape carries; `bsdf`: a Mitsuba BSDF dict used instead of the material's."""
     mesh = obj.mesh
     R, t = _view(obj.pose, index)
     V = _np(mesh.vertices) @ R.numpy().T + t.numpy()
@@ -154,7 +154,7 @@ def _mesh(mi, obj: Object, name: str, index: int, emitter: dict | None = None):
     if textured and mesh.uv is None:
         raise ValueError(f"{name}: a textured material needs a mesh with uv coordinates")
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict(_bsdf(mi, obj.material))
+    props["bsdf"] = mi.load_dict(_bsdf(mi, obj.material) if bsdf is None else bsdf)
     if emitter is not None:
         props["emitter"] = mi.load_dict(emitter)
     m = mi.Mesh(name, V.shape[0], mesh.num_faces, props=props, has_vertex_normals=smooth,
@@ -215,13 +215,15 @@ def _integrator(name: str, max_depth: int) -> dict:
 
 
 def scene_dict(scene: Scene, spp: int, integrator: str = "direct", camera_index: int = 0,
-               max_depth: int = 6, variant: str = "llvm_ad_rgb") -> dict:
+               max_depth: int = 6, variant: str = "llvm_ad_rgb", bsdfs: dict[int, dict] | None = None) -> dict:
     """A Mitsuba scene dict equivalent to `scene`, for `mi.load_dict`.
 
     spp: samples per pixel (independent sampler). integrator: one of INTEGRATORS; max_depth for "path"
     and "prb_projective" (Mitsuba's meaning: 2 = direct lighting). camera_index: the view of a batched
     scene (camera i, and element i of batched object poses). Objects are named "object_0", "object_1", ...
-    (the shape ids for mi.traverse and MitsubaPoseBackend), lights "light_0", ...
+    (the shape ids for mi.traverse and MitsubaPoseBackend), lights "light_0", ... bsdfs: Mitsuba BSDF dicts by
+    object index, used instead of the conversion of those objects' materials (e.g. a `roughplastic` to render
+    observations with a reflectance the solver's model lacks).
     """
     mi = load_mitsuba(variant)
     if not isinstance(scene, Scene):
@@ -235,7 +237,7 @@ def scene_dict(scene: Scene, spp: int, integrator: str = "direct", camera_index:
     out: dict = {"type": "scene", "integrator": _integrator(integrator, max_depth)}
     far = 1.0
     for i, obj in enumerate(scene.objects):
-        shape = _mesh(mi, obj, f"object_{i}", camera_index)
+        shape = _mesh(mi, obj, f"object_{i}", camera_index, bsdf=(bsdfs or {}).get(i))
         out[f"object_{i}"] = shape
         box = shape.bbox()
         corners = np.array([[box.min.x, box.min.y, box.min.z], [box.max.x, box.max.y, box.max.z]])
@@ -251,12 +253,14 @@ def scene_dict(scene: Scene, spp: int, integrator: str = "direct", camera_index:
 
 
 def render_mitsuba(scene: Scene, spp: int = 64, seed: int = 0, integrator: str = "direct",
-                   max_depth: int = 6, variant: str = "llvm_ad_rgb") -> torch.Tensor:
-    """Render `scene` with Mitsuba 3: linear radiance [H, W, 3] float32 ([B, H, W, 3] for a batched scene)."""
+                   max_depth: int = 6, variant: str = "llvm_ad_rgb", bsdfs: dict[int, dict] | None = None
+                   ) -> torch.Tensor:
+    """Render `scene` with Mitsuba 3: linear radiance [H, W, 3] float32 ([B, H, W, 3] for a batched scene);
+    bsdfs as in `scene_dict`."""
     mi = load_mitsuba(variant)
     images = []
     for b in range(scene.batch_size):
-        mscene = mi.load_dict(scene_dict(scene, spp, integrator, b, max_depth, variant))
+        mscene = mi.load_dict(scene_dict(scene, spp, integrator, b, max_depth, variant, bsdfs))
         images.append(torch.from_numpy(np.array(mi.render(mscene, spp=spp, seed=seed), dtype=np.float32)))
     return torch.stack(images) if scene.batched else images[0]
 

@@ -302,6 +302,9 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
         extractor.set_reference(image)
 
     if estimate_light:
+        if (feature_options or {}).get("normalize"):
+            raise ValueError("feature_options: normalize makes the features blind to the exposure that "
+                             "estimate_light fits; use one or the other")
         if not callable(getattr(backend, "with_sun", None)):
             raise ValueError(f"estimate_light: the {type(backend).__name__} backend cannot move the light; use the "
                              "invrender backend")

@@ -12,7 +12,10 @@ pose, and a gap longer than `max_gap` frames drops the velocity.
 
 A frame fails when its solve diverged, the model left the view, or its relative image residual
 ρ = ‖I(x) − I‖² / ‖I‖² exceeds both `fail_factor` times the median of the last `window` good frames and
-`residual_floor` (a frame the model explains only in part: a dropped or corrupted image, a lost lock). A failed
+`residual_floor` (a frame the model explains only in part: a dropped or corrupted image, a lost lock). The floor,
+0.25, sits between what a right pose leaves under a reflectance the model lacks (ISS at 300 m rendered by Mitsuba
+with `roughplastic`, fitted by the Lambertian model with the light estimated: 0.085) and what a wrong one leaves
+(0.6-0.9). A failed
 frame is retried from the last good pose without velocity and then, with `reacquire="multistart"`, by the
 wide-basin search (`tasks.multistart`); the attempt with the smallest ρ is kept, and the frame stays flagged if
 even that fails. Flagged frames never feed the prediction. With `jacobian="learned"` one regressor per pyramid
@@ -130,7 +133,7 @@ class Tracker:
     """
 
     def __init__(self, backend: RendererBackend, camera: Camera, mesh: Mesh, *, fail_factor: float = 4.0,
-                 residual_floor: float = 0.05, window: int = 5, reacquire: str = "previous", max_gap: int = 3,
+                 residual_floor: float = 0.25, window: int = 5, reacquire: str = "previous", max_gap: int = 3,
                  multistart_options: dict | None = None, **solve_options):
         if reacquire not in REACQUIRE:
             raise ValueError(f"reacquire: expected one of {REACQUIRE}, got {reacquire!r}")
