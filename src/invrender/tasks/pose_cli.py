@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import sys
 import warnings
 from pathlib import Path
@@ -74,8 +75,13 @@ def load_inputs(args: argparse.Namespace) -> tuple[Mesh, torch.Tensor, Camera, P
     return mesh, image, camera, init, lights, parse_albedo(args.albedo), truth
 
 
-def make_backend(kind: str, scene: Scene, spp: int, seed: int = 0):
-    """The renderer of the object's poses: "invrender" (InvrenderBackend) or "mitsuba" (MitsubaPoseBackend)."""
+def make_backend(kind: str, scene: Scene, spp: int, seed: int = 0, ray: str | None = None, workers: int = 2):
+    """The renderer of the object's poses: "invrender" (InvrenderBackend) or "mitsuba" (MitsubaPoseBackend);
+    with `ray` (a cluster address, or "auto"), the same renderer on `workers` Ray workers (RayBackend)."""
+    if ray is not None:
+        from ..backends.ray_backend import RayBackend
+
+        return RayBackend(functools.partial(make_backend, kind, scene, spp, seed), workers=workers, address=ray)
     if kind == "invrender":
         return InvrenderBackend(scene, 0, spp, seed)
     if kind == "mitsuba":
@@ -170,9 +176,17 @@ def add_pose_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--estimate-light", action="store_true",
                         help="solve for the sun direction and an exposure / albedo scale with the pose")
+    add_ray_arguments(parser)
     parser.add_argument("--normalize", action="store_true",
                         help="standardise dense features (robust to an unknown albedo or exposure)")
     return parser
+
+
+def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
+    """--ray and --ray-workers (the optional Ray scale-out of the renders)."""
+    parser.add_argument("--ray", default=None, metavar="auto|HOST:PORT",
+                        help="render on a Ray cluster (pip install 'invrender[ray]'): 'auto' or its head's address")
+    parser.add_argument("--ray-workers", type=int, default=2, help="Ray workers rendering the batches (default 2)")
 
 
 def _pyramid(text: str) -> tuple[int, ...]:
@@ -200,7 +214,8 @@ def run_pose(args: argparse.Namespace) -> int:
     mesh, image, camera, init, lights, albedo, truth = load_inputs(args)
     scene = Scene([Object(mesh, Diffuse(albedo), init)], lights, camera)
     check_render_memory(scene, args.spp)  # one view: a lower bound of what the solver's batches need
-    backend = make_backend(args.backend, scene, args.spp, args.seed)
+    backend = make_backend(args.backend, scene, args.spp, args.seed, getattr(args, "ray", None),
+                           getattr(args, "ray_workers", 2))
     result = estimate_pose(backend, args.features, image, init, jacobian=args.jacobian, method=args.method,
                            max_iters=args.max_iters, total_iters=args.total_iters,
                            design=args.design, pyramid=pyramid,

@@ -5,6 +5,7 @@ constant-velocity prediction, failed frames flagged and the track re-acquired.
                     [--albedo A] [--features intensity] [--jacobian lstsq|central|learned|autodiff]
                     [--backend invrender|mitsuba] [--pyramid 1,0] [--max-iters N] [--spp S]
                     [--reacquire previous|multistart|none] [--estimate-light] [--truth poses.json] [--resume]
+                    [--ray auto|HOST:PORT --ray-workers W]
 
 reads DIR/*.png, *.exr, *.npy in name order and writes into OUT: track.jsonl (one JSON object per frame, appended
 as it is solved: {"frame", "pose": {"R", "t"}, "iterations", "converged", "stopped", "light", "seconds",
@@ -45,7 +46,7 @@ from ..scene.pose import Pose, so3_log
 from ..scene.scene import Object, Scene
 from .multistart import camera_to_world, reference_depth
 from .pose import JACOBIANS, render_pose
-from .pose_cli import BACKENDS, _pyramid, make_backend, parse_albedo, warnings_on_one_line
+from .pose_cli import BACKENDS, _pyramid, add_ray_arguments, make_backend, parse_albedo, warnings_on_one_line
 from .track import REACQUIRE, FrameResult, Tracker
 
 IMAGE_SUFFIXES = (".png", ".exr", ".npy")
@@ -199,6 +200,7 @@ def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--seed", type=int, default=0, help="render seed (common random numbers)")
     parser.add_argument("--estimate-light", action="store_true",
                         help="solve for the sun direction and an exposure / albedo scale with the pose")
+    add_ray_arguments(parser)
     parser.add_argument("--reacquire", default="previous", choices=REACQUIRE,
                         help="how a failed frame is retried: from the last good pose, then the multi-start search")
     parser.add_argument("--truth", default=None, help="JSON list of the true poses, one per image (errors)")
@@ -239,7 +241,7 @@ def run_track(args: argparse.Namespace) -> int:
                          f"another --out")
     scene = Scene([Object(mesh, Diffuse(parse_albedo(args.albedo)), init or in_front(camera, mesh))], lights, camera)
     check_render_memory(scene, args.spp)
-    backend = make_backend(args.backend, scene, args.spp, args.seed)
+    backend = make_backend(args.backend, scene, args.spp, args.seed, args.ray, args.ray_workers)
     tracker = Tracker(backend, camera, mesh, reacquire=args.reacquire, features=args.features,
                       jacobian=args.jacobian, pyramid=pyramid, max_iters=args.max_iters,
                       estimate_light=args.estimate_light)
