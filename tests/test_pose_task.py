@@ -26,12 +26,7 @@ TRUTH = ir.Pose(ir.Rotation.from_axis_angle(torch.tensor([0.35, -0.4, 0.1])), to
 SUN = {"type": "directional", "direction": [-0.4, 0.5, 1.0], "irradiance": 3.0}
 
 
-@pytest.fixture(autouse=True)
-def two_threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(min(n, 2))
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("two_threads")
 
 
 @pytest.fixture(scope="module")

@@ -27,12 +27,7 @@ XI = torch.tensor([0.0, 0.06, 0.02, 0.02, 0.01, -0.3])   # per frame: tumble (ra
 FRAMES = 7
 
 
-@pytest.fixture(autouse=True)
-def two_threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(min(n, 2))
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("two_threads")
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +213,7 @@ def test_the_command_recovers_a_90_degree_error_by_the_multistart_search(files):
 def test_the_command_rejects_bad_inputs_naming_the_option(files):
     d = files
     (d / "empty").mkdir()
-    with pytest.raises(ValueError, match="images: no PNG"):
+    with pytest.raises(ValueError, match="images: no image"):
         run_track(track_args(d, images=str(d / "empty")))
     (d / "two.json").write_text(json.dumps([truth(0).to_json()] * 2))
     with pytest.raises(ValueError, match="truth: expected a JSON list of 7 poses"):

@@ -75,7 +75,8 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _images(folder: str | Path) -> list[Path]:
+def list_images(folder: str | Path) -> list[Path]:
+    """The images of `folder` (PNG, JPEG, EXR, NPY) in name order; ValueError(images: ...) when there are none."""
     p = Path(folder)
     if not p.is_dir():
         raise ValueError(f"images: {str(p)!r} is not a folder of images")
@@ -88,21 +89,23 @@ def _images(folder: str | Path) -> list[Path]:
 def read_views(folder: str | Path, cameras: list[Camera]) -> torch.Tensor:
     """The images of `folder` in name order, one per camera, as linear radiance [B, H, W, 3]; a count or a size
     that does not match the cameras raises ValueError naming --images."""
-    files = _images(folder)
+    files = list_images(folder)
     if len(files) != len(cameras):
         raise ValueError(f"images: {len(files)} images in {str(folder)!r} but {len(cameras)} cameras; give one "
                          "image per camera (images are taken in name order)")
-    targets = []
-    for f, cam in zip(files, cameras):
-        try:
-            img = read_image(f)
-        except ValueError as exc:
-            raise ValueError(f"images: {exc}") from None
-        if tuple(img.shape[:2]) != (cam.height, cam.width):
-            raise ValueError(f"images: {f.name} is {img.shape[1]}x{img.shape[0]} pixels but its camera is "
-                             f"{cam.width}x{cam.height}")
-        targets.append(img)
-    return torch.stack(targets)
+    return torch.stack([read_view(f, cam) for f, cam in zip(files, cameras)])
+
+
+def read_view(path: Path, camera: Camera) -> torch.Tensor:
+    """One image [H, W, 3] (linear radiance) of --images, checked against its camera's size."""
+    try:
+        img = read_image(path)
+    except ValueError as exc:
+        raise ValueError(f"images: {exc}") from None
+    if tuple(img.shape[:2]) != (camera.height, camera.width):
+        raise ValueError(f"images: {path.name} is {img.shape[1]}x{img.shape[0]} pixels but its camera is "
+                         f"{camera.width}x{camera.height}")
+    return img
 
 
 def read_cameras(path: str | Path) -> list[Camera]:

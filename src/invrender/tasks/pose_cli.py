@@ -51,21 +51,27 @@ def parse_albedo(text: str) -> tuple[float, ...]:
     return values
 
 
-def load_inputs(args: argparse.Namespace) -> tuple[Mesh, torch.Tensor, Camera, Pose, list, tuple, Pose | None]:
-    """Read and check the command's inputs; every problem raises ValueError naming the option."""
+def load_mesh_and_camera(args: argparse.Namespace) -> tuple[Mesh, Camera]:
+    """--mesh and --camera (a file of one camera); problems raise ValueError naming the option."""
     try:
         mesh = load_mesh(args.mesh)
     except ValueError as exc:
         raise ValueError(f"mesh: {exc}") from None
-    try:
-        image = read_image(args.image)
-    except ValueError as exc:
-        raise ValueError(f"image: {exc}") from None
     camera = Camera.load(args.camera)
     if isinstance(camera, list):
         if len(camera) != 1:
             raise ValueError(f"camera: expected one camera, the file {args.camera!r} holds {len(camera)}")
         camera = camera[0]
+    return mesh, camera
+
+
+def load_inputs(args: argparse.Namespace) -> tuple[Mesh, torch.Tensor, Camera, Pose, list, tuple, Pose | None]:
+    """Read and check the command's inputs; every problem raises ValueError naming the option."""
+    mesh, camera = load_mesh_and_camera(args)
+    try:
+        image = read_image(args.image)
+    except ValueError as exc:
+        raise ValueError(f"image: {exc}") from None
     if tuple(image.shape[:2]) != (camera.height, camera.width):
         raise ValueError(f"image: {args.image!r} is {image.shape[1]}x{image.shape[0]} pixels but the camera is "
                          f"{camera.width}x{camera.height}")
@@ -233,17 +239,23 @@ def run_pose(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m invrender.tasks.pose_cli ...`: run_pose, with bad input reported as an error (exit code 2)."""
-    parser = add_pose_arguments(argparse.ArgumentParser(prog="invrender pose", description=__doc__.split("\n")[0]))
+def command_main(prog: str, add_arguments, run, argv: list[str] | None, doc: str | None) -> int:
+    """The entry point of one command run as a module: parse `argv` with `add_arguments`, check --out, call
+    run(args); bad input is reported as one line "prog: error: ..." (exit code 2), warnings one line each."""
+    parser = add_arguments(argparse.ArgumentParser(prog=prog, description=(doc or "").split("\n")[0]))
     args = parser.parse_args(argv)
-    with warnings_on_one_line("invrender pose"):
+    with warnings_on_one_line(prog):
         try:
             check_out_dir(args.out, "--out")
-            return run_pose(args)
+            return run(args)
         except ValueError as exc:
-            print(f"invrender pose: error: {one_line(exc, 2000)}", file=sys.stderr)
+            print(f"{prog}: error: {one_line(exc, 2000)}", file=sys.stderr)
             return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m invrender.tasks.pose_cli ...`: run_pose, with bad input reported as an error (exit code 2)."""
+    return command_main("invrender pose", add_pose_arguments, run_pose, argv, __doc__)
 
 
 @contextlib.contextmanager

@@ -7,8 +7,8 @@ constant-velocity prediction, failed frames flagged and the track re-acquired.
                     [--reacquire previous|multistart|none] [--estimate-light] [--truth poses.json] [--resume]
                     [--ray auto|HOST:PORT --ray-workers W]
 
-reads DIR/*.png, *.exr, *.npy in name order and writes into OUT: track.jsonl (one JSON object per frame, appended
-as it is solved: {"frame", "pose": {"R", "t"}, "iterations", "converged", "stopped", "light", "seconds",
+reads the images of DIR (PNG, JPEG, EXR, NPY) in name order and writes into OUT: track.jsonl (one JSON object per
+frame, appended as it is solved: {"frame", "pose": {"R", "t"}, "iterations", "converged", "stopped", "light", "seconds",
 "residual", "flagged", "reason", ...}), summary.json (frames, flagged, re-acquired, time, renders; errors against
 --truth), track.png (pose and residual over the frames) and overlay.gif (each image with the fitted model's
 outline in red). Without --init the first frame is found by the multi-start search. --resume continues the
@@ -30,38 +30,33 @@ from ..features import NAMES as FEATURE_NAMES
 from ..features.base import luminance
 from ..imageio_utils import (
     append_json_line,
-    check_out_dir,
-    read_image,
     read_json_lines,
     save_figure,
     write_gif,
     write_json,
 )
 from ..scene.camera import Camera
-from ..scene.checks import check_render_memory, one_line, read_json
+from ..scene.checks import check_render_memory, read_json
 from ..scene.light import light_to_json, parse_light
 from ..scene.material import Diffuse
-from ..scene.mesh import Mesh, load_mesh
+from ..scene.mesh import Mesh
 from ..scene.pose import Pose, so3_log
 from ..scene.scene import Object, Scene
+from .fit_cli import list_images, read_view
 from .multistart import camera_to_world, reference_depth
 from .pose import JACOBIANS, render_pose
-from .pose_cli import BACKENDS, _pyramid, add_ray_arguments, make_backend, parse_albedo, warnings_on_one_line
+from .pose_cli import (
+    BACKENDS,
+    _pyramid,
+    add_ray_arguments,
+    command_main,
+    load_mesh_and_camera,
+    make_backend,
+    parse_albedo,
+)
 from .track import REACQUIRE, FrameResult, Tracker
 
-IMAGE_SUFFIXES = (".png", ".exr", ".npy")
 GIF_FRAMES = 120  # overlay.gif shows every k-th frame of a longer sequence
-
-
-def list_frames(folder: str | Path) -> list[Path]:
-    """The images of `folder` (PNG, EXR, NPY) in name order; ValueError(images: ...) when there are none."""
-    p = Path(folder)
-    if not p.is_dir():
-        raise ValueError(f"images: {str(p)!r} is not a folder")
-    files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file())
-    if not files:
-        raise ValueError(f"images: no PNG, EXR or NPY image in {str(p)!r}")
-    return files
 
 
 def read_truths(path: str, count: int) -> list[Pose]:
@@ -75,14 +70,7 @@ def read_truths(path: str, count: int) -> list[Pose]:
 
 def _frames(files: list[Path], camera: Camera):
     for f in files:
-        try:
-            image = read_image(f)
-        except ValueError as exc:
-            raise ValueError(f"images: {exc}") from None
-        if tuple(image.shape[:2]) != (camera.height, camera.width):
-            raise ValueError(f"images: {f.name} is {image.shape[1]}x{image.shape[0]} pixels but the camera is "
-                             f"{camera.width}x{camera.height}")
-        yield f.name, image
+        yield f.name, read_view(f, camera)
 
 
 def resume_frames(path: Path, names: list[str]) -> list[FrameResult]:
@@ -219,16 +207,8 @@ def run_track(args: argparse.Namespace) -> int:
     if not isinstance(args.max_iters, int) or args.max_iters < 1:
         raise ValueError(f"max_iters: expected an integer >= 1, got {args.max_iters!r}")
     pyramid = _pyramid(args.pyramid)
-    files = list_frames(args.images)
-    try:
-        mesh = load_mesh(args.mesh)
-    except ValueError as exc:
-        raise ValueError(f"mesh: {exc}") from None
-    camera = Camera.load(args.camera)
-    if isinstance(camera, list):
-        if len(camera) != 1:
-            raise ValueError(f"camera: expected one camera, the file {args.camera!r} holds {len(camera)}")
-        camera = camera[0]
+    files = list_images(args.images)
+    mesh, camera = load_mesh_and_camera(args)
     init = Pose.from_json(read_json(args.init, "init"), "init") if args.init else None
     truths = read_truths(args.truth, len(files)) if args.truth else None
     lights = parse_light(read_json(args.light, "light"), folder=Path(args.light).parent)
@@ -270,15 +250,7 @@ def run_track(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m invrender.tasks.track_cli ...`: run_track, bad input reported as an error (exit code 2)."""
-    parser = add_track_arguments(argparse.ArgumentParser(prog="invrender track", description=__doc__.split("\n")[0]))
-    args = parser.parse_args(argv)
-    with warnings_on_one_line("invrender track"):
-        try:
-            check_out_dir(args.out, "--out")
-            return run_track(args)
-        except ValueError as exc:
-            print(f"invrender track: error: {one_line(exc, 2000)}", file=sys.stderr)
-            return 2
+    return command_main("invrender track", add_track_arguments, run_track, argv, __doc__)
 
 
 if __name__ == "__main__":
