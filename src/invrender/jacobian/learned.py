@@ -68,6 +68,10 @@ class LearnedJacobian(JacobianSource):
         1, because the coarse level's larger steps bias it (ISS: a seeded anchor trusted for 2 steps left 3 of
         10 solves 0.13-0.8 deg off; trusted for 1, all 10 converged and Itokawa's median perturbed renders
         fell from 48 to 36).
+    unit: optional per-DoF units u [P] (e.g. the finite-difference steps of the solve): the regressor then learns
+        J diag(u), the change of the features per unit step, and answers J = J_u diag(u)⁻¹. A tracking sequence
+        sets u to each frame's steps (`estimate_pose(learned=...)`), which follow the range, so the Jacobian in
+        these units changes little from frame to frame while J itself grows as the range shrinks.
     Counters: `base_calls`, `predictions`; `validation_errors` lists every validation.
     """
 
@@ -93,6 +97,7 @@ class LearnedJacobian(JacobianSource):
         self.anchor_predictions = anchor_predictions
         self.base_calls = 0
         self.predictions = 0
+        self.unit: torch.Tensor | None = None
         self.validation_errors: list[float] = []
         self._reset(None)
 
@@ -125,12 +130,13 @@ class LearnedJacobian(JacobianSource):
         if J.dim() != 2 or J.shape[0] != f0.numel():
             raise ValueError(f"J: expected a Jacobian [{f0.numel()}, P], got {list(J.shape)}")
         self._use_shape(tuple(J.shape))
-        self._add_pair(f0, J.to(torch.float64))
+        self._add_pair(f0, self._to_units(J.to(torch.float64)))
         self._since_check = 0 if self.check_every is None else max(0, self.check_every - self.anchor_predictions)
         self._last_accepted = True
 
     def predict(self, f0: torch.Tensor) -> torch.Tensor:
-        """J_pred(f_0) [M, P] (float64) from the nearest buffered anchor; needs at least one base call."""
+        """J_pred(f_0) [M, P] (float64; per unit step u when `unit` is set) from the nearest buffered anchor; needs
+        at least one base call."""
         z0 = self._Pi @ f0.to(torch.float64)
         z_a, J_a = min(self._buffer, key=lambda p: float((p[0] - z0).norm()))
         if self._sigma_z is None:
@@ -152,16 +158,24 @@ class LearnedJacobian(JacobianSource):
         if J_pred is not None and self._trusted():
             self._since_check += 1
             self.predictions += 1
-            return JacobianEstimate(J_pred.to(f0.dtype), renders=0, predicted=True)
+            return JacobianEstimate(self._from_units(J_pred).to(f0.dtype), renders=0, predicted=True)
         est = self.base(problem, x, f0)
         self.base_calls += 1
-        J_fd = est.J.to(torch.float64)
+        J_fd = self._to_units(est.J.to(torch.float64))
         if J_pred is not None:  # a buffered pair exists, so S is set
             self.validation_errors.append(relative_error(J_pred, J_fd, self._S))
         self._add_pair(f0, J_fd)
         self._since_check = 0
         self._last_accepted = None
         return est
+
+    def _to_units(self, J: torch.Tensor) -> torch.Tensor:
+        """J diag(u) (J itself without units)."""
+        return J if self.unit is None else J * self.unit.to(J)
+
+    def _from_units(self, J_u: torch.Tensor) -> torch.Tensor:
+        """J = J_u diag(u)⁻¹."""
+        return J_u if self.unit is None else J_u / self.unit.to(J_u)
 
     def _use_shape(self, shape: tuple[int, int]) -> None:
         """Keep the buffer and G_w for Jacobians of `shape` (M, P); another shape starts them afresh."""
@@ -180,21 +194,28 @@ class LearnedJacobian(JacobianSource):
     def _refit(self) -> None:
         """W₂ = argmin ½ Σ_ij ‖W₂ h_ij − ΔJ_ij / S‖² + ½ μ ‖W₂‖²_F over all ordered pairs i ≠ j of the buffer, with
         h_ij = tanh(W₁ Δz_ij) and μ = `ridge` · mean ‖h_ij‖², solved exactly (a Cholesky solve of the hidden ×
-        hidden normal equations)."""
-        if len(self._buffer) < 2:
+        hidden normal equations). The right-hand side Σ_ij h_ij ΔJ_ijᵀ is contracted through the N buffered
+        Jacobians, Σ_n c_n J_nᵀ with c_n = Σ_i h_in − Σ_j h_nj, never forming the N(N − 1) differences (a tracking
+        sequence's full buffer of 256x256 features held 1 GB of them and spent 15 s a frame on the refit)."""
+        N = len(self._buffer)
+        if N < 2:
             return
         z = torch.stack([p[0] for p in self._buffer])                    # [N, d]
-        J = torch.stack([p[1] for p in self._buffer]) / self._S          # [N, M, P]
-        i, j = torch.meshgrid(torch.arange(len(z)), torch.arange(len(z)), indexing="ij")
+        i, j = torch.meshgrid(torch.arange(N), torch.arange(N), indexing="ij")
         off = i != j
-        dz, dJ = z[j[off]] - z[i[off]], (J[j[off]] - J[i[off]]).flatten(1)
+        i, j = i[off], j[off]
+        dz = z[j] - z[i]
         if self._sigma_z is None:
             self._sigma_z = dz.norm(dim=1).max().clamp_min(1e-30)
         with torch.no_grad():
             h = self._G[1](self._G[0](dz / self._sigma_z))               # random features [pairs, hidden]
             mu = self.ridge * float(h.pow(2).sum(1).mean())
             L = torch.linalg.cholesky(h.T @ h + mu * torch.eye(self.hidden, dtype=h.dtype))
-            self._G[2].weight.copy_(torch.cholesky_solve(h.T @ dJ, L).T)  # W₂ [M·P, hidden]
+            c = torch.zeros(N, self.hidden, dtype=h.dtype).index_add_(0, j, h).index_add_(0, i, -h)   # [N, hidden]
+            rhs = torch.zeros(self.hidden, self._buffer[0][1].numel(), dtype=h.dtype)
+            for n, (_, J_n) in enumerate(self._buffer):
+                rhs.addmm_(c[n][:, None], (J_n / self._S).reshape(1, -1))  # Σ_n c_n (J_n / S)ᵀ [hidden, M·P]
+            self._G[2].weight.copy_(torch.cholesky_solve(rhs, L).T)      # W₂ [M·P, hidden]
 
 
 class SeedsFinerLevels(JacobianSource):

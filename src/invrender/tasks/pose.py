@@ -337,6 +337,8 @@ def estimate_pose(backend: RendererBackend, features: str | Features, reference_
             sources.append(learned[k])
         else:
             sources.append(_source(jacobian, level_steps, backend, extractor, design))
+        if learned is not None and jacobian == "learned":
+            sources[-1].unit = level_steps          # learned per step, which follows the range across frames
     if jacobian == "learned" and learned is not None and not kept:
         learned[:] = sources
     if jacobian == "learned" and isinstance(features, str) and dense:  # coarse batches seed the finer levels
