@@ -10,7 +10,8 @@ scenario's translation error in a random direction. Variants: "nominal" (the sol
 Success: final errors within the scenario's thresholds (ISS 0.12 m and 0.12°, Itokawa 2.38 m and 2.11°, the
 results of Bhaskara et al. 2022; Bennu as Itokawa, at the same range; the CubeSat at 3 m, where its 1.2 m fill
 about as much of the view as the ISS at 190 m, and the procedural satellite at 12 m: 0.02 m and 0.12°).
-Writes benchmarks/results/bench_pose.json and bench_pose.md.
+With --estimate-light the solver fits the sun's direction and an exposure with the pose. Writes
+benchmarks/results/NAME.json and NAME.md (--name, default bench_pose).
 
     python benchmarks/bench_pose.py --trials 3 --scenarios iss,itokawa,cubesat,bennu,satellite,asteroid
 """
@@ -142,7 +143,9 @@ def run(args: argparse.Namespace) -> dict:
                                                 max_iters=args.max_iters, total_iters=args.total_iters,
                                                 design=args.design, pyramid=(1, 0), truth=truth,
                                                 progress=False,
-                                                feature_options={"normalize": True} if args.normalize else None)
+                                                feature_options={"normalize": True} if args.normalize else None,
+                                                estimate_light=args.estimate_light,
+                                                truth_sun=torch.tensor(setup.sun) / torch.tensor(setup.sun).norm())
                         except ValueError as exc:                 # e.g. a start out of view
                             print(f"{name} trial {trial} {variant} {method}: {exc}")
                             continue
@@ -152,6 +155,7 @@ def run(args: argparse.Namespace) -> dict:
                                "perturbed_renders": res.perturbed_renders, "seconds": res.seconds,
                                "converged": res.converged, "init_rot_deg": e0["rot_deg"],
                                "init_trans_m": e0["trans_m"], "rot_deg": e["rot_deg"], "trans_m": e["trans_m"],
+                               "sun_deg": res.history[-1].get("sun_deg"),
                                "success": e["rot_deg"] <= setup.tol_deg and e["trans_m"] <= setup.tol_m}
                         rows.append(row)
                         print(f"{name:<9} #{trial} {variant:<8} {method:<8} {res.iterations:>3} it "
@@ -172,7 +176,8 @@ def summarise(rows: list[dict]) -> list[dict]:
              "iterations": med(r["iterations"] for r in g), "renders": med(r["renders"] for r in g),
              "perturbed_renders": med(r["perturbed_renders"] for r in g),
              "trans_m": med(r["trans_m"] for r in g), "rot_deg": med(r["rot_deg"] for r in g),
-             "s_per_iter": sum(r["seconds"] for r in g) / max(1, sum(r["iterations"] for r in g))}
+             "s_per_iter": sum(r["seconds"] for r in g) / max(1, sum(r["iterations"] for r in g)),
+             "sun_deg": med(r["sun_deg"] for r in g) if all(r.get("sun_deg") is not None for r in g) else None}
             for (s, v, m), g in groups.items()]
 
 
@@ -181,12 +186,13 @@ def markdown(summary: list[dict], meta: dict) -> str:
              f"Settings: {json.dumps(meta['settings'])}", "",
              "Medians over trials; success = final errors within the scenario's thresholds.", "",
              "| scenario | variant | method | trials | success | iterations | renders | perturbed renders "
-             "| trans err (m) | rot err (°) | s / iter |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| trans err (m) | rot err (°) | sun err (°) | s / iter |", "|" + "---|" * 12]
     for r in summary:
         lines.append(f"| {r['scenario']} | {r['variant']} | {r['method']} | {r['trials']} | "
                      f"{100 * r['success_rate']:.0f} % | {r['iterations']:g} | {r['renders']:g} | "
                      f"{r['perturbed_renders']:g} | "
-                     f"{r['trans_m']:.4f} | {r['rot_deg']:.4f} | {r['s_per_iter']:.2f} |")
+                     f"{r['trans_m']:.4f} | {r['rot_deg']:.4f} | "
+                     f"{'n/a' if r.get('sun_deg') is None else format(r['sun_deg'], '.2f')} | {r['s_per_iter']:.2f} |")
     lines += [""] + [f"- {m}" for m in meta["skipped"]]
     return "\n".join(lines) + "\n"
 
@@ -208,6 +214,9 @@ def main() -> None:
     p.add_argument("--features", default="intensity", help="dense feature kind (intensity, rgb, gradient, ...)")
     p.add_argument("--normalize", action="store_true",
                    help="standardise each feature vector (f - mean) / std: invariant to a global gain and offset")
+    p.add_argument("--estimate-light", action="store_true",
+                   help="solve for the sun direction and an exposure with the pose (estimate_light)")
+    p.add_argument("--name", default="bench_pose", help="the results' file name (NAME.json, NAME.md)")
     p.add_argument("--out", default=str(ROOT / "results"))
     args = p.parse_args()
     bad = [s for s in args.scenarios.split(",") if s not in SETUPS]
@@ -223,9 +232,9 @@ def main() -> None:
             "wall_seconds": time.perf_counter() - start, "skipped": result["skipped"]}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_pose.json").write_text(json.dumps({**meta, "summary": summary, "trials": result["rows"]},
+    (out / f"{args.name}.json").write_text(json.dumps({**meta, "summary": summary, "trials": result["rows"]},
                                                     indent=2) + "\n")
-    (out / "bench_pose.md").write_text(markdown(summary, meta))
+    (out / f"{args.name}.md").write_text(markdown(summary, meta))
     print(markdown(summary, meta))
 
 
