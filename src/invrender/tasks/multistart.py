@@ -18,7 +18,8 @@ With no starting pose (or one tens of degrees off) the solver's basin does not r
    ranks them by the relative image residual ‖I(x) − I‖² / ‖I‖² (`relative_residual`): a coarse cost of an
    unrefined start does not tell a start 20° off the truth from a near-symmetric flip (the procedural satellite:
    the start 22° off ranked 26th of 512 by coarse cost, flips 160-180° off first; after 4 coarse steps its
-   residual was 0.011 against 0.05 for the next and 0.13 for the best flip);
+   residual was 0.011 against 0.05 for the next and 0.13 for the best flip). 64 are screened: at 48 px the
+   start that succeeds ranked 31st, too close to a smaller cut for other CPUs' rounding;
 5. refines the `keep` best from level ℓ − 1 down to 0 and returns the one with the smallest residual.
 
 Lit pixels are those brighter than `threshold` times the observed image's brightest, in the renders and in the
@@ -164,7 +165,7 @@ class MultiStartResult:
 
 
 def multistart_pose(backend: RendererBackend, image: torch.Tensor, camera: Camera, mesh: Mesh,
-                    rotations: int = 512, screen: int = 32, screen_iters: int = 4, keep: int = 2,
+                    rotations: int = 512, screen: int = 64, screen_iters: int = 4, keep: int = 2,
                     level: int | None = None,
                     features: str = "intensity", threshold: float = 0.05, max_iters: int = 10,
                     blur_sigma: float = 2.0, progress: bool = True, truth: Pose | None = None,
