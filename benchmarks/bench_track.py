@@ -197,7 +197,7 @@ def markdown(result: dict) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--frames", type=int, default=60, help="frames per sequence (0: the basin alone)")
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--scenarios", default="iss,itokawa")
     p.add_argument("--methods", default="lstsq,learned")
@@ -212,7 +212,7 @@ def main() -> None:
     torch.set_num_threads(2)
     cases, basin, skipped = [], [], []
     with tempfile.TemporaryDirectory(prefix="bench_track_") as tmp:
-        for name in args.scenarios.split(","):
+        for name in args.scenarios.split(",") if args.frames else []:
             if SETUPS[name].needs and not (DATA / SETUPS[name].needs).is_file():
                 skipped.append(f"{name}: skipped, {DATA / SETUPS[name].needs} is absent")
                 print(skipped[-1])

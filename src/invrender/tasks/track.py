@@ -227,7 +227,7 @@ class Tracker:
                     reason = self.failure(rho, res.message)
             else:
                 rho, res, reason = self._attempt(image, x0, truth)
-                renders += 1
+                renders += res is not None                # the render of the residual
             if res is not None:
                 renders += res.renders
             if best is None or rho < best[0]:
