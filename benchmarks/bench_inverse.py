@@ -8,9 +8,11 @@ and a faint constant sky. Then, with invrender:
                distance (mean of both directions, 200k points a side) to Spot as a fraction of Spot's bounding-box
                diagonal;
   texture      Spot's albedo texture (its own spot_texture.png, downsampled to --texture-size) with the geometry
-               known (ir.tasks.fit, unknown albedo_texture): PSNR of the fitted texels against the truth over the
-               visible texels (those covering at least half a pixel of the views: d(sum of the images under a
-               unit sky) / d(texel) >= 0.5), on the linear reflectance;
+               known (ir.tasks.fit, unknown albedo_texture), by the linear solver (reweighted least squares,
+               --texture-rounds rounds of conjugate gradients at --texture-spp) and, for contrast, by Adam
+               (--texture-iterations steps, 4 views and 4 spp each): PSNR of the fitted texels against the truth
+               over the visible texels (those covering at least half a pixel of the views: d(sum of the images
+               under a unit sky) / d(texel) >= 0.5), on the linear reflectance;
   sun          the sun's direction and irradiance with geometry and albedo known, from a start 20 degrees off;
   ablation     the reconstruction again with one change each: no boundary terms, one stage (no coarse to fine), a
                Laplacian term, L2 instead of L1, at --ablation-iterations each.
@@ -18,6 +20,10 @@ and a faint constant sky. Then, with invrender:
     .venv/bin/python benchmarks/bench_inverse.py [--size 256] [--iterations 900] [--ablation-iterations 300]
         [--skip-ablation] [--out benchmarks/results]
 
+Each light is rendered by Mitsuba on its own and the images summed (render_mitsuba per_light): with the sun and
+the sky in one render Mitsuba's one-emitter-per-sample choice leaves about 9 % noise in sunlit pixels at 128 spp.
+
+A run of some tasks (--only) keeps the other tasks' results of the earlier run in the files, each row dated.
 Writes bench_inverse.json and .md (and the reconstruction's mesh.ply, loss plot and comparison images) to --out.
 """
 
@@ -38,9 +44,11 @@ import invrender as ir
 from bench_gradients_cad import git_state, machine
 from invrender.diagnostics.chamfer import chamfer_distance
 from invrender.imageio_utils import read_image, write_json, write_ply, write_png
+from invrender.scene.checks import read_json
 from invrender.scene.pose import so3_exp
 from invrender.tasks.fit import FitSettings, fit
 from invrender.tasks.fit_cli import plot_losses
+from invrender.tasks.linear_fit import ROUND_STEPS
 from invrender.tasks.reconstruct import ReconstructSettings, reconstruct
 
 ROOT = Path(__file__).resolve().parent
@@ -80,7 +88,7 @@ def mitsuba_views(mesh: ir.Mesh, material, cams: list, spp: int) -> torch.Tensor
     from invrender.backends.mitsuba import render_mitsuba
 
     scene = ir.Scene([ir.Object(mesh, material)], lights(), cams)
-    return render_mitsuba(scene, spp=spp, seed=7)
+    return render_mitsuba(scene, spp=spp, seed=7, per_light=True)
 
 
 def run_reconstruction(cams, targets, V, F, settings: ReconstructSettings, boundary: bool = True,
@@ -131,16 +139,21 @@ def run_texture(mesh: ir.Mesh, cams: list, texture: torch.Tensor, args, out: Pat
     truth = torch.nn.functional.interpolate(texture.permute(2, 0, 1)[None], size=(T, T), mode="area")[0]
     truth = truth.permute(1, 2, 0).contiguous()
     targets = mitsuba_views(mesh, ir.Diffuse(truth), cams, args.ref_spp)
-    scene = ir.Scene([ir.Object(mesh, ir.Diffuse(0.5))], lights(), cams, check=False)
-    clock = time.perf_counter()
-    res = fit(scene, targets, ["albedo_texture"], FitSettings(iterations=args.texture_iterations, spp=4, views=4,
-                                                              texture_size=T), progress=sys.stderr.isatty())
-    seconds = time.perf_counter() - clock
-    fitted = scene.objects[0].material.albedo.detach()
     mask = visible_texels(mesh, cams, T)
-    write_png(out / "bench_inverse_texture.png", torch.cat([truth, fitted], 1))
-    return {"seconds": seconds, "iterations": res.iterations, "texture_size": T, "visible_texels": int(mask.sum()),
-            "psnr_db": psnr(fitted, truth, mask), "psnr_all_db": psnr(fitted, truth, torch.ones_like(mask))}
+    rows, fitted = {}, {}
+    solvers = {"linear": FitSettings(iterations=args.texture_rounds * ROUND_STEPS, spp=args.texture_spp,
+                                     texture_size=T, smoothness=args.texture_smoothness, solver="linear"),
+               "adam": FitSettings(iterations=args.texture_iterations, spp=4, views=4, texture_size=T)}
+    for name, settings in solvers.items():
+        scene = ir.Scene([ir.Object(mesh, ir.Diffuse(0.5))], lights(), cams, check=False)
+        clock = time.perf_counter()
+        res = fit(scene, targets, ["albedo_texture"], settings, progress=sys.stderr.isatty())
+        fitted[name] = scene.objects[0].material.albedo.detach()
+        rows[name] = {"seconds": time.perf_counter() - clock, "iterations": res.iterations, "spp": settings.spp,
+                      "psnr_db": psnr(fitted[name], truth, mask),
+                      "psnr_all_db": psnr(fitted[name], truth, torch.ones_like(mask))}
+    write_png(out / "bench_inverse_texture.png", torch.cat([truth, fitted["linear"], fitted["adam"]], 1))
+    return {"texture_size": T, "visible_texels": int(mask.sum()), "smoothness": args.texture_smoothness, **rows}
 
 
 def run_sun(mesh: ir.Mesh, cams: list, targets: torch.Tensor, args) -> dict:
@@ -157,28 +170,43 @@ def run_sun(mesh: ir.Mesh, cams: list, targets: torch.Tensor, args) -> dict:
             "irradiance": sun.irradiance.detach().tolist(), "irradiance_truth": IRRADIANCE}
 
 
-def markdown(meta: dict, rec: dict, texture: dict | None, sun: dict | None, ablation: list[dict]) -> str:
-    lines = [f"# Inverse rendering on Spot ({meta['date']})", "", f"- machine: {meta['machine']}",
-             f"- commit: {meta['commit']}", f"- command: `{meta['command']}`",
-             f"- settings: {json.dumps(meta['settings'])}", "",
+def markdown(results: dict) -> str:
+    """The table of the tasks in `results` (bench_inverse.json: one entry per task, each with its run's meta)."""
+    rec, texture, sun = (results.get(k) for k in ("reconstruction", "texture", "sun"))
+    ablation = results.get("ablation") or []
+    runs = {}
+    lines = ["# Inverse rendering on Spot", "",
              "Targets rendered by Mitsuba 3 (`direct`), 16 views, sun plus a faint constant sky.", "",
-             "| task | result | target | seconds |", "|---|---|---|---|",
-             f"| reconstruction from the sphere | Chamfer {rec['chamfer']:.4g} = {100 * rec['relative']:.2f} % of the "
-             f"diagonal ({rec['faces']} faces, albedo {', '.join(f'{a:.3f}' for a in rec['albedo'])} vs {ALBEDO}) "
-             f"| <= 0.5 %, <= 600 s | {rec['seconds']:.0f} |"]
-    if texture:
-        lines.append(f"| albedo texture {texture['texture_size']}^2, known geometry | PSNR {texture['psnr_db']:.1f} dB "
-                     f"over {texture['visible_texels']} visible texels ({texture['psnr_all_db']:.1f} dB over all) "
-                     f"| >= 30 dB | {texture['seconds']:.0f} |")
+             "| task | result | target | seconds | run |", "|---|---|---|---|---|"]
+
+    def run(entry: dict) -> str:
+        key = (entry["meta"]["date"], entry["meta"]["command"])
+        runs.setdefault(key, (len(runs) + 1, entry["meta"]))
+        return str(runs[key][0])
+
+    if rec:
+        lines.append(f"| reconstruction from the sphere | Chamfer {rec['chamfer']:.4g} = {100 * rec['relative']:.2f} % "
+                     f"of the diagonal ({rec['faces']} faces, albedo {', '.join(f'{a:.3f}' for a in rec['albedo'])} "
+                     f"vs {ALBEDO}) | <= 0.5 %, <= 600 s | {rec['seconds']:.0f} | {run(rec)} |")
+    if texture and "linear" in texture:
+        for name, label in (("linear", "linear least squares"), ("adam", "Adam")):
+            r = texture[name]
+            lines.append(f"| albedo texture {texture['texture_size']}^2, known geometry, {label} ({r['iterations']} "
+                         f"steps at {r['spp']} spp) | PSNR {r['psnr_db']:.1f} dB over {texture['visible_texels']} "
+                         f"visible texels ({r['psnr_all_db']:.1f} dB over all) | >= 30 dB | {r['seconds']:.0f} | "
+                         f"{run(texture)} |")
     if sun:
         lines.append(f"| sun direction from {sun['start_error_deg']:.0f} degrees off | {sun['error_deg']:.3f} degrees; "
                      f"irradiance {sun['irradiance'][0]:.3f} vs {sun['irradiance_truth']} | <= 0.5 degrees "
-                     f"| {sun['seconds']:.0f} |")
+                     f"| {sun['seconds']:.0f} | {run(sun)} |")
     if ablation:
-        lines += ["", "Ablation (the reconstruction with one change each):", "",
+        lines += ["", f"Ablation (the reconstruction with one change each; run {run(ablation[0])}):", "",
                   "| variant | iterations | Chamfer (% of diagonal) | faces | seconds |", "|---|---|---|---|---|"]
         lines += [f"| {r['variant']} | {r['iterations']} | {100 * r['relative']:.2f} % | {r['faces']} | "
                   f"{r['seconds']:.0f} |" for r in ablation]
+    lines += ["", "Runs:", ""]
+    lines += [f"{i}. {m['date']}, commit {m['commit']}, {m['machine']}: `{m['command']}`"
+              for i, m in sorted(runs.values(), key=lambda v: v[0])]
     return "\n".join(lines) + "\n"
 
 
@@ -196,7 +224,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--spp", type=int, default=2)
     p.add_argument("--views-per-iteration", type=int, default=4)
     p.add_argument("--texture-size", type=int, default=256)
-    p.add_argument("--texture-iterations", type=int, default=300)
+    p.add_argument("--texture-iterations", type=int, default=200, help="Adam steps of the contrast row")
+    p.add_argument("--texture-rounds", type=int, default=4, help="rounds of the linear solver")
+    p.add_argument("--texture-spp", type=int, default=16, help="samples per pixel of the linear solver")
+    p.add_argument("--texture-smoothness", type=float, default=0.004, help="lambda of the linear solver's TV")
     p.add_argument("--sun-iterations", type=int, default=150)
     p.add_argument("--ablation-iterations", type=int, default=300)
     p.add_argument("--skip-ablation", action="store_true")
@@ -246,13 +277,18 @@ def main(argv=None) -> None:
                     ("L2 instead of L1", {**base, "loss": "l2"}, True)]
         for name, kw, boundary in variants:
             row = run_reconstruction(cams, targets, V, F, ReconstructSettings(**kw), boundary=boundary)
-            ablation.append({"variant": name, **row})
+            ablation.append({"variant": name, "meta": meta, **row})
             print("ablation", json.dumps(ablation[-1]), flush=True)
-    if rec is not None:
-        write_json(out / "bench_inverse.json", {**meta, "reconstruction": rec, "texture": texture, "sun": sun,
-                                                "ablation": ablation})
-        (out / "bench_inverse.md").write_text(markdown(meta, rec, texture, sun, ablation))
-        print(markdown(meta, rec, texture, sun, ablation))
+    path = out / "bench_inverse.json"
+    results = read_json(path, "results") if path.is_file() else {}
+    for key, value in (("reconstruction", rec), ("texture", texture), ("sun", sun)):
+        if value is not None:
+            results[key] = {**value, "meta": meta}
+    if ablation:
+        results["ablation"] = ablation
+    write_json(path, results)
+    (out / "bench_inverse.md").write_text(markdown(results))
+    print(markdown(results))
 
 
 if __name__ == "__main__":

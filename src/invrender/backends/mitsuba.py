@@ -253,16 +253,33 @@ def scene_dict(scene: Scene, spp: int, integrator: str = "direct", camera_index:
 
 
 def render_mitsuba(scene: Scene, spp: int = 64, seed: int = 0, integrator: str = "direct",
-                   max_depth: int = 6, variant: str = "llvm_ad_rgb", bsdfs: dict[int, dict] | None = None
-                   ) -> torch.Tensor:
+                   max_depth: int = 6, variant: str = "llvm_ad_rgb", bsdfs: dict[int, dict] | None = None,
+                   per_light: bool = False) -> torch.Tensor:
     """Render `scene` with Mitsuba 3: linear radiance [H, W, 3] float32 ([B, H, W, 3] for a batched scene);
-    bsdfs as in `scene_dict`."""
+    bsdfs as in `scene_dict`.
+
+    per_light: render once per light and sum, I = sum_i I_i (light transport is linear in the emitters). The
+    expectation is the same; the variance is not: Mitsuba's integrators pick one emitter per sample, so with a
+    sun and a sky every sample sees the sun with probability 1/2 (a relative noise of about 1/sqrt(spp) in
+    sunlit pixels, 9 % at 128 spp), while each one-light render has only that light's own sampling noise.
+    The other lights' area-light shapes stay in each render as black occluders."""
+    if per_light and len(scene.lights) > 1:
+        return sum(render_mitsuba(one, spp, seed, integrator, max_depth, variant, bsdfs)
+                   for one in _one_light_scenes(scene))
     mi = load_mitsuba(variant)
     images = []
     for b in range(scene.batch_size):
         mscene = mi.load_dict(scene_dict(scene, spp, integrator, b, max_depth, variant, bsdfs))
         images.append(torch.from_numpy(np.array(mi.render(mscene, spp=spp, seed=seed), dtype=np.float32)))
     return torch.stack(images) if scene.batched else images[0]
+
+
+def _one_light_scenes(scene: Scene) -> list[Scene]:
+    """One scene per light of `scene`, each lit by that light alone; the shapes of the other area lights are
+    kept as black objects (appended after the scene's own, so object indices are unchanged)."""
+    return [Scene([*scene.objects, *(Object(other.mesh, Diffuse(0.0), other.pose) for j, other in
+                                     enumerate(scene.lights) if j != i and isinstance(other, AreaLight))],
+                  [light], scene.camera, check=False) for i, light in enumerate(scene.lights)]
 
 
 # ---- black-box pose backend -------------------------------------------------------------------------------

@@ -40,9 +40,12 @@ from ..scene.light import DirectionalLight, EnvironmentLight
 from ..scene.material import Diffuse, Microfacet
 from ..scene.scene import Scene
 from .checkpoints import CHECKPOINT, RunInterrupted, digest, load_checkpoint, save_checkpoint
+from .linear_fit import solve_linear
 
 UNKNOWNS = ("albedo", "albedo_texture", "roughness", "sun", "environment")
 PHOTOMETRIC = {"l1": l1, "l2": l2, "huber": huber}
+SOLVERS = ("adam", "linear")
+LINEAR_UNKNOWNS = ("albedo", "albedo_texture")  # what the image is linear in (tasks/linear_fit.py)
 ROUGHNESS_MIN = 0.02  # the smallest roughness fitted: alpha = 4e-4, a near-mirror the samples still resolve
 LR_FINAL = 0.1  # the learning rates fall on a half cosine to this fraction at the last iteration
 LEARNING_RATES = {"albedo": 0.05, "albedo_texture": 0.1, "roughness": 0.05, "sun.direction": 0.02,
@@ -62,7 +65,11 @@ class FitSettings:
     learning_rate: a factor on LEARNING_RATES; checkpoint_every: iterations between checkpoints (0: none);
     views: views rendered per iteration, a random subset drawn from seed + k (0: all); control_variate: each
     iteration also renders the previous iteration's values with its own seed, and Adam takes the recursive
-    control variate's gradient (optim/control_variates.py): two renders an iteration."""
+    control variate's gradient (optim/control_variates.py): two renders an iteration. solver: "adam" (any
+    unknowns), or "linear" for an albedo or an albedo texture alone (the image is linear in it): iteratively
+    reweighted least squares by conjugate gradients (tasks/linear_fit.py; `iterations` counts CG steps, the
+    smoothness is the edge-keeping Charbonnier TV, the loss must be l2 without SSIM, `views` is the size of the
+    view groups summed into each product, all of them every step)."""
 
     iterations: int = 200
     spp: int = 8
@@ -76,6 +83,7 @@ class FitSettings:
     checkpoint_every: int = 25
     views: int = 0
     control_variate: bool = False
+    solver: str = "adam"
 
     def check(self) -> None:
         check_settings(self, {"iterations": 0, "spp": 1, "texture_size": 1, "checkpoint_every": 0, "seed": 0,
@@ -84,6 +92,12 @@ class FitSettings:
             raise ValueError(f"control_variate: expected True or False, got {self.control_variate!r}")
         if self.loss not in PHOTOMETRIC:
             raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {self.solver!r}")
+        if self.solver == "linear" and (self.loss != "l2" or self.ssim > 0 or self.control_variate):
+            raise ValueError("solver: 'linear' solves the least-squares problem of the l2 loss (with the "
+                             f"smoothness term); got loss={self.loss!r}, ssim={self.ssim}, control_variate="
+                             f"{self.control_variate}: use solver 'adam' for those")
         h, w = self.environment_size
         if any(isinstance(v, bool) or not isinstance(v, int) or v < 2 for v in (h, w)):
             raise ValueError(f"environment_size: expected two integers >= 2 (h, w), got {self.environment_size!r}")
@@ -273,18 +287,24 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
         raise ValueError(f"unknowns: expected a non-empty subset of {list(UNKNOWNS)}, got {list(unknowns)!r}")
     if "albedo" in names and "albedo_texture" in names:
         raise ValueError("unknowns: give 'albedo' (one colour) or 'albedo_texture' (a texture), not both")
+    if s.solver == "linear" and (len(names) != 1 or names[0] not in LINEAR_UNKNOWNS):
+        raise ValueError(f"unknowns: solver 'linear' fits one of {list(LINEAR_UNKNOWNS)} alone (the image is "
+                         f"linear in it), got {names}; use solver 'adam'")
     targets = _check_targets(scene, targets)
     run_digest = fingerprint(scene, targets, names, s)
     variables, notes = _variables(scene, names, s)
+    path = Path(out) / CHECKPOINT if out is not None else None
+    if resume and path is None:
+        raise ValueError("resume: needs the output folder that holds the checkpoint (out)")
+    if s.solver == "linear":
+        return _fit_linear(scene, targets, variables[0], s, path, resume, run_digest, progress, on_checkpoint,
+                           notes)
     opt = torch.optim.Adam([{"params": [v.u], "lr": v.lr, "name": v.name} for v in variables])
     objective = _objective(s, variables)
     decay = Cosine(1.0, LR_FINAL, max(s.iterations, 1))
     cv = RecursiveControlVariate() if s.control_variate else None
     start = 0
-    path = Path(out) / CHECKPOINT if out is not None else None
     if resume:
-        if path is None:
-            raise ValueError("resume: needs the output folder that holds the checkpoint (out)")
         if path.is_file():
             state = load_checkpoint(path, run_digest, "fit")
             if set(state["variables"]) != {v.name for v in variables}:
@@ -341,6 +361,47 @@ def fit(scene: Scene, targets: torch.Tensor, unknowns: Sequence[str], settings: 
         bar.close()
     write_values(variables, detach=True)
     return FitResult(scene, objective.history, k, False, notes, time.perf_counter() - clock)
+
+
+def _fit_linear(scene: Scene, targets: torch.Tensor, variable: _Variable, s: FitSettings, path: Path | None,
+                resume: bool, run_digest: str, progress: bool, on_checkpoint: Callable[[int, Scene], None] | None,
+                notes: list[str]) -> FitResult:
+    """`fit` with solver "linear" (tasks/linear_fit.py): the albedo A itself is solved for; the variable's
+    unconstrained u is set to logit(A) at the end, so the scene and a later Adam run see the same value."""
+    from tqdm.auto import tqdm
+
+    if resume and not path.is_file():
+        notes.append(f"resume: no checkpoint in {str(path.parent)!r}, started from the beginning")
+    clock = time.perf_counter()
+    bar = tqdm(total=s.iterations, desc="fit (linear)", disable=not progress, leave=False)
+    if on_checkpoint is not None:
+        write_values([variable], detach=True)
+        on_checkpoint(0, scene)
+
+    def step(residual: float) -> None:
+        bar.update(1)
+        bar.set_postfix(residual=f"{residual:.2e}")
+
+    def on_round(k: int, A: torch.Tensor) -> None:
+        if on_checkpoint is not None:
+            variable.write(A.clone())
+            on_checkpoint(k, scene)
+
+    try:
+        with torch.no_grad():
+            A0 = variable.value(variable.u).detach()
+        run = solve_linear(scene, targets, A0, variable.write, s.iterations, s.spp, s.seed, s.smoothness, s.views,
+                           path if s.checkpoint_every else None, run_digest, resume and path.is_file(), step,
+                           on_round)
+    finally:
+        bar.close()
+    with torch.no_grad():
+        variable.u.copy_(torch.logit(run.A, eps=1e-6))
+    write_values([variable], detach=True)
+    result = FitResult(scene, run.history, run.iterations, run.interrupted, notes, time.perf_counter() - clock)
+    if run.interrupted:
+        raise FitInterrupted(result)
+    return result
 
 
 def _views_of(scene: Scene, targets: torch.Tensor, s: FitSettings, k: int) -> tuple[Scene, torch.Tensor]:
