@@ -201,6 +201,19 @@ def test_fit_command_writes_its_results_and_resumes(tmp_path, one_thread):
     assert json.loads((out / "result.json").read_text())["iterations"] == 6
 
 
+def test_fit_command_with_the_linear_solver(tmp_path, one_thread, capsys):
+    args = _inputs(tmp_path)
+    out = tmp_path / "out"
+    assert cli_main(["fit", *args, "--fit", "albedo", "--solver", "linear", "--iterations", "4",
+                     "--out", str(out)]) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["iterations"] == 4 and [h["round"] for h in result["history"]] == [0, 1]
+    assert result["loss"]["final"] < 0.6 * result["loss"]["initial"]  # the sun of light.json is off: not 0
+    assert (out / "loss.png").is_file() and (out / "checkpoint.pt").is_file()
+    assert cli_main(["fit", *args, "--fit", "albedo,sun", "--solver", "linear", "--out", str(tmp_path / "o2")]) == 2
+    assert "solver 'linear' fits one of" in capsys.readouterr().err
+
+
 def test_fit_command_refuses_bad_input(tmp_path, capsys):
     args = _inputs(tmp_path)
     out = str(tmp_path / "out")

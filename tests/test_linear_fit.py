@@ -64,7 +64,7 @@ def test_a_checker_texture_solved_in_two_rounds(one_thread):
     err = float((tex[inner] - _checker()[inner]).abs().mean())
     assert err < 0.01, err
     assert res.iterations == 24 and [h["round"] for h in res.history] == [0, 1, 2]  # two rounds and the result
-    assert res.history[-1]["l2"] < 0.01 * res.history[0]["l2"]
+    assert res.history[-1]["terms"]["l2"] < 0.01 * res.history[0]["terms"]["l2"]
 
 
 def test_one_albedo_solved_linearly(one_thread):

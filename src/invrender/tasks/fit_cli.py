@@ -3,14 +3,16 @@
     invrender fit --mesh M --images DIR --cameras cameras.json --light light.json --fit albedo_texture,sun
                   --out OUT [--pose pose.json] [--albedo A] [--iterations N] [--spp S] [--loss l2] [--ssim W]
                   [--smoothness W] [--texture-size T] [--environment-size HxW] [--lr F] [--checkpoint-every N]
-                  [--resume] [--quiet]
+                  [--solver adam|linear] [--resume] [--quiet]
 
 reads DIR's images (PNG sRGB, or linear EXR / NPY) in name order, one per camera of cameras.json, and writes into
 OUT: result.json ({"light": [...], "material": {...}, "history": [...], "iterations", "interrupted", "notes",
 "seconds", "loss"}), albedo.png (a fitted texture, sRGB, in the mesh's uv layout), environment.npy and .png (a
 fitted sky), final_<view>.png and compare.png (target over initial and final renders), loss.png (every term
 per iteration), progress/<iteration>.png (view 0 at each checkpoint) and checkpoint.pt. Ctrl-C or SIGTERM
-stops after saving the checkpoint and a partial result; `--resume` continues from it.
+stops after saving the checkpoint and a partial result; `--resume` continues from it. `--solver linear` solves
+for an albedo or an albedo texture alone by reweighted least squares (tasks/linear_fit.py): far closer to the
+optimum than Adam at the same cost for textures; `--iterations` then counts its conjugate-gradient steps.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from ..scene.mesh import load_mesh
 from ..scene.pose import Pose
 from ..scene.scene import Object, Scene
 from .checkpoints import output_folder, sigterm_as_interrupt
-from .fit import PHOTOMETRIC, UNKNOWNS, FitInterrupted, FitResult, FitSettings, fit
+from .fit import PHOTOMETRIC, SOLVERS, UNKNOWNS, FitInterrupted, FitResult, FitSettings, fit
 from .pose_cli import parse_albedo
 
 IMAGE_TYPES = (".png", ".jpg", ".jpeg", ".exr", ".npy")
@@ -47,7 +49,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--pose", default=None, help="the object's pose JSON {R, t} (default: identity)")
     parser.add_argument("--albedo", default="0.5", help="the albedo when it is not fitted (a number or r,g,b)")
-    parser.add_argument("--iterations", type=int, default=200, help="Adam steps in all (default 200)")
+    parser.add_argument("--iterations", type=int, default=200, help="Adam steps in all, or conjugate-gradient steps of --solver linear (default 200)")
     parser.add_argument("--spp", type=int, default=8, help="samples per pixel of each iteration's render")
     parser.add_argument("--seed", type=int, default=0, help="iteration k renders with seed + k")
     parser.add_argument("--loss", default="l2", choices=sorted(PHOTOMETRIC), help="photometric term (linear)")
@@ -62,6 +64,8 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--control-variate", action="store_true",
                         help="recursive control variate: the previous values also rendered with each iteration's "
                              "seed (two renders an iteration, a less noisy gradient late in the run)")
+    parser.add_argument("--solver", default="adam", choices=SOLVERS,
+                        help="adam (any unknowns) or linear (an albedo or albedo texture alone: least squares)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -122,7 +126,7 @@ def load_fit_inputs(args: argparse.Namespace) -> tuple[Scene, torch.Tensor, list
         raise ValueError(f"fit: expected comma-separated unknowns from {', '.join(UNKNOWNS)}, got {args.fit!r}")
     settings = FitSettings(args.iterations, args.spp, args.seed, args.loss, args.ssim, args.smoothness,
                            args.texture_size, _size(args.environment_size), args.lr, args.checkpoint_every,
-                           args.views, args.control_variate)
+                           args.views, args.control_variate, args.solver)
     settings.check()
     try:
         mesh = load_mesh(args.mesh)

@@ -44,8 +44,8 @@ CHARBONNIER_EPS = 0.05  # reflectance differences well under this are smoothed, 
 
 @dataclass
 class LinearRun:
-    """What `solve_linear` did: the solution A (clipped), the loss history (one record per round: iteration,
-    round, l2, smoothness, total; and the final solution's), the CG steps done, whether it was interrupted."""
+    """What `solve_linear` did: the solution A (clipped), the loss history (one record per round, at its start,
+    and one of the result: iteration, round, total, terms l2 and smoothness, weights), the CG steps done, whether it was interrupted."""
 
     A: torch.Tensor
     history: list[dict] = field(default_factory=list)
@@ -156,8 +156,10 @@ class _Operator:
 
 
 def _record(k: int, r: int, l2: float, A: torch.Tensor, lam: float) -> dict:
+    """A history record as `Objective` writes them (terms unweighted, their weights), with the round."""
     tv = float(charbonnier_tv(A))
-    return {"iteration": k, "round": r, "l2": l2, "smoothness": tv, "total": l2 + lam * tv}
+    return {"iteration": k, "round": r, "total": l2 + lam * tv, "terms": {"l2": l2, "smoothness": tv},
+            "weights": {"l2": 1.0, "smoothness": lam}}
 
 
 def solve_linear(scene: Scene, targets: torch.Tensor, A0: torch.Tensor, set_value: Callable[[torch.Tensor], None],
