@@ -19,7 +19,7 @@ import invrender as ir
 from invrender.cli import main as cli_main
 from invrender.diagnostics.chamfer import chamfer_distance
 from invrender.models.primitives import icosphere_part
-from invrender.optim.remesh import subdivide
+from invrender.optim.remesh import isotropic_remesh, mean_edge_length, subdivide
 from invrender.tasks.reconstruct import ReconstructInterrupted, ReconstructSettings, initial_sphere, reconstruct
 
 LIGHTS = [ir.DirectionalLight((-0.4, -0.6, -0.7), 3.0), ir.EnvironmentLight(0.15)]
@@ -60,6 +60,23 @@ def test_subdivide_keeps_a_closed_manifold_and_its_surface():
     assert mesh.volume > 0  # the winding kept outward
 
 
+def test_isotropic_remeshing_evens_out_a_stretched_closed_surface():
+    V, F = (torch.tensor(a) for a in icosphere_part(3, 1.0))
+    V = V * torch.tensor([3.0, 1.0, 0.3], dtype=V.dtype)  # faces stretched 10 : 1
+    h = 0.5 * mean_edge_length(V, F)
+    V2, F2 = isotropic_remesh(V, F, h)
+    mesh = trimesh.Trimesh(V2.double().numpy(), F2.numpy(), process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.euler_number == 2 and mesh.volume > 0
+    before = trimesh.Trimesh(V.double().numpy(), F.numpy(), process=False)
+    assert mesh.volume == pytest.approx(before.volume, rel=0.03)  # projected onto the input surface
+    e = (V2[F2[:, [1, 2, 0]]] - V2[F2]).norm(dim=-1)
+    e0 = (V[F[:, [1, 2, 0]]] - V[F]).norm(dim=-1)
+    assert float(e.max() / e.min()) < 0.25 * float(e0.max() / e0.min())
+    assert abs(float(e.mean()) / h - 1) < 0.25
+    open_mesh = F[:-1]  # a surface with a hole is not remeshed: the caller splits its edges
+    assert isotropic_remesh(V, open_mesh, h) is None
+
+
 def test_chamfer_distance_of_two_parallel_squares():
     V = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=torch.float64)
     F = torch.tensor([[0, 1, 2], [0, 2, 3]])
@@ -90,6 +107,19 @@ def test_an_ellipsoid_recovered_from_the_sphere(one_thread):
     end = chamfer_distance(res.vertices, res.faces, V, F, 20_000)["chamfer"]
     assert end < 0.2 * start, (start, end)
     assert torch.allclose(res.albedo, torch.tensor([0.7, 0.6, 0.5]), atol=0.03), res.albedo
+    assert trimesh.Trimesh(res.vertices.double().numpy(), res.faces.numpy(), process=False).is_watertight
+
+
+def test_an_ellipsoid_recovered_with_isotropic_remeshing(one_thread):
+    cams = _cameras(6, 32)
+    V, F = _ellipsoid()
+    V0, F0 = initial_sphere(cams, 2)
+    start = chamfer_distance(V0, F0, V, F, 20_000)["chamfer"]
+    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3, stage_lr=1.0, remesh="isotropic")
+    res = reconstruct(cams, _targets(cams), LIGHTS, settings)
+    assert 2 * F0.shape[0] < res.faces.shape[0] < 8 * F0.shape[0] and not res.notes
+    end = chamfer_distance(res.vertices, res.faces, V, F, 20_000)["chamfer"]
+    assert end < 0.2 * start, (start, end)
     assert trimesh.Trimesh(res.vertices.double().numpy(), res.faces.numpy(), process=False).is_watertight
 
 
@@ -124,6 +154,8 @@ def test_bad_input_is_refused_with_the_argument_named():
         ReconstructSettings(stages=8).check()
     with pytest.raises(ValueError, match="lr: expected a value > 0"):
         ReconstructSettings(lr=0.0).check()
+    with pytest.raises(ValueError, match="remesh: expected one of"):
+        ReconstructSettings(remesh="loop").check()
 
 
 def _inputs(folder, views=4, size=24):

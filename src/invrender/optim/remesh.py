@@ -1,13 +1,23 @@
-"""Remeshing between the coarse-to-fine stages of a reconstruction: every edge split at its midpoint.
+"""Remeshing between the coarse-to-fine stages of a reconstruction.
 
-Each triangle (a, b, c) becomes four, (a, m_ab, m_ca), (b, m_bc, m_ab), (c, m_ca, m_bc), (m_ab, m_bc, m_ca), with
-one new vertex per edge shared by the faces on both sides: a closed manifold stays closed and manifold, the
-winding is kept, and the surface is unchanged (the new vertices lie on the old faces), so the optimisation goes
-on from where the coarser stage stopped with four times the faces.
+`subdivide`: every edge split at its midpoint. Each triangle (a, b, c) becomes four, (a, m_ab, m_ca), (b, m_bc,
+m_ab), (c, m_ca, m_bc), (m_ab, m_bc, m_ca), with one new vertex per edge shared by the faces on both sides: a
+closed manifold stays closed and manifold, the winding is kept, and the surface is unchanged (the new vertices lie
+on the old faces), so the optimisation goes on from where the coarser stage stopped with four times the faces.
+Faces keep their shape: where the surface grew a thin part (an ear, a horn) they stay stretched.
+
+`isotropic_remesh`: Botsch and Kobbelt's isotropic remeshing (2004), through gpytoolbox's `remesh_botsch`: edges
+longer than 4/3 h split, shorter than 4/5 h collapsed, flips toward valence 6, tangential relaxation and
+projection onto the input surface, repeated; every edge ends near h, so a stage after it starts from
+well-shaped triangles wherever the coarser stage stretched them. A result that is not a closed, consistently
+wound manifold of the input's genus is refused (None), and the caller splits edges instead.
 """
 
 from __future__ import annotations
 
+import warnings
+
+import numpy as np
 import torch
 
 from ..scene.mesh import unique_rows
@@ -29,3 +39,45 @@ def subdivide(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor
     out = torch.cat([torch.stack([a, m[:, 0], m[:, 2]], 1), torch.stack([b, m[:, 1], m[:, 0]], 1),
                      torch.stack([c, m[:, 2], m[:, 1]], 1), m])
     return torch.cat([vertices, midpoints]), out
+
+
+REMESH_ROUNDS = 10  # split / collapse / flip / relax rounds of an isotropic remeshing
+
+
+def _euler_closed(faces: np.ndarray) -> tuple[int, bool]:
+    """V - E + F of a mesh and whether every edge has exactly two faces, used in opposite directions."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    directed = np.unique(e, axis=0)
+    undirected, counts = np.unique(np.sort(e, axis=1), axis=0, return_counts=True)
+    closed = bool((counts == 2).all()) and directed.shape[0] == e.shape[0]
+    return int(np.unique(faces).size - undirected.shape[0] + faces.shape[0]), closed
+
+
+def isotropic_remesh(vertices: torch.Tensor, faces: torch.Tensor, edge_length: float
+                     ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Isotropic remeshing (module docstring) of a closed manifold: vertices [V, 3], faces [F, 3] -> vertices
+    [V', 3], faces [F', 3] with edges near `edge_length` (scene units; half the mean edge gives about four times
+    the faces), or None when the result would not be closed, manifold and of the input's Euler characteristic."""
+    with warnings.catch_warnings():  # gpytoolbox's own imports warn of deprecated numpy / scipy names
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    if not edge_length > 0:
+        raise ValueError(f"edge_length: expected a length > 0, got {edge_length!r}")
+    V = vertices.detach().double().cpu().numpy()
+    F = faces.detach().cpu().numpy().astype(np.int32)
+    chi, closed = _euler_closed(F)
+    if not closed:
+        return None
+    V2, F2 = gpytoolbox.remesh_botsch(V, F, i=REMESH_ROUNDS, h=float(edge_length), project=True)
+    chi2, closed2 = _euler_closed(np.asarray(F2))
+    if not closed2 or chi2 != chi or len(F2) == 0:
+        return None
+    return (torch.as_tensor(np.asarray(V2), dtype=vertices.dtype),
+            torch.as_tensor(np.asarray(F2), dtype=torch.long))
+
+
+def mean_edge_length(vertices: torch.Tensor, faces: torch.Tensor) -> float:
+    """The mean length of the faces' edges (each interior edge counted from both sides)."""
+    F = faces.long()
+    return float((vertices[F[:, [1, 2, 0]]] - vertices[F]).norm(dim=-1).mean())

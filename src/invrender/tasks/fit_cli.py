@@ -49,7 +49,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--pose", default=None, help="the object's pose JSON {R, t} (default: identity)")
     parser.add_argument("--albedo", default="0.5", help="the albedo when it is not fitted (a number or r,g,b)")
-    parser.add_argument("--iterations", type=int, default=200, help="Adam steps in all, or conjugate-gradient steps of --solver linear (default 200)")
+    parser.add_argument("--iterations", type=int, default=200, help="Adam (or --solver linear: CG) steps in all")
     parser.add_argument("--spp", type=int, default=8, help="samples per pixel of each iteration's render")
     parser.add_argument("--seed", type=int, default=0, help="iteration k renders with seed + k")
     parser.add_argument("--loss", default="l2", choices=sorted(PHOTOMETRIC), help="photometric term (linear)")

@@ -44,8 +44,9 @@ CHARBONNIER_EPS = 0.05  # reflectance differences well under this are smoothed, 
 
 @dataclass
 class LinearRun:
-    """What `solve_linear` did: the solution A (clipped), the loss history (one record per round, at its start,
-    and one of the result: iteration, round, total, terms l2 and smoothness, weights), the CG steps done, whether it was interrupted."""
+    """What `solve_linear` did: the solution A (clipped), the loss history (one record per round, at its start, and
+    one of the result: iteration, round, total, terms l2 and smoothness, weights), the CG steps done, whether it was
+    interrupted."""
 
     A: torch.Tensor
     history: list[dict] = field(default_factory=list)

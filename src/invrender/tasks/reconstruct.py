@@ -33,7 +33,7 @@ from ..diagnostics.chamfer import chamfer_distance
 from ..losses import Cosine, Objective, uniform_laplacian
 from ..models.primitives import icosphere_part
 from ..optim.large_steps import LaplacianParametrization, UniformAdam
-from ..optim.remesh import subdivide
+from ..optim.remesh import isotropic_remesh, mean_edge_length, subdivide
 from ..render.render import render
 from ..scene.camera import Camera
 from ..scene.checks import check_settings
@@ -44,6 +44,7 @@ from .checkpoints import CHECKPOINT, RunInterrupted, digest, load_checkpoint, sa
 from .fit import LR_FINAL, PHOTOMETRIC  # the same loss choices and decay of the step, by the end of each stage
 
 MIN_SIZE = 32  # pixels: the coarsest stage renders at least this many a side
+REMESH = ("split", "isotropic")
 
 
 class ReconstructInterrupted(RunInterrupted):
@@ -62,7 +63,10 @@ class ReconstructSettings:
     to the next (finer surfaces take smaller steps); path_iterations: the last iterations that render with the
     path tracer (integrator "path", max_depth path_depth, its gradients through bounces included) instead of the
     direct integrator: the hybrid schedule, the fast surrogate first and full Monte Carlo, interreflections
-    included, for the final refinement (0: none)."""
+    included, for the final refinement (0: none); remesh: how a stage's surface becomes the next one's, "split"
+    (every edge split: four times the faces, their shapes kept) or "isotropic" (optim/remesh.py: edges near half
+    the mean edge, about four times the faces, well shaped where the last stage stretched them; a result that
+    is not a closed manifold of the same genus falls back to the split, and the notes say so)."""
 
     iterations: int = 600
     stages: int = 3
@@ -79,6 +83,7 @@ class ReconstructSettings:
     stage_lr: float = 0.5
     path_iterations: int = 0
     path_depth: int = 3
+    remesh: str = "split"
 
     def check(self) -> None:
         check_settings(self, {"iterations": 0, "stages": 1, "subdivisions": 0, "views": 0, "spp": 1, "seed": 0,
@@ -93,6 +98,8 @@ class ReconstructSettings:
                              f"{8 - self.subdivisions} stages")
         if self.loss not in PHOTOMETRIC:
             raise ValueError(f"loss: expected one of {sorted(PHOTOMETRIC)}, got {self.loss!r}")
+        if self.remesh not in REMESH:
+            raise ValueError(f"remesh: expected one of {list(REMESH)}, got {self.remesh!r}")
 
 
 @dataclass
@@ -184,6 +191,18 @@ def _objective(s: ReconstructSettings) -> Objective:
     if s.smoothness > 0:
         terms["laplacian"] = (lambda img, target, V, F: uniform_laplacian(V, F), s.smoothness)
     return Objective(terms)
+
+
+def _next_surface(V: torch.Tensor, F: torch.Tensor, remesh: str, stage: int, notes: list[str]
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The surface stage `stage` starts from: the last stage's, remeshed by `remesh` (ReconstructSettings)."""
+    if remesh == "isotropic":
+        out = isotropic_remesh(V, F, 0.5 * mean_edge_length(V, F))
+        if out is not None:
+            return out[0].float(), out[1]
+        notes.append(f"remesh: the isotropic remeshing before stage {stage} did not keep a closed manifold of the "
+                     "same genus; every edge was split instead")
+    return subdivide(V, F)
 
 
 def fingerprint(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequence, init: tuple | None,
@@ -300,7 +319,7 @@ def reconstruct(cameras: Sequence[Camera], targets: torch.Tensor, lights: Sequen
                     V = param.to_v(u).detach()
                     albedo_u = a.detach().clone()
                 if from_sphere:
-                    V, F = subdivide(V, F)
+                    V, F = _next_surface(V, F, s.remesh, stage, notes)
                 param, u, a, opt = begin_stage(V, F)
                 mesh = None
             st = stages[stage]

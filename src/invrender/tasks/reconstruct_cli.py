@@ -30,7 +30,14 @@ from ..scene.scene import Object, Scene
 from .checkpoints import output_folder, sigterm_as_interrupt
 from .fit_cli import EXIT_INTERRUPTED, plot_losses, read_cameras, read_views
 from .pose_cli import parse_albedo
-from .reconstruct import PHOTOMETRIC, ReconstructInterrupted, ReconstructResult, ReconstructSettings, reconstruct
+from .reconstruct import (
+    PHOTOMETRIC,
+    REMESH,
+    ReconstructInterrupted,
+    ReconstructResult,
+    ReconstructSettings,
+    reconstruct,
+)
 
 PROGRESS_SPP = 8
 
@@ -59,6 +66,8 @@ def add_reconstruct_arguments(parser: argparse.ArgumentParser) -> argparse.Argum
     parser.add_argument("--path-iterations", type=int, default=d.path_iterations, help="the last iterations, "
                         "rendered by the path tracer (interreflections) instead of the direct integrator")
     parser.add_argument("--path-depth", type=int, default=d.path_depth, help="the path tracer's max_depth there")
+    parser.add_argument("--remesh", default=d.remesh, choices=REMESH, help="between stages: split every edge, or "
+                        "remesh isotropically (edges near half the mean edge)")
     parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="iterations between "
                         "checkpoints")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -87,7 +96,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     settings = ReconstructSettings(args.iterations, args.stages, args.subdivisions, args.views, args.spp, args.seed,
                                    args.loss, args.smoothness, args.lam, args.lr,
                                    checkpoint_every=args.checkpoint_every, path_iterations=args.path_iterations,
-                                   path_depth=args.path_depth)
+                                   path_depth=args.path_depth, remesh=args.remesh)
     settings.check()
     cameras = read_cameras(args.cameras)
     targets = read_views(args.images, cameras)
