@@ -14,8 +14,9 @@ and a faint constant sky. Then, with invrender:
                over the visible texels (those covering at least half a pixel of the views: d(sum of the images
                under a unit sky) / d(texel) >= 0.5), on the linear reflectance;
   sun          the sun's direction and irradiance with geometry and albedo known, from a start 20 degrees off;
-  ablation     the reconstruction again with one change each: no boundary terms, one stage (no coarse to fine), a
-               Laplacian term, L2 instead of L1, at --ablation-iterations each.
+  ablation     the reconstruction again with one change each: no boundary terms, the other remeshing between
+               stages (--remesh), one stage (no coarse to fine), a Laplacian term, L2 instead of L1, at
+               --ablation-iterations each.
 
     .venv/bin/python benchmarks/bench_inverse.py [--size 256] [--iterations 900] [--ablation-iterations 300]
         [--skip-ablation] [--out benchmarks/results]
@@ -222,6 +223,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--stage-lr", type=float, default=ReconstructSettings().stage_lr)
     p.add_argument("--lam", type=float, default=ReconstructSettings().lam)
     p.add_argument("--spp", type=int, default=2)
+    p.add_argument("--remesh", default="split", choices=("split", "isotropic"), help="between the stages")
     p.add_argument("--views-per-iteration", type=int, default=4)
     p.add_argument("--texture-size", type=int, default=256)
     p.add_argument("--texture-iterations", type=int, default=200, help="Adam steps of the contrast row")
@@ -256,7 +258,7 @@ def main(argv=None) -> None:
             "settings": vars(args)}
     settings = ReconstructSettings(iterations=args.iterations, stages=args.stages, subdivisions=args.subdivisions,
                                    views=args.views_per_iteration, spp=args.spp, lr=args.lr,
-                                   stage_lr=args.stage_lr, lam=args.lam)
+                                   stage_lr=args.stage_lr, lam=args.lam, remesh=args.remesh)
     rec = run_reconstruction(cams, targets, V, F, settings, out=out) if "reconstruct" in tasks else None
     print("reconstruction", json.dumps(rec), flush=True)
     texture = sun = None
@@ -269,8 +271,11 @@ def main(argv=None) -> None:
     ablation = []
     if not args.skip_ablation and rec is not None:
         base = dict(iterations=args.ablation_iterations, stages=args.stages, subdivisions=args.subdivisions,
-                    views=args.views_per_iteration, spp=args.spp, lr=args.lr, stage_lr=args.stage_lr, lam=args.lam)
+                    views=args.views_per_iteration, spp=args.spp, lr=args.lr, stage_lr=args.stage_lr, lam=args.lam,
+                    remesh=args.remesh)
+        other = "split" if args.remesh == "isotropic" else "isotropic"
         variants = [("default", base, True), ("no boundary terms", base, False),
+                    (f"remesh {other}", {**base, "remesh": other}, True),
                     ("one stage (no coarse to fine)", {**base, "stages": 1,
                                                        "subdivisions": args.subdivisions + args.stages - 1}, True),
                     ("Laplacian term 10", {**base, "smoothness": 10.0}, True),

@@ -185,7 +185,7 @@ def solve_linear(scene: Scene, targets: torch.Tensor, A0: torch.Tensor, set_valu
         rounds, history, k = list(state["rounds"]), list(state["history"]), int(state["iteration"])
     A = rounds[-1].clone() if rounds else A0.detach().clone()
 
-    def save() -> None:
+    def keep_rounds() -> None:
         if checkpoint is not None:
             save_checkpoint(checkpoint, {"solver": "linear", "iteration": k, "rounds": rounds, "history": history},
                             run_digest)
@@ -218,11 +218,11 @@ def solve_linear(scene: Scene, targets: torch.Tensor, A0: torch.Tensor, set_valu
             A = x.clamp(0, 1)
             rounds.append(A.clone())
             k += steps
-            save()
+            keep_rounds()
             if on_round is not None:
                 on_round(k, A)
     except KeyboardInterrupt:
-        save()
+        keep_rounds()
         return LinearRun(_mean_of_last_half(rounds, A0), history, k, True)
     A = _mean_of_last_half(rounds, A0)
     history.append(_record(k, len(rounds), _loss(groups, set_value, A, spp, seed + len(rounds)), A, smoothness))
