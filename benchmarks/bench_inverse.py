@@ -50,7 +50,7 @@ from invrender.scene.pose import so3_exp
 from invrender.tasks.fit import FitSettings, fit
 from invrender.tasks.fit_cli import plot_losses
 from invrender.tasks.linear_fit import ROUND_STEPS
-from invrender.tasks.reconstruct import ReconstructSettings, reconstruct
+from invrender.tasks.reconstruct import REMESH, ReconstructSettings, reconstruct
 
 ROOT = Path(__file__).resolve().parent
 DATA = ROOT.parent.parent / "shared" / "data" / "objects"
@@ -223,7 +223,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--stage-lr", type=float, default=ReconstructSettings().stage_lr)
     p.add_argument("--lam", type=float, default=ReconstructSettings().lam)
     p.add_argument("--spp", type=int, default=2)
-    p.add_argument("--remesh", default="split", choices=("split", "isotropic"), help="between the stages")
+    p.add_argument("--remesh", default=ReconstructSettings().remesh, choices=REMESH, help="between the stages")
     p.add_argument("--views-per-iteration", type=int, default=4)
     p.add_argument("--texture-size", type=int, default=256)
     p.add_argument("--texture-iterations", type=int, default=200, help="Adam steps of the contrast row")

@@ -96,14 +96,14 @@ def test_initial_sphere_is_seen_whole_by_every_camera():
         initial_sphere(cams[:1])
 
 
-def test_an_ellipsoid_recovered_from_the_sphere(one_thread):
+def test_an_ellipsoid_recovered_from_the_sphere_with_split_edges(one_thread):
     cams = _cameras(6, 32)
     V, F = _ellipsoid()
     V0, F0 = initial_sphere(cams, 2)
     start = chamfer_distance(V0, F0, V, F, 20_000)["chamfer"]
-    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3, stage_lr=1.0)
+    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3, stage_lr=1.0, remesh="split")
     res = reconstruct(cams, _targets(cams), LIGHTS, settings)
-    assert res.faces.shape[0] == 4 * F0.shape[0]  # one remeshing between the two stages
+    assert res.faces.shape[0] == 4 * F0.shape[0]  # every edge split between the two stages
     end = chamfer_distance(res.vertices, res.faces, V, F, 20_000)["chamfer"]
     assert end < 0.2 * start, (start, end)
     assert torch.allclose(res.albedo, torch.tensor([0.7, 0.6, 0.5]), atol=0.03), res.albedo
@@ -115,7 +115,7 @@ def test_an_ellipsoid_recovered_with_isotropic_remeshing(one_thread):
     V, F = _ellipsoid()
     V0, F0 = initial_sphere(cams, 2)
     start = chamfer_distance(V0, F0, V, F, 20_000)["chamfer"]
-    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3, stage_lr=1.0, remesh="isotropic")
+    settings = ReconstructSettings(iterations=60, stages=2, views=3, spp=2, lr=0.3, stage_lr=1.0)  # isotropic
     res = reconstruct(cams, _targets(cams), LIGHTS, settings)
     assert 2 * F0.shape[0] < res.faces.shape[0] < 8 * F0.shape[0] and not res.notes
     end = chamfer_distance(res.vertices, res.faces, V, F, 20_000)["chamfer"]
@@ -176,10 +176,10 @@ def _inputs(folder, views=4, size=24):
 def test_reconstruct_command_writes_its_results(tmp_path, one_thread):
     args = _inputs(tmp_path)
     out = tmp_path / "out"
-    assert cli_main(["reconstruct", *args, "--iterations", "4", "--checkpoint-every", "2",
+    assert cli_main(["reconstruct", *args, "--iterations", "4", "--checkpoint-every", "2", "--remesh", "split",
                      "--reference", str(tmp_path / "truth.ply"), "--out", str(out)]) == 0
     result = json.loads((out / "result.json").read_text())
-    assert result["iterations"] == 4 and len(result["history"]) == 4 and result["faces"] == 320
+    assert result["iterations"] == 4 and len(result["history"]) == 4 and result["faces"] == 320  # split: 4 x 80
     assert result["chamfer"]["chamfer"] > 0 and result["chamfer"]["bbox_diagonal"] == pytest.approx(2.64, rel=0.01)
     assert "chamfer" in result["history"][-1]
     mesh = trimesh.load(out / "mesh.ply", process=False)

@@ -11,8 +11,8 @@ iteration k; L the uniform Laplacian). The vertices are optimised in the Large S
 u = (I + lambda L) V (Nicolet et al. 2021, optim/large_steps.py) by their uniform Adam (one second-moment scale
 per tensor, so that the step stays a smooth field), coarse to fine: `stages` stages, each
 rendering at half the resolution of the next (the last at the images' own) and, from the default sphere, each
-after the first starting from the previous stage's surface with every edge split (optim/remesh.py: four times the
-faces, still closed and manifold).
+after the first starting from the previous stage's surface remeshed (optim/remesh.py: isotropically to edges
+near half the mean edge by default, or every edge split; about four times the faces, still closed and manifold).
 
 The start is a sphere sized from the cameras' common view (`initial_sphere`) or a given mesh. Checkpoints,
 `resume` and interruption work as in tasks/fit.py: iteration k draws its views and samples from seed + k, so a
@@ -64,9 +64,9 @@ class ReconstructSettings:
     path tracer (integrator "path", max_depth path_depth, its gradients through bounces included) instead of the
     direct integrator: the hybrid schedule, the fast surrogate first and full Monte Carlo, interreflections
     included, for the final refinement (0: none); remesh: how a stage's surface becomes the next one's, "split"
-    (every edge split: four times the faces, their shapes kept) or "isotropic" (optim/remesh.py: edges near half
-    the mean edge, about four times the faces, well shaped where the last stage stretched them; a result that
-    is not a closed manifold of the same genus falls back to the split, and the notes say so)."""
+    (every edge split: four times the faces, their shapes kept) or "isotropic" (the default; optim/remesh.py:
+    edges near half the mean edge, about four times the faces, well shaped where the last stage stretched them;
+    a result that is not a closed manifold of the same genus falls back to the split, and the notes say so)."""
 
     iterations: int = 600
     stages: int = 3
@@ -83,7 +83,7 @@ class ReconstructSettings:
     stage_lr: float = 0.5
     path_iterations: int = 0
     path_depth: int = 3
-    remesh: str = "split"
+    remesh: str = "isotropic"
 
     def check(self) -> None:
         check_settings(self, {"iterations": 0, "stages": 1, "subdivisions": 0, "views": 0, "spp": 1, "seed": 0,
