@@ -252,7 +252,9 @@ def main(argv=None) -> None:
     centre = 0.5 * (V.min(0).values + V.max(0).values)
     cams = fibonacci_cameras(args.views, args.size, centre)
     tasks = args.only.split(",")
-    targets = mitsuba_views(mesh, ir.Diffuse(ALBEDO), cams, args.ref_spp)
+    # the constant-albedo views of the reconstruction and the sun (the texture task renders its own)
+    targets = (mitsuba_views(mesh, ir.Diffuse(ALBEDO), cams, args.ref_spp) if {"reconstruct", "sun"} & set(tasks)
+               else None)
     meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine(), "commit": git_state(),
             "command": " ".join([".venv/bin/python", "benchmarks/bench_inverse.py", *(argv or sys.argv[1:])]),
             "settings": vars(args)}

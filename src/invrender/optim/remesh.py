@@ -20,6 +20,7 @@ import warnings
 import numpy as np
 import torch
 
+from ..scene.cleaning import closed_parts
 from ..scene.mesh import unique_rows
 
 
@@ -44,13 +45,12 @@ def subdivide(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor
 REMESH_ROUNDS = 10  # split / collapse / flip / relax rounds of an isotropic remeshing
 
 
-def _euler_closed(faces: np.ndarray) -> tuple[int, bool]:
-    """V - E + F of a mesh and whether every edge has exactly two faces, used in opposite directions."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    directed = np.unique(e, axis=0)
-    undirected, counts = np.unique(np.sort(e, axis=1), axis=0, return_counts=True)
-    closed = bool((counts == 2).all()) and directed.shape[0] == e.shape[0]
-    return int(np.unique(faces).size - undirected.shape[0] + faces.shape[0]), closed
+def _closed_euler(faces: torch.Tensor) -> tuple[bool, int]:
+    """Whether the mesh is closed and consistently wound (scene/cleaning.closed_parts, as one part), and its
+    Euler characteristic V - E + F."""
+    _, consistent = closed_parts(faces, torch.zeros(faces.shape[0], dtype=torch.long))
+    edges = unique_rows(torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(1).values)[0]
+    return bool(consistent[0]), int(torch.unique(faces).numel() - edges.shape[0] + faces.shape[0])
 
 
 def isotropic_remesh(vertices: torch.Tensor, faces: torch.Tensor, edge_length: float
@@ -64,17 +64,16 @@ def isotropic_remesh(vertices: torch.Tensor, faces: torch.Tensor, edge_length: f
 
     if not edge_length > 0:
         raise ValueError(f"edge_length: expected a length > 0, got {edge_length!r}")
-    V = vertices.detach().double().cpu().numpy()
-    F = faces.detach().cpu().numpy().astype(np.int32)
-    chi, closed = _euler_closed(F)
+    closed, chi = _closed_euler(faces.long())
     if not closed:
         return None
-    V2, F2 = gpytoolbox.remesh_botsch(V, F, i=REMESH_ROUNDS, h=float(edge_length), project=True)
-    chi2, closed2 = _euler_closed(np.asarray(F2))
-    if not closed2 or chi2 != chi or len(F2) == 0:
+    V2, F2 = gpytoolbox.remesh_botsch(vertices.detach().double().cpu().numpy(),
+                                      faces.detach().cpu().numpy().astype(np.int32), i=REMESH_ROUNDS,
+                                      h=float(edge_length), project=True)
+    F2 = torch.as_tensor(np.asarray(F2), dtype=torch.long)
+    if F2.shape[0] == 0 or _closed_euler(F2) != (True, chi):
         return None
-    return (torch.as_tensor(np.asarray(V2), dtype=vertices.dtype),
-            torch.as_tensor(np.asarray(F2), dtype=torch.long))
+    return torch.as_tensor(np.asarray(V2), dtype=vertices.dtype), F2
 
 
 def mean_edge_length(vertices: torch.Tensor, faces: torch.Tensor) -> float:

@@ -390,7 +390,10 @@ def _fit_linear(scene: Scene, targets: torch.Tensor, variable: _Variable, s: Fit
     try:
         with torch.no_grad():
             A0 = variable.value(variable.u).detach()
-        run = solve_linear(scene, targets, A0, variable.write, s.iterations, s.spp, s.seed, s.smoothness, s.views,
+        B, n = len(scene.cameras), s.views
+        groups = ([_scene_of_views(scene, targets, list(range(i, min(i + n, B)))) for i in range(0, B, n)]
+                  if _views_can_be_split(scene, n) else [(scene, targets)])
+        run = solve_linear(groups, A0, variable.write, s.iterations, s.spp, s.seed, s.smoothness,
                            path if s.checkpoint_every else None, run_digest, resume and path.is_file(), step,
                            on_round)
     finally:
@@ -406,11 +409,22 @@ def _fit_linear(scene: Scene, targets: torch.Tensor, variable: _Variable, s: Fit
 
 def _views_of(scene: Scene, targets: torch.Tensor, s: FitSettings, k: int) -> tuple[Scene, torch.Tensor]:
     """The scene and targets of iteration k: all views, or `s.views` of them drawn from seed + k."""
-    B = len(scene.cameras)
-    if not scene.batched or s.views == 0 or s.views >= B or any(o.pose.batch_size for o in scene.objects):
+    if not _views_can_be_split(scene, s.views):
         return scene, targets
     gen = torch.Generator().manual_seed(s.seed + k)
-    views = torch.randperm(B, generator=gen)[:s.views].sort().values.tolist()
+    views = torch.randperm(len(scene.cameras), generator=gen)[:s.views].sort().values.tolist()
+    return _scene_of_views(scene, targets, views)
+
+
+def _views_can_be_split(scene: Scene, n: int) -> bool:
+    """Whether n of the scene's views can be rendered alone: several cameras, 0 < n < their count, no batched
+    object poses."""
+    return (scene.batched and 0 < n < len(scene.cameras)
+            and not any(o.pose.batch_size for o in scene.objects))
+
+
+def _scene_of_views(scene: Scene, targets: torch.Tensor, views: list[int]) -> tuple[Scene, torch.Tensor]:
+    """The scene seen by the cameras `views` alone, and their targets."""
     return Scene(scene.objects, scene.lights, [scene.cameras[i] for i in views], check=False), targets[views]
 
 

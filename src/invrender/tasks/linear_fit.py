@@ -54,15 +54,6 @@ class LinearRun:
     interrupted: bool = False
 
 
-def _groups(scene: Scene, targets: torch.Tensor, size: int) -> list[tuple[Scene, torch.Tensor]]:
-    """The views in groups of `size` (0: all at once), each a scene and its targets; the operator sums them."""
-    B = len(scene.cameras)
-    if not scene.batched or size == 0 or size >= B or any(o.pose.batch_size for o in scene.objects):
-        return [(scene, targets)]
-    return [(Scene(scene.objects, scene.lights, scene.cameras[i:i + size], check=False), targets[i:i + size])
-            for i in range(0, B, size)]
-
-
 def _differences(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """D_v A and D_h A of a texture [T, T, C] (empty for a single colour [3])."""
     if A.dim() < 3:
@@ -113,7 +104,7 @@ class _Regulariser:
 
 
 class _Operator:
-    """R(A) = M A + b at one seed, summed over view groups: products (2/N) M^T M p, c and the preconditioner."""
+    """R(A) = M A + b at one seed, summed over view groups: the products of eq. (2) by autograd."""
 
     def __init__(self, groups: list[tuple[Scene, torch.Tensor]], set_value: Callable[[torch.Tensor], None],
                  spp: int, seed: int, like: torch.Tensor):
@@ -126,34 +117,18 @@ class _Operator:
         self.set_value(A)
         return render(scene, spp=self.spp, seed=self.seed)
 
-    def normal(self, p: torch.Tensor) -> torch.Tensor:
-        """(2/N) M^T M p: the gradient of (1/N) |R(p) - b|^2."""
-        out = torch.zeros_like(p)
-        for (scene, _), b in zip(self.groups, self.b):
+    def apply(self, p: torch.Tensor, right_side: bool = False) -> tuple[torch.Tensor, torch.Tensor | None, float]:
+        """From one render of p and its backward: (2/N) M^T M p (the gradient of (1/N) |R(p) - b|^2), with
+        `right_side` also c = (2/N) M^T (I - b) (a second backward of the same render), and (1/N) |R(p) - I|^2."""
+        normal, c, loss = torch.zeros_like(p), torch.zeros_like(p) if right_side else None, 0.0
+        for (scene, target), b in zip(self.groups, self.b):
             leaf = p.detach().clone().requires_grad_(True)
             img = self._render(scene, leaf)
-            out += torch.autograd.grad((img - b).square().sum() / self.N, leaf)[0]
-        return out
-
-    def right_side_and_diagonal(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """c = (2/N) M^T (I - b) and (2/N) M^T M 1 from one render of A = 1 and two backwards."""
-        c, d = torch.zeros_like(like), torch.zeros_like(like)
-        for (scene, target), b in zip(self.groups, self.b):
-            leaf = torch.ones_like(like).requires_grad_(True)
-            img = self._render(scene, leaf)
-            d += torch.autograd.grad((img - b).square().sum() / self.N, leaf, retain_graph=True)[0]
-            c += torch.autograd.grad(2 * ((target - b) * img).sum() / self.N, leaf)[0]
-        return c, d
-
-    def loss_and_normal(self, A: torch.Tensor) -> tuple[float, torch.Tensor]:
-        """(1/N) |R(A) - I|^2 and (2/N) M^T M A from one render of A."""
-        loss, out = 0.0, torch.zeros_like(A)
-        for (scene, target), b in zip(self.groups, self.b):
-            leaf = A.detach().clone().requires_grad_(True)
-            img = self._render(scene, leaf)
             loss += float((img.detach() - target).square().sum()) / self.N
-            out += torch.autograd.grad((img - b).square().sum() / self.N, leaf)[0]
-        return loss, out
+            normal += torch.autograd.grad((img - b).square().sum() / self.N, leaf, retain_graph=right_side)[0]
+            if right_side:
+                c += torch.autograd.grad(2 * ((target - b) * img).sum() / self.N, leaf)[0]
+        return normal, c, loss
 
 
 def _record(k: int, r: int, l2: float, A: torch.Tensor, lam: float) -> dict:
@@ -163,18 +138,18 @@ def _record(k: int, r: int, l2: float, A: torch.Tensor, lam: float) -> dict:
             "weights": {"l2": 1.0, "smoothness": lam}}
 
 
-def solve_linear(scene: Scene, targets: torch.Tensor, A0: torch.Tensor, set_value: Callable[[torch.Tensor], None],
-                 iterations: int, spp: int, seed: int, smoothness: float, views: int,
+def solve_linear(groups: list[tuple[Scene, torch.Tensor]], A0: torch.Tensor,
+                 set_value: Callable[[torch.Tensor], None], iterations: int, spp: int, seed: int, smoothness: float,
                  checkpoint: Path | None = None, run_digest: str = "", resume: bool = False,
                  step: Callable[[float], None] | None = None,
                  on_round: Callable[[int, torch.Tensor], None] | None = None) -> LinearRun:
-    """Minimise eq. (1) over A (initial value A0 [3] or [T, T, 3]) by the rounds of the module docstring;
-    set_value(A) writes a value (a leaf, possibly requiring grad) into the scene's material. checkpoint: the
-    file written after every round (None: none); resume: continue from it. step(residual)
-    is called after each CG step with the relative residual |r| / |c|, on_round(k, A) after each round with the
-    CG steps done and the round's solution. Ctrl-C ends the run at once: the result
-    is then the mean of the rounds done (A0 when none) and `interrupted` is set."""
-    groups = _groups(scene, targets, views)
+    """Minimise eq. (1) over A (initial value A0 [3] or [T, T, 3]) by the rounds of the module docstring; groups: the
+    views as (scene, targets) pairs, rendered one group at a time and summed (to bound memory); set_value(A)
+    writes a value (a leaf, possibly requiring grad) into the scene's material. checkpoint: the file written
+    after every round (None: none); resume: continue from it. step(residual) is called after each CG step with
+    the relative residual |r| / |c|, on_round(k, A) after each round with the CG steps done and the round's
+    solution. Ctrl-C ends the run at once: the result is then the mean of the rounds done (A0 when none) and
+    `interrupted` is set."""
     rounds: list[torch.Tensor] = []
     history: list[dict] = []
     k = 0
@@ -195,16 +170,16 @@ def solve_linear(scene: Scene, targets: torch.Tensor, A0: torch.Tensor, set_valu
             r = len(rounds)
             op = _Operator(groups, set_value, spp, seed + r, A)
             reg = _Regulariser(A, smoothness, reweight=r > 0)
-            c, d = op.right_side_and_diagonal(A)
+            d, c, _ = op.apply(torch.ones_like(A), right_side=True)   # the preconditioner M^T M 1, and c
             diag = d + reg.diagonal(A)
             inverse = torch.where(diag > 0, 1 / diag.clamp_min(1e-30), torch.zeros_like(diag))
-            l2, HA = op.loss_and_normal(A)
+            HA, _, l2 = op.apply(A)
             x, res = A.clone(), c - HA - reg(A)
             z = inverse * res
             p, rz, scale = z.clone(), float((res * z).sum()), float(c.norm()) or 1.0
             steps = min(ROUND_STEPS, iterations - k)
             for _ in range(steps):
-                Hp = op.normal(p) + reg(p)
+                Hp = op.apply(p)[0] + reg(p)
                 curvature = float((p * Hp).sum())
                 if curvature > 0:  # else p = 0: converged
                     alpha = rz / curvature

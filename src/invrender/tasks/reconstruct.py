@@ -199,7 +199,7 @@ def _next_surface(V: torch.Tensor, F: torch.Tensor, remesh: str, stage: int, not
     if remesh == "isotropic":
         out = isotropic_remesh(V, F, 0.5 * mean_edge_length(V, F))
         if out is not None:
-            return out[0].float(), out[1]
+            return out
         notes.append(f"remesh: the isotropic remeshing before stage {stage} did not keep a closed manifold of the "
                      "same genus; every edge was split instead")
     return subdivide(V, F)
