@@ -18,6 +18,8 @@ seen from x, above x's surface and visible from x. Unbiased, and noisy where few
 
 from __future__ import annotations
 
+from dataclasses import fields, replace
+
 import torch
 
 from ..vecmath import dot, normalize
@@ -29,7 +31,8 @@ from .world import World, camera_rays, trace
 STREAM_SECONDARY = 0x5EED0006
 GRAZING = 1e-4  # cosine above x's plane below which a direction is taken as in it (f cos is below that there)
 STREAM_SKY = 0x5EED0008  # the direct integrator's sky contours
-SKY_CONTOUR_SPP = 16  # camera samples per pixel that carry them (their own): they cost a trace or two each
+SKY_CONTOUR_HITS = 1  # camera samples per pixel that carry them (their own: a trace and a surface each)
+SKY_CONTOUR_EDGES = 16  # contour samples at each such hit: the edge picked, not the pixel point, is the noise
 
 
 def edge_table(world: World) -> tuple[torch.Tensor, ...]:
@@ -158,6 +161,11 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
     return torch.cat(rows_out), torch.cat(coefs), torch.cat(motions)
 
 
+def _rows(S: Surface, rows: torch.Tensor) -> Surface:
+    """The interactions S at rows [M] (repeats allowed), gradients kept."""
+    return replace(S, **{f.name: getattr(S, f.name)[rows] for f in fields(S) if getattr(S, f.name) is not None})
+
+
 def _past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: torch.Tensor, F: torch.Tensor,
           step: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """trace_past for rays whose edges belong to objects j [N] (several objects in one batch)."""
@@ -176,9 +184,11 @@ def _past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: to
 def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     """The direct integrator's sky term seen past contours: its environment estimate at a camera ray's hit x is
     int f L_env V dw, whose visibility V jumps at the contours seen from x. A scalar whose gradient is that
-    boundary term of sum(grad_img * image): contour_samples at the hits of SKY_CONTOUR_SPP stratified camera
-    samples per pixel (their own random numbers), with L_B the sky where the background is the
-    sky and 0 where it is a surface (the direct integrator's surfaces send no sky light on)."""
+    boundary term of sum(grad_img * image): SKY_CONTOUR_EDGES contour_samples at each hit of SKY_CONTOUR_HITS
+    stratified camera samples per pixel (their own random numbers), with L_B the sky where the background is the
+    sky and 0 where it is a surface (the direct integrator's surfaces send no sky light on). The edge picked, not
+    where in the pixel the hit lies, makes the term's noise: 16 edges at one hit have the variance of 16 hits with
+    one edge each (Spot, 4 views, 128 px) at a third of the cost."""
     env = world.environment()
     if env is None:
         return torch.zeros(())
@@ -189,11 +199,11 @@ def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     def sky(b, o, d, hits, counter):
         return torch.where((hits[1] < 0)[:, None], env.eval(d, radiance), torch.zeros_like(d))
 
-    n = SKY_CONTOUR_SPP
+    n, K = SKY_CONTOUR_HITS, SKY_CONTOUR_EDGES
     total = torch.zeros(())
     HW = world.H * world.W
-    per_chunk = max(1, job.chunk // n)
-    for p0 in range(0, world.B * HW, per_chunk):  # pixels over all views, n stratified samples each
+    per_chunk = max(1, job.chunk // (n * K))
+    for p0 in range(0, world.B * HW, per_chunk):  # pixels over all views, n stratified hits each
         pixels = torch.arange(p0, min(world.B * HW, p0 + per_chunk))
         b_pix, p_pix = pixels // HW, pixels % HW
         px = pixel_points(seed, p_pix, world.W, n)
@@ -207,12 +217,15 @@ def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
                 continue
             idx = (obj == j).nonzero()[:, 0]
             S = surface(world, j, b[idx], o[idx], d[idx], prim[idx], attached=True)
+            wo = normalize(o[idx] - S.x)
+            rep = torch.arange(idx.numel()).repeat_interleave(K)  # each hit K times, its contour samples' rows
+            S, wo, idx = _rows(S, rep), wo[rep], idx[rep]
+            counter = i[idx] * K + torch.arange(K).repeat(rep.numel() // K)
             material = world.objects[j].source.material
             mp = {name: world.material_params[j][name] for name in material.parameters()}
-            wo = normalize(o[idx] - S.x)
-            rows, coef, motion = contour_samples(world, b[idx], S, wo, material, mp, i[idx], seed, sky)
+            rows, coef, motion = contour_samples(world, b[idx], S, wo, material, mp, counter, seed, sky)
             if not material.two_sided:
                 coef = coef * (~S.back[rows])[:, None]
-            w = (g[pix[idx][rows]] * coef).sum(-1).detach() / n
+            w = (g[pix[idx][rows]] * coef).sum(-1).detach() / (n * K)
             total = total + (w * motion).sum()
     return total
