@@ -18,7 +18,7 @@ and a faint constant sky. Then, with invrender:
                stages (--remesh), one stage (no coarse to fine), a Laplacian term, L2 instead of L1, at
                --ablation-iterations each.
 
-    .venv/bin/python benchmarks/bench_inverse.py [--size 256] [--iterations 900] [--ablation-iterations 300]
+    .venv/bin/python benchmarks/bench_inverse.py [--size 256] [--iterations 600] [--ablation-iterations 300]
         [--skip-ablation] [--out benchmarks/results]
 
 Each light is rendered by Mitsuba on its own and the images summed (render_mitsuba per_light): with the sun and
@@ -216,7 +216,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--views", type=int, default=16)
     p.add_argument("--ref-spp", type=int, default=128)
-    p.add_argument("--iterations", type=int, default=900)
+    p.add_argument("--iterations", type=int, default=ReconstructSettings().iterations)
     p.add_argument("--stages", type=int, default=3)
     p.add_argument("--subdivisions", type=int, default=3)
     p.add_argument("--lr", type=float, default=ReconstructSettings().lr)
