@@ -5,7 +5,7 @@ cameras on a Fibonacci sphere around Spot (`../shared/data/objects/spot.obj`, sm
 and a faint constant sky. Then, with invrender:
 
   reconstruct  the surface and constant albedo from the default sphere (ir.tasks.reconstruct), timed; the Chamfer
-               distance (mean of both directions, 200k points a side) to Spot as a fraction of Spot's bounding-box
+               distance (mean of both directions, 1M points a side) to Spot as a fraction of Spot's bounding-box
                diagonal;
   texture      Spot's albedo texture (its own spot_texture.png, downsampled to --texture-size) with the geometry
                known (ir.tasks.fit, unknown albedo_texture), by the linear solver (reweighted least squares,
@@ -19,12 +19,13 @@ and a faint constant sky. Then, with invrender:
                --ablation-iterations each.
 
     .venv/bin/python benchmarks/bench_inverse.py [--size 256] [--iterations 600] [--ablation-iterations 300]
-        [--skip-ablation] [--out benchmarks/results]
+        [--only reconstruct,texture,sun,ablation] [--out benchmarks/results]
 
 Each light is rendered by Mitsuba on its own and the images summed (render_mitsuba per_light): with the sun and
 the sky in one render Mitsuba's one-emitter-per-sample choice leaves about 9 % noise in sunlit pixels at 128 spp.
 
-A run of some tasks (--only) keeps the other tasks' results of the earlier run in the files, each row dated.
+A run of some tasks (--only) keeps the other tasks' results of the earlier run in the files, each row dated; each
+task's result is written as soon as it is done.
 Writes bench_inverse.json and .md (and the reconstruction's mesh.ply, loss plot and comparison images) to --out.
 """
 
@@ -60,6 +61,7 @@ SKY = 0.1
 ALBEDO = 0.6
 DISTANCE = 4.0
 FOV_DEG = 40.0
+TASKS = ("reconstruct", "texture", "sun", "ablation")
 
 
 def fibonacci_cameras(n: int, size: int, target: torch.Tensor) -> list[ir.Camera]:
@@ -232,8 +234,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--texture-smoothness", type=float, default=0.004, help="lambda of the linear solver's TV")
     p.add_argument("--sun-iterations", type=int, default=150)
     p.add_argument("--ablation-iterations", type=int, default=300)
-    p.add_argument("--skip-ablation", action="store_true")
-    p.add_argument("--only", default="reconstruct,texture,sun", help="comma-separated tasks to run")
+    p.add_argument("--only", default=",".join(TASKS), help=f"comma-separated tasks to run, of {', '.join(TASKS)}")
     p.add_argument("--out", default=str(ROOT / "results"))
     return p.parse_args(argv)
 
@@ -252,26 +253,34 @@ def main(argv=None) -> None:
     centre = 0.5 * (V.min(0).values + V.max(0).values)
     cams = fibonacci_cameras(args.views, args.size, centre)
     tasks = args.only.split(",")
+    unknown = sorted(set(tasks) - set(TASKS))
+    if unknown:
+        raise SystemExit(f"--only: unknown tasks {unknown}; expected some of {', '.join(TASKS)}")
     # the constant-albedo views of the reconstruction and the sun (the texture task renders its own)
-    targets = (mitsuba_views(mesh, ir.Diffuse(ALBEDO), cams, args.ref_spp) if {"reconstruct", "sun"} & set(tasks)
-               else None)
+    targets = (mitsuba_views(mesh, ir.Diffuse(ALBEDO), cams, args.ref_spp)
+               if {"reconstruct", "sun", "ablation"} & set(tasks) else None)
     meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine(), "commit": git_state(),
             "command": " ".join([".venv/bin/python", "benchmarks/bench_inverse.py", *(argv or sys.argv[1:])]),
             "settings": vars(args)}
     settings = ReconstructSettings(iterations=args.iterations, stages=args.stages, subdivisions=args.subdivisions,
                                    views=args.views_per_iteration, spp=args.spp, lr=args.lr,
                                    stage_lr=args.stage_lr, lam=args.lam, remesh=args.remesh)
-    rec = run_reconstruction(cams, targets, V, F, settings, out=out) if "reconstruct" in tasks else None
-    print("reconstruction", json.dumps(rec), flush=True)
-    texture = sun = None
+    path = out / "bench_inverse.json"
+
+    def record(key: str, value) -> None:  # each task's result kept as soon as it is done: a stopped run loses none
+        print(key, json.dumps(value), flush=True)
+        results = read_json(path, "results") if path.is_file() else {}
+        results[key] = value
+        write_json(path, results)
+        (out / "bench_inverse.md").write_text(markdown(results))
+
+    if "reconstruct" in tasks:
+        record("reconstruction", {**run_reconstruction(cams, targets, V, F, settings, out=out), "meta": meta})
     if "texture" in tasks:
-        texture = run_texture(mesh, cams, read_image(DATA / "spot_texture.png"), args, out)
-        print("texture", json.dumps(texture), flush=True)
+        record("texture", {**run_texture(mesh, cams, read_image(DATA / "spot_texture.png"), args, out), "meta": meta})
     if "sun" in tasks:
-        sun = run_sun(mesh, cams, targets, args)
-        print("sun", json.dumps(sun), flush=True)
-    ablation = []
-    if not args.skip_ablation and rec is not None:
+        record("sun", {**run_sun(mesh, cams, targets, args), "meta": meta})
+    if "ablation" in tasks:
         base = dict(iterations=args.ablation_iterations, stages=args.stages, subdivisions=args.subdivisions,
                     views=args.views_per_iteration, spp=args.spp, lr=args.lr, stage_lr=args.stage_lr, lam=args.lam,
                     remesh=args.remesh)
@@ -282,20 +291,12 @@ def main(argv=None) -> None:
                                                        "subdivisions": args.subdivisions + args.stages - 1}, True),
                     ("Laplacian term 10", {**base, "smoothness": 10.0}, True),
                     ("L2 instead of L1", {**base, "loss": "l2"}, True)]
+        ablation = []
         for name, kw, boundary in variants:
             row = run_reconstruction(cams, targets, V, F, ReconstructSettings(**kw), boundary=boundary)
             ablation.append({"variant": name, "meta": meta, **row})
-            print("ablation", json.dumps(ablation[-1]), flush=True)
-    path = out / "bench_inverse.json"
-    results = read_json(path, "results") if path.is_file() else {}
-    for key, value in (("reconstruction", rec), ("texture", texture), ("sun", sun)):
-        if value is not None:
-            results[key] = {**value, "meta": meta}
-    if ablation:
-        results["ablation"] = ablation
-    write_json(path, results)
-    (out / "bench_inverse.md").write_text(markdown(results))
-    print(markdown(results))
+            record("ablation", ablation)
+    print(markdown(read_json(path, "results")))
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from .world import World, build_world, camera_rays, project, trace
 
 AOVS = ("depth", "mask", "normal", "albedo", "triangle_id")
 INTEGRATORS = ("direct", "path")
+REPLAY_SHARE = 4  # the path replay works on a quarter of a forward chunk at a time (replay_paths)
 # light parameters that scale a light without moving anything it lights or shadows (no boundary term)
 INTENSITY_PARAMETERS = ("intensity", "irradiance", "radiance")
 
@@ -67,10 +68,11 @@ class RenderJob:
     def world(self, P: dict[str, torch.Tensor]) -> World:
         return build_world(self.scene, P, self.backend, self.clean)
 
-    def chunks(self, world: World):
-        total = world.B * world.H * world.W * self.spp
-        for i0 in range(0, total, self.chunk):
-            yield i0, min(total, i0 + self.chunk)
+    def chunks(self, world: World, size: int | None = None):
+        """Sample ranges [i0, i1) of `size` samples (default the job's chunk) over all views."""
+        total, size = world.B * world.H * world.W * self.spp, size or self.chunk
+        for i0 in range(0, total, size):
+            yield i0, min(total, i0 + size)
 
     def samples(self, world: World, i0: int, i1: int):
         """Counters i (within the view), view b, flat pixel index (over all views) and image-plane points px [N, 2]
@@ -306,8 +308,10 @@ def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate, atta
     estimates L (a pass without a graph), then the replay of the same paths, with the forward pass's random
     numbers, that backpropagates each step. g [B H W, 3]: the image's gradient. `attached`: re-evaluate the
     vertices in the material form (needed where geometry, poses or the camera require gradients; for material and
-    light values alone the hits as found give the same gradient, faster)."""
-    for i0, i1 in job.chunks(world):
+    light values alone the hits as found give the same gradient, faster). A replayed step keeps its autograd
+    graph, about three times a forward pass's state per path, so the replay takes 1 / REPLAY_SHARE of a chunk at a
+    time: forward + backward then peak where the forward pass alone does, at any depth."""
+    for i0, i1 in job.chunks(world, max(1024, job.chunk // REPLAY_SHARE)):
         i, b, pix, px = job.samples(world, i0, i1)
         o, d = camera_rays(world, b, px)
         with torch.no_grad():  # the compiled loop where it applies: the same paths as the replay's, to rounding
