@@ -177,7 +177,7 @@ def _gradient_check(ir_loss, mi_loss, seeds: int, h: float = 0.01) -> dict:
 MEMORY_RUN = """
 import torch, invrender as ir
 from invrender.models.scenes import cornell_box
-from invrender.render.path import PathSettings, trace_paths
+from invrender.render.integrators.path import PathSettings, trace_paths
 from invrender.render.render import make_job
 from invrender.render.world import camera_rays
 

@@ -150,7 +150,7 @@ def test_self_intersection_curve_of_a_sunk_boom_is_whole(backend):
     perimeter 0.32, although the face's diagonal passes through two of the boom's faces (every face an edge
     passes through counts, not only the nearest; before, a side was missing: 0.247)."""
     from invrender.models.primitives import box_part, merge, to_mesh
-    from invrender.render.intersections import self_intersections
+    from invrender.render.boundary.intersections import self_intersections
 
     mesh = to_mesh(merge([box_part((1.0, 1.0, 1.0)), box_part((0.6, 0.08, 0.08), (0.75, 0.15, 0.17))]), "flat")
     cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
@@ -169,7 +169,7 @@ def test_side_faces_of_boxes_sharing_their_top_cross_up_to_the_top(backend):
     found from both faces' edges, three end points for one face pair: such a pair is kept, spanning its extreme
     ones (before, it was dropped, and each line lost its piece next to the top or bottom)."""
     from invrender.models.primitives import box_part, merge, rotation, to_mesh, transform
-    from invrender.render.intersections import self_intersections
+    from invrender.render.boundary.intersections import self_intersections
 
     mesh = to_mesh(merge([box_part(1.0), transform(box_part(1.0), rotation("z", math.radians(30)))]), "flat")
     cuts = self_intersections(mesh, mesh.vertices, make_accel(mesh.vertices, mesh.faces, backend))
@@ -216,7 +216,7 @@ def test_panels_crossing_along_their_whole_width(backend, flap, scale):
     triangles themselves; before, one pair's two end points were both found at y = 0.6 and the curve was 0.07
     long), in any unit: scaled by 1e3 (millimetres) it is 1e3 times as long (a tolerance in absolute units once
     lost 6 % of it there)."""
-    from invrender.render.intersections import self_intersections
+    from invrender.render.boundary.intersections import self_intersections
 
     hinge = _hinge(flap)
     mesh = ir.Mesh(hinge.vertices * scale, hinge.faces, shading="flat")
@@ -232,7 +232,7 @@ def test_panels_crossing_along_their_whole_width(backend, flap, scale):
 def test_a_part_resting_on_a_face_crosses_nothing(backend):
     """A fin standing on a plate touches it along its bottom edge without passing through it: no crossing
     curve (the fin's edge is already an open boundary; a curve there too would count its jump twice)."""
-    from invrender.render.intersections import self_intersections
+    from invrender.render.boundary.intersections import self_intersections
 
     fin = torch.tensor([[-0.7, 0.0, 0.0], [0.7, 0.0, 0.0], [0.7, 0.0, 0.5], [-0.7, 0.0, 0.5]])
     plate = torch.tensor([[-1.0, -0.8, 0.0], [1.0, -0.8, 0.0], [1.0, 0.8, 0.0], [-1.0, 0.8, 0.0]])

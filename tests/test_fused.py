@@ -1,5 +1,5 @@
-"""The compiled forward shading (render/fused.py) against the torch path it replaces in forward passes: the same
-radiance and visibility bits for every sample, over the materials, lights, shading modes and pose layouts it
+"""The compiled forward shading (render/compiled/fused.py) against the torch path it replaces in forward passes: the
+same radiance and visibility bits for every sample, over the materials, lights, shading modes and pose layouts it
 covers; the cases it does not cover take the torch path."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import torch
 
 import invrender as ir
 from invrender.models import backdrop, box, icosphere
-from invrender.render import fused
+from invrender.render.compiled import fused
 from invrender.render.render import make_job
 from invrender.render.world import camera_rays
 

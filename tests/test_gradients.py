@@ -462,7 +462,7 @@ def test_fold_weights_of_a_box_with_a_face_in_the_viewers_plane():
     """Seen from a point in the plane x = 0 of the box's left face: that face's four edges count 1/2 (each a
     silhouette for the viewer moved one way), its diagonal 0 (two faces in the plane, on opposite sides of it),
     and a silhouette of two faces off the plane 1."""
-    edges_mod = importlib.import_module("invrender.render.edges")
+    edges_mod = importlib.import_module("invrender.render.boundary.edges")
     mesh = box(0.6, (0.3, 0.0, 0.0))
     E, adj = mesh.edges()
     V = mesh.vertices.double()

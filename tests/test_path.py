@@ -13,9 +13,8 @@ import invrender as ir
 from invrender.diagnostics.gradcheck import gradcheck, smooth_weights
 from invrender.models import box, icosphere
 from invrender.models.scenes import ceiling_panel, sphere_in_a_corner
-from invrender.render import bsdf
-from invrender.render.emitters import EnvironmentSampler
-from invrender.render.sampling import uniform
+from invrender.render.sampling import bsdf, uniform
+from invrender.render.sampling.emitters import EnvironmentSampler
 
 
 def corner(size: int = 24, env=None, sphere_material=None, lights=None) -> ir.Scene:
@@ -285,7 +284,7 @@ def test_a_vertex_sliding_in_its_plane_changes_nothing_through_bounces():
 def test_path_replay_equals_plain_autodiff_for_geometry():
     """PRB in the material form (every vertex attached to its triangle, each segment's factor g_k / stopgrad(g_k))
     equals plain autodiff of the same walk, for a pose, a mesh's vertices and the camera."""
-    from invrender.render.path import PathSettings, trace_paths
+    from invrender.render.integrators.path import PathSettings, trace_paths
     from invrender.render.render import make_job
     from invrender.render.world import camera_rays
 
@@ -398,7 +397,7 @@ def test_area_light_motion_refused():
 def test_path_replay_equals_plain_autodiff_of_the_whole_walk():
     """PRB's gradient is the gradient of the same estimate, not an approximation of it: on a small scene it
     equals plain autodiff through the whole walk (the graph kept across all bounces) to float rounding."""
-    from invrender.render.path import PathSettings, trace_paths
+    from invrender.render.integrators.path import PathSettings, trace_paths
     from invrender.render.render import make_job
     from invrender.render.world import camera_rays
 
@@ -433,15 +432,15 @@ def _with(scene: ir.Scene, leaves: dict) -> ir.Scene:
 # ---- the compiled forward loop ------------------------------------------------------------------------------------
 
 def _torch_only(monkeypatch):
-    from invrender.render import path_fused
+    from invrender.render.compiled import path_fused
 
     monkeypatch.setattr(path_fused, "supported", lambda *a, **k: False)
 
 
 @pytest.mark.parametrize("case", ["sky", "panel+point+sun", "metal+sky map", "one-sided+roulette", "two views"])
 def test_compiled_paths_equal_the_torch_paths(case, monkeypatch):
-    """render/path_fused.py walks the same paths as render/path.py (same random numbers, samples, weights):
-    the images agree to float rounding, light by light and material by material."""
+    """render/compiled/path_fused.py walks the same paths as render/integrators/path.py (same random numbers,
+    samples, weights): the images agree to float rounding, light by light and material by material."""
     sky = torch.rand(6, 12, 3, generator=torch.Generator().manual_seed(4)) * 0.5
     sky[1:3, 2:4] = 4.0
     if case == "sky":
@@ -460,7 +459,7 @@ def test_compiled_paths_equal_the_torch_paths(case, monkeypatch):
         other = ir.Camera.look_at(eye=(-1.5, 2.0, 3.5), target=(0, 0.6, 0), up=(0, 1, 0), fov_y_deg=45.0,
                                   width=24, height=24)
         scene = ir.Scene(scene.objects, scene.lights, [scene.camera, other])
-    from invrender.render import path_fused
+    from invrender.render.compiled import path_fused
     from invrender.render.render import make_job
 
     job = make_job(scene, "path", 1, 0, (), False, "auto", 1 << 20, None)
@@ -474,7 +473,7 @@ def test_compiled_paths_equal_the_torch_paths(case, monkeypatch):
 
 
 def test_compiled_paths_leave_textured_materials_to_torch():
-    from invrender.render import path_fused
+    from invrender.render.compiled import path_fused
     from invrender.render.render import make_job
 
     V = torch.tensor([[-2.0, 0, 2], [2, 0, 2], [2, 0, -2], [-2, 0, -2]])

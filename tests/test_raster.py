@@ -1,5 +1,5 @@
-"""Primary visibility by triangle binning (render/raster.py) against the ray query it replaces in forward passes:
-the same object and triangle for every camera sample (up to samples that fall on a shared edge), the same hit
+"""Primary visibility by triangle binning (render/compiled/raster.py) against the ray query it replaces in forward
+passes: the same object and triangle for every camera sample (up to samples that fall on a shared edge), the same hit
 distance and barycentrics, for chunks that start mid-pixel, several views with their own poses or cameras, and
 triangles that reach behind the camera."""
 
@@ -10,7 +10,7 @@ import torch
 
 import invrender as ir
 from invrender.models import backdrop, box, icosphere
-from invrender.render import raster
+from invrender.render.compiled import raster
 from invrender.render.render import make_job
 from invrender.render.world import camera_rays, trace
 

@@ -1,4 +1,4 @@
-"""The contours seen from surface points (render/secondary_edges.py): the boundary term of a point's visibility
+"""The contours seen from surface points (render/boundary/secondary_edges.py): the boundary term of a point's visibility
 integral against its closed form and against central differences of a Monte Carlo estimate of it; in the direct
 integrator (the sky past contours) and the path tracer (everything past them), whole gradients against central
 differences with common random numbers."""
@@ -18,8 +18,8 @@ from invrender.render.interaction import Surface
 from invrender.render.sampling import frame, square_to_cosine_hemisphere
 from invrender.render.world import trace
 
-secondary = importlib.import_module("invrender.render.secondary_edges")
-shadows_seen = importlib.import_module("invrender.render.secondary_shadows")
+secondary = importlib.import_module("invrender.render.boundary.secondary_edges")
+shadows_seen = importlib.import_module("invrender.render.boundary.secondary_shadows")
 render_module = importlib.import_module("invrender.render.render")
 
 ALBEDO = 0.8
@@ -115,7 +115,7 @@ def test_shadow_seen_from_a_wall_point_matches_differences():
     receives from the floor changes where the shadow edge moves over the floor (secondary_shadows.py) and where the
     sphere's contour moves over the lit floor (secondary_edges.py). Their sum against central differences of a
     Monte Carlo estimate of int f L_floor dw with common directions (each term alone is far from it)."""
-    from invrender.render.direct import shadow_ray
+    from invrender.render.integrators.direct import shadow_ray
     from invrender.render.interaction import surface
     from invrender.render.world import occluded
 

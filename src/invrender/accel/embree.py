@@ -87,8 +87,8 @@ def _embree():
 class EmbreeAccel:
     """Embree BVH over one triangle mesh (vertices [V, 3], faces [F, 3]) in its own frame. `handle` is its
     RTCScene, `intersect16` / `occluded16` the addresses of the packet queries, for compiled loops elsewhere
-    (render/fused.py) that cast their own packets with `new_packet` and `call_packet`. `shading_handle`: a second
-    RTCScene over the same buffers without the robust mode, built on first use, for the shading's shadow rays
+    (render/compiled/fused.py) that cast their own packets with `new_packet` and `call_packet`. `shading_handle`: a
+    second RTCScene over the same buffers without the robust mode, built on first use, for the shading's shadow rays
     (random directions, never aimed at an edge: over 4 M of them on the benchmark scenes not one answer differs)
     at about a quarter less time per query."""
 

@@ -11,7 +11,7 @@ them on the mesh as given:
   by the welding;
 - coplanar overlapping faces: faces of different parts on one plane whose triangles overlap in it
   (`coplanar_overlaps`);
-- self-intersection segments, where the mesh passes through itself (render/intersections.py);
+- self-intersection segments, where the mesh passes through itself (render/boundary/intersections.py);
 - what cleaning (scene/cleaning.py, the surface rigid objects are rendered with) changed, and what is left on
   the cleaned surface.
 
@@ -32,8 +32,8 @@ import torch
 
 from ..accel import make_accel
 from ..imageio_utils import check_out_dir, save_figure, write_json
-from ..render.edges import candidate_edges, third_vertex, view_vertices
-from ..render.intersections import self_intersections
+from ..render.boundary.edges import candidate_edges, third_vertex, view_vertices
+from ..render.boundary.intersections import self_intersections
 from ..render.world import World, build_world, project, trace
 from ..scene.camera import Camera
 from ..scene.checks import check_render_memory, read_json
@@ -416,7 +416,7 @@ def _lights(camera: Camera) -> list[DirectionalLight]:
 
 @dataclass
 class ViewEdges:
-    """The segments that the camera's boundary term samples in one view (render/primary_edges.py), in pieces:
+    """The segments that the camera's boundary term samples in one view (render/boundary/primary_edges.py), in pieces:
     image points p0, p1 [N, 2] (pixels) of each piece, its segment's kind [N] (an index of EDGE_KINDS), its
     segment [N], and whether the camera sees the piece [N]; the number of segments of each kind [5]."""
 
@@ -448,7 +448,7 @@ def view_edges(world: World, j: int = 0, b: int = 0, piece_px: float = 4.0, max_
     curves; the camera's boundary term samples the silhouettes, open boundaries and non-manifold edges among
     them, the others move with the surfaces on both sides), each classified: an intersection curve; an
     open boundary (one face); non-manifold (more than two faces); a silhouette (its two faces lie on the same
-    side of the plane through it and the eye, the fold test of render/edges.py); else a crease (flat shading's
+    side of the plane through it and the eye, the fold test of render/boundary/edges.py); else a crease (flat shading's
     normal jump, smooth shading's seams and light terminators). Each segment is cut into pieces of about
     `piece_px` pixels (at most 64, fewer when there would be more than `max_pieces`), and a piece is visible when
     the camera ray to its midpoint meets nothing more than HIDDEN_TOL (relative) before it but the segment's

@@ -15,11 +15,11 @@ from ..scene.checks import check_render_memory
 from ..scene.light import AreaLight
 from ..scene.scene import Scene
 from . import boundary as boundary_terms
-from . import grouping, path_fused, raster
-from .direct import background, shade
-from .fused import shade_fused, supported
+from .compiled import grouping, path_fused, raster
+from .compiled.fused import shade_fused, supported
+from .integrators.direct import background, shade
+from .integrators.path import Adjoint, PathSettings, trace_paths
 from .interaction import surface
-from .path import Adjoint, PathSettings, trace_paths
 from .sampling import pixel_points
 from .world import World, build_world, camera_rays, project, trace
 
@@ -163,7 +163,7 @@ class RenderJob:
         torch, and with `surfaces` of all). A forward pass (no `cached`) shades what it can with the compiled
         loops of fused.py unless `fused` is False; a replay (`cached`) re-evaluates its hits attached to their
         triangles (the material form). `hits`: the rays' nearest hits (s, obj, prim, b12) if known. A path-traced
-        job traces paths from the rays instead (render/path.py; no record, the camera-hit surfaces)."""
+        job traces paths from the rays instead (render/integrators/path.py; no record, the camera-hit surfaces)."""
         if self.integrator == "path":
             return trace_paths(world, b, o, d, i, seed, self.path, first_hits=hits)
         if cached is None:  # a forward pass: shade the query's own hits (the replays re-evaluate them)
@@ -304,8 +304,8 @@ def forward_record(scene: Scene, spp: int = 16, seed: int = 0, backend: str = "a
 
 
 def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate, attached: bool = True) -> None:
-    """Path Replay Backpropagation of a path-traced render (render/path.py), chunk by chunk: the paths' radiance
-    estimates L (a pass without a graph), then the replay of the same paths, with the forward pass's random
+    """Path Replay Backpropagation of a path-traced render (render/integrators/path.py), chunk by chunk: the paths'
+    radiance estimates L (a pass without a graph), then the replay of the same paths, with the forward pass's random
     numbers, that backpropagates each step. g [B H W, 3]: the image's gradient. `attached`: re-evaluate the
     vertices in the material form (needed where geometry, poses or the camera require gradients; for material and
     light values alone the hits as found give the same gradient, faster). A replayed step keeps its autograd
@@ -429,11 +429,11 @@ def render(scene: Scene, integrator: str = "direct", spp: int = 16, seed: int = 
     meshes as given.
 
     integrator: "direct" (one bounce: the lights and the sky at the camera rays' hits) or "path" (path tracing
-    with next-event estimation and MIS, render/path.py; `max_depth` segments at most, camera ray included, as
-    Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates everything
-    by path replay in the material form, with the boundary terms of the camera rays' visibility and shadows, and
-    of the contours and point / directional lights' shadows seen from every path vertex (secondary_edges.py,
-    secondary_shadows.py). `progress`: a progress bar over
+    with next-event estimation and MIS, render/integrators/path.py; `max_depth` segments at most, camera ray
+    included, as Mitsuba counts them; Russian roulette from `rr_depth` segments on). The path tracer differentiates
+    everything by path replay in the material form, with the boundary terms of the camera rays' visibility and
+    shadows, and of the contours and point / directional lights' shadows seen from every path vertex
+    (secondary_edges.py, secondary_shadows.py). `progress`: a progress bar over
     the forward pass's chunks of `chunk_size` samples, on a terminal.
     """
     job = make_job(scene, integrator, spp, seed, aovs, boundary, backend, chunk_size, boundary_samples, clean,

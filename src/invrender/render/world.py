@@ -20,7 +20,7 @@ from ..scene.mesh import Mesh
 from ..scene.pose import Rotation
 from ..scene.scene import Object, Scene
 from ..vecmath import normalize
-from .emitters import AreaSampler, EnvironmentSampler
+from .sampling.emitters import AreaSampler, EnvironmentSampler
 
 
 @dataclass

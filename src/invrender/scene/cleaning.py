@@ -17,7 +17,7 @@ coplanar face, or sunk in its volume) carries a jump no image has.
    a rod through a plate, two boxes sharing a plane become one solid whose edges are ordinary creases, and the
    faces and edges inside it are gone;
 4. keep the open parts (sheets, panels, wires modelled as strips) as they are: their crossings with the rest
-   are found at render time as self-intersection curves (render/intersections.py).
+   are found at render time as self-intersection curves (render/boundary/intersections.py).
 
 The forward pass and the boundary terms both render the cleaned mesh, so the image and its gradient describe
 the same surface. Shading attributes ride along as vertex properties: smooth normals (the input's, or the

@@ -11,7 +11,7 @@ against the light's own sampling; 1 for camera rays; the walk ends on a light), 
 at x_k of every light (point and directional lights: their one direction; the environment: one
 luminance-sampled direction; an area light: one point uniform over its area, p_light = |y - x|^2 / (A cos);
 the last two weighted w = p_light^2 / (p_light^2 + p_bsdf^2)). w_k is drawn
-from the BRDF (render/bsdf.py), q_k is Russian roulette's survival probability (min(max beta, 0.95) from
+from the BRDF (render/sampling/bsdf.py), q_k is Russian roulette's survival probability (min(max beta, 0.95) from
 `rr_depth` segments on). Depths count segments, the camera ray included, as Mitsuba's `max_depth` does: 1 sees
 the lights directly (the sky, area lights) and nothing lit, 2 is direct light.
 
@@ -31,7 +31,7 @@ ratio J / stopgrad(J). The derivative of one path's estimate is then
 R_k the radiance the path gathers after x_k's next-event estimate (the densities, Russian roulette and MIS weights
 detached: an unbiased estimator of the interior term; the boundary terms of visibility are boundary.py's). Every
 factor is 1 in value: g_k / stopgrad(g_k) carries the derivative alone. The backward pass estimates each path's L
-again (no graph; render/path_fused.py's compiled loop where it applies), then replays every path with the same
+again (no graph; render/compiled/path_fused.py's compiled loop where it applies), then replays every path with the same
 random numbers, step by step, and backpropagates each step's terms before the next: memory does not grow with the
 path's depth. The factor of segment k is known at step k + 1, once x_{k+1} is re-evaluated: the replay keeps the
 previous vertex (point, normal, view, uv, object) of each path, nothing older.
@@ -46,14 +46,13 @@ from dataclasses import dataclass
 
 import torch
 
-from ..vecmath import dot, normalize
-from . import bsdf
+from ...vecmath import dot, normalize
+from ..boundary.secondary_edges import STREAM_SECONDARY, contour_samples
+from ..boundary.secondary_shadows import STREAM_SHADOW_SEEN, shadow_samples
+from ..interaction import surface
+from ..sampling import bsdf, uniform
+from ..world import World, trace
 from .direct import area_ray, shadow_ray, visible
-from .interaction import surface
-from .sampling import uniform
-from .secondary_edges import STREAM_SECONDARY, contour_samples
-from .secondary_shadows import STREAM_SHADOW_SEEN, shadow_samples
-from .world import World, trace
 
 DIM_PATH = 4
 STREAM_PAST = 0x5EED0007  # the paths continued past a contour seen from a path vertex
@@ -74,12 +73,12 @@ class Adjoint:
     """What the replay of a chunk needs: each path's estimate L [N, 3] (a pass without a graph), dLoss/dL [N, 3]
     (the image's gradient at the path's pixel over spp), and `accumulate(loss)`, which backpropagates one step's
     scalar loss into the parameters' gradients. With `contours`, each step's loss also carries the boundary term
-    of the contours seen from the path's vertices (render/secondary_edges.py)."""
+    of the contours seen from the path's vertices (render/boundary/secondary_edges.py)."""
 
     L: torch.Tensor
     g: torch.Tensor
     accumulate: object
-    contours: bool = False  # add the indirect visibility term (render/secondary_edges.py) at every vertex
+    contours: bool = False  # add the indirect visibility term (render/boundary/secondary_edges.py) at every vertex
 
 
 def power_heuristic(p_a: torch.Tensor, p_b: torch.Tensor) -> torch.Tensor:

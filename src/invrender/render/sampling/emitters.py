@@ -14,7 +14,7 @@ import math
 
 import torch
 
-from ..scene.light import EnvironmentLight
+from ...scene.light import EnvironmentLight
 
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709 / sRGB weights
 

@@ -1,11 +1,11 @@
-"""The path tracer's forward pass (render/path.py's estimator, no gradient) as one compiled loop (numba): the
-paths 16 at a time as lanes, each step one Embree packet for the nearest hits and one occlusion packet per
-light, everything else in registers and lane arrays. The torch code of render/path.py stays the reference and
-is what the backward pass replays; tests/test_path.py holds the two to the same images.
+"""The path tracer's forward pass (render/integrators/path.py's estimator, no gradient) as one compiled loop
+(numba): the paths 16 at a time as lanes, each step one Embree packet for the nearest hits and one occlusion packet per
+light, everything else in registers and lane arrays. The torch code of render/integrators/path.py stays the
+reference and is what the backward pass replays; tests/test_path.py holds the two to the same images.
 
 Covered: the merged world-space BVH (every object with one pose), Embree, constant-valued Diffuse and
 Microfacet materials, and every light (point, directional, a constant or an equirectangular sky, area lights).
-The random numbers, samples, MIS weights and Russian roulette are those of render/path.py, term by term:
+The random numbers, samples, MIS weights and Russian roulette are those of render/integrators/path.py, term by term:
 per step k the dimensions DIM_PATH + k (4 + 3 n_lights) + (0, 1, 2: the BRDF lobe and direction; 3: roulette;
 4 + 3 l ...: light l's sample).
 """
@@ -17,16 +17,16 @@ import math
 import numpy as np
 import torch
 
-from ..accel.embree import INVALID_ID, EmbreeAccel, call_packet, new_packet, occlusion_args
-from ..jit import as_f32, borrowed, compiled, njit
-from ..parallel import map_rows
-from ..scene.material import F0_PER_SPECULAR, Diffuse, Microfacet
-from ..vecmath import EDGE_ON, normalize
-from .bsdf import SPECULAR_SHARE
+from ...accel.embree import INVALID_ID, EmbreeAccel, call_packet, new_packet, occlusion_args
+from ...jit import as_f32, borrowed, compiled, njit
+from ...parallel import map_rows
+from ...scene.material import F0_PER_SPECULAR, Diffuse, Microfacet
+from ...vecmath import EDGE_ON, normalize
+from ..integrators.path import DIM_PATH, RR_MAX_SURVIVAL, PathSettings
+from ..sampling import dim_key, seed_key, uniform_scalar
+from ..sampling.bsdf import SPECULAR_SHARE
+from ..world import World
 from .fused import _f_cos, shadow_lift
-from .path import DIM_PATH, RR_MAX_SURVIVAL, PathSettings
-from .sampling import dim_key, seed_key, uniform_scalar
-from .world import World
 
 POINT, DIRECTIONAL, ENV_CONSTANT, ENV_MAP, AREA = 0, 1, 2, 3, 4
 DIFFUSE, MICROFACET = 0, 1

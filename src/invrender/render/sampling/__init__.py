@@ -13,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from ..jit import compiled
+from ...jit import compiled
 
 
 def _mix32(x: torch.Tensor) -> torch.Tensor:

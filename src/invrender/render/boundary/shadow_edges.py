@@ -7,8 +7,11 @@ import copy
 
 import torch
 
-from ..vecmath import dot, normalize, ray_plane, triangle_normal
-from .direct import shade
+from ...vecmath import dot, normalize, ray_plane, triangle_normal
+from ..integrators.direct import shade
+from ..interaction import attached_motion, ray_triangle
+from ..sampling import uniform
+from ..world import World, camera_rays, occluded, project, project_jacobian, trace
 from .edges import (
     DEPTH_TOL,
     EdgeSamples,
@@ -22,10 +25,7 @@ from .edges import (
     turned_normal,
     view_vertices,
 )
-from .interaction import attached_motion, ray_triangle
 from .intersections import self_intersections
-from .sampling import uniform
-from .world import World, camera_rays, occluded, project, project_jacobian, trace
 
 STREAM_SHADOW = 0x5EED0002
 STREAM_AREA_SHADOW = 0x5EED0005

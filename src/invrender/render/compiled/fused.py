@@ -24,12 +24,12 @@ import math
 import numpy as np
 import torch
 
-from ..accel.embree import EmbreeAccel, call_packet, new_packet, occlusion_args
-from ..jit import as_f32, borrowed, compiled, njit
-from ..parallel import map_rows
-from ..scene.material import Diffuse, Microfacet
-from ..vecmath import EDGE_ON
-from .world import World
+from ...accel.embree import EmbreeAccel, call_packet, new_packet, occlusion_args
+from ...jit import as_f32, borrowed, compiled, njit
+from ...parallel import map_rows
+from ...scene.material import Diffuse, Microfacet
+from ...vecmath import EDGE_ON
+from ..world import World
 
 DIFFUSE, MICROFACET = 0, 1
 INV_PI = 1.0 / math.pi

@@ -15,9 +15,9 @@ import math
 
 import torch
 
-from ..scene.material import F0_PER_SPECULAR, Diffuse, Microfacet, ggx_D, smith_g1
-from ..vecmath import dot, normalize
-from .sampling import frame, square_to_cosine_hemisphere
+from ...scene.material import F0_PER_SPECULAR, Diffuse, Microfacet, ggx_D, smith_g1
+from ...vecmath import dot, normalize
+from . import frame, square_to_cosine_hemisphere
 
 SPECULAR_SHARE = (0.1, 0.9)  # bounds of the probability of sampling the GGX lobe
 

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ..accel import RayAccel
-from ..accel.base import fingerprint
-from ..scene.mesh import Mesh
-from ..vecmath import dot, length, ray_plane, triangle_normal
+from ...accel import RayAccel
+from ...accel.base import fingerprint
+from ...scene.mesh import Mesh
+from ...vecmath import dot, length, ray_plane, triangle_normal
 
 
 @dataclass

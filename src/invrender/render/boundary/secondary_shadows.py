@@ -1,5 +1,5 @@
-"""Shadows seen through bounces, for the path tracer (render/path.py) in the material form: the shadow edges of
-point and directional lights on the surfaces that a path vertex sees.
+"""Shadows seen through bounces, for the path tracer (render/integrators/path.py) in the material form: the shadow
+edges of point and directional lights on the surfaces that a path vertex sees.
 
 At a path vertex x the walk estimates I = int f(x, w) L_in(x, w) dw; the light that a surface point y seen along w
 sends back towards x holds the next-event estimate of a point or directional light at y, whose visibility jumps
@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import torch
 
-from ..vecmath import dot, normalize, triangle_normal
-from .direct import shadow_ray
+from ...vecmath import dot, normalize, triangle_normal
+from ..integrators.direct import shadow_ray
+from ..interaction import Surface, attached_points, ray_triangle, surface
+from ..sampling import frame, uniform
+from ..world import World, occluded, trace
 from .edges import own_face, turned_normal
-from .interaction import Surface, attached_points, ray_triangle, surface
-from .sampling import frame, uniform
 from .secondary_edges import virtual_image
 from .shadow_edges import cast_onto, cast_tangent, light_rays, off_edge_on, silhouette_segments
-from .world import World, occluded, trace
 
 STREAM_SHADOW_SEEN = 0x5EED0009
 # the lit-side probes' distance beside the shadow curve, in units of the scene's extent (at 1e-4 most probes of a

@@ -13,10 +13,10 @@ import math
 
 import torch
 
-from ..vecmath import EDGE_ON, dot, normalize
-from .interaction import Surface, surface
-from .sampling import frame, square_to_cosine_hemisphere, uniform
-from .world import World, occluded
+from ...vecmath import EDGE_ON, dot, normalize
+from ..interaction import Surface, surface
+from ..sampling import frame, square_to_cosine_hemisphere, uniform
+from ..world import World, occluded
 
 DIM_ENV = 2  # random dimensions 2, 3: the environment direction
 DIM_AREA = 4  # random dimensions 4 + 3 l, 5 + 3 l, 6 + 3 l: the point on area light l

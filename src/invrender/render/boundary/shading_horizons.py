@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import torch
 
+from ..world import World, project, project_jacobian, trace
 from .edges import EdgeSamples, spread_over_segments, turned_normal, view_vertices
 from .pixel_borders import moving_objects
-from .world import World, project, project_jacobian, trace
 
 STREAM_HORIZON = 0x5EED0004
 ROOT_STEPS = 40  # bisection steps for the root of g on a crossed edge (float64: 2^-40 of the edge)

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..jit import compiled
-from ..parallel import map_rows, split
+from ...jit import compiled
+from ...parallel import map_rows, split
 
 
 def by_object(obj: torch.Tensor, n_objects: int, L: torch.Tensor, vis: torch.Tensor) -> list[torch.Tensor]:

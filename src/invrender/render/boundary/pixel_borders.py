@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import torch
 
+from ..interaction import attached_motion
+from ..sampling import uniform
+from ..world import World, camera_rays, trace
 from .edges import EdgeSamples
-from .interaction import attached_motion
-from .sampling import uniform
-from .world import World, camera_rays, trace
 
 STREAM_BORDERS = 0x5EED0003
 

@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ..accel.base import fingerprint
-from ..vecmath import EDGE_ON, dot, normalize
-from .sampling import uniform
-from .world import World, project, trace
+from ...accel.base import fingerprint
+from ...vecmath import EDGE_ON, dot, normalize
+from ..sampling import uniform
+from ..world import World, project, trace
 
 DEPTH_TOL = 2e-6  # relative depth within which a surface is at an edge point, neither in front of it nor behind
 EDGE_DENSITY = 8.0  # default edge samples per pixel of candidate curve in the image (complex CAD meshes)

@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import torch
 
+from ..world import World
 from .edges import EdgeSamples
 from .pixel_borders import pixel_border_samples
 from .primary_edges import primary_boundary
 from .secondary_edges import sky_contour_loss
 from .shading_horizons import horizon_samples
 from .shadow_edges import area_shadow_boundary, shadow_boundary
-from .world import World
 
 
 def boundary_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:

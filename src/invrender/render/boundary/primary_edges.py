@@ -12,7 +12,9 @@ import math
 
 import torch
 
-from ..vecmath import dot
+from ...vecmath import dot
+from ..interaction import attached_motion
+from ..world import World, camera_rays, project, trace
 from .edges import (
     DEPTH_TOL,
     EDGE_DENSITY,
@@ -28,8 +30,6 @@ from .edges import (
     turned_normal,
     view_vertices,
 )
-from .interaction import attached_motion
-from .world import World, camera_rays, project, trace
 
 STREAM_PRIMARY = 0x5EED0001
 

@@ -24,10 +24,10 @@ import math
 import numpy as np
 import torch
 
-from ..jit import as_f32, compiled, njit
-from ..parallel import map_rows
-from .sampling import dim_key, radical_inverse2, seed_key, uniform_scalar
-from .world import World
+from ...jit import as_f32, compiled, njit
+from ...parallel import map_rows
+from ..sampling import dim_key, radical_inverse2, seed_key, uniform_scalar
+from ..world import World
 
 
 def available(world: World) -> bool:

@@ -1,5 +1,5 @@
-"""Indirect visibility term of the path tracer (render/path.py) in the material form: the occluding contours seen
-from the path's vertices (secondary edge sampling, Li, Aittala, Durand and Lehtinen 2018).
+"""Indirect visibility term of the path tracer (render/integrators/path.py) in the material form: the occluding
+contours seen from the path's vertices (secondary edge sampling, Li, Aittala, Durand and Lehtinen 2018).
 
 At a path vertex x the walk estimates I = int f(x, w) L_in(x, w) dw over the directions w. L_in jumps where w
 crosses the contour of an occluder seen from x (a silhouette or open boundary edge of a mesh). In the material
@@ -22,11 +22,11 @@ from dataclasses import fields, replace
 
 import torch
 
-from ..vecmath import dot, normalize
+from ...vecmath import dot, normalize
+from ..interaction import Surface, attached_points, surface
+from ..sampling import frame, pixel_points, uniform
+from ..world import World, camera_rays, trace
 from .edges import DEPTH_TOL, own_face, third_vertex, trace_past, turned_normal, view_vertices
-from .interaction import Surface, attached_points, surface
-from .sampling import frame, pixel_points, uniform
-from .world import World, camera_rays, trace
 
 STREAM_SECONDARY = 0x5EED0006
 GRAZING = 1e-4  # cosine above x's plane below which a direction is taken as in it (f cos is below that there)
