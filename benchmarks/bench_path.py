@@ -227,21 +227,24 @@ def main() -> None:
     ap.add_argument("--memory-only", action="store_true", help="redo the memory runs only (the rest from the last "
                     "results/bench_path.json)")
     args = ap.parse_args()
+    today = datetime.date.today().isoformat()
     if args.memory_only:
-        rows = json.loads((RESULTS / "bench_path.json").read_text())["rows"]
+        earlier = json.loads((RESULTS / "bench_path.json").read_text())
+        rows, rows_date = earlier["rows"], earlier["meta"].get("rows_date", earlier["meta"]["date"])
     else:
+        rows_date = today
         rows = [bench_scene(name, args.size, args.spp, args.repeats, args.fd_seeds if k == 0 else 0)
                 for k, name in enumerate(SCENES)]
     depths = (1, 4, 8, 16)
     memory = {kind: {d: peak_memory(d, args.memory_size, 16, kind == "plain autodiff") for d in depths}
               for kind in ("path replay", "plain autodiff")}
-    meta = {"date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+    meta = {"date": today, "rows_date": rows_date, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "torch": torch.__version__}
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "bench_path.json").write_text(json.dumps({"meta": meta, "rows": rows, "peak_rss_mib": memory},
                                                         indent=1))
     lines = [f"Path tracing, {args.size}x{args.size}, {args.spp} spp; {meta['machine']}, torch {meta['torch']}; "
-             f"{meta['date']}.", "",
+             f"{rows_date}" + (f" (memory {today})" if rows_date != today else "") + ".", "",
              "| scene | depth | forward invrender / Mitsuba `path` (s) | ratio | rel RMSE vs 16x-spp Mitsuba "
              "(invrender / Mitsuba) | mean (invrender / Mitsuba / ref) | albedo gradient fwd+bwd invrender / "
              "Mitsuba `prb` (s) | ratio |", "|---|---|---|---|---|---|---|---|"]
