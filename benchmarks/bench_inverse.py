@@ -16,7 +16,7 @@ and a faint constant sky. Then, with invrender:
   sun          the sun's direction and irradiance with geometry and albedo known, from a start 20 degrees off;
   ablation     the reconstruction again with one change each: no boundary terms, the other remeshing between
                stages (--remesh), one stage (no coarse to fine), a Laplacian term, L2 instead of L1, at
-               --ablation-iterations each.
+               --ablation-iterations each (Chamfer distances over 200k points a side).
 
     .venv/bin/python benchmarks/bench_inverse.py [--size 256] [--iterations 600] [--ablation-iterations 300]
         [--only reconstruct,texture,sun,ablation] [--out benchmarks/results]
@@ -62,6 +62,7 @@ ALBEDO = 0.6
 DISTANCE = 4.0
 FOV_DEG = 40.0
 TASKS = ("reconstruct", "texture", "sun", "ablation")
+ABLATION_POINTS = 200_000  # points a side of the ablation's Chamfer distances (a failed variant's take minutes at 1M)
 
 
 def fibonacci_cameras(n: int, size: int, target: torch.Tensor) -> list[ir.Camera]:
@@ -95,7 +96,7 @@ def mitsuba_views(mesh: ir.Mesh, material, cams: list, spp: int) -> torch.Tensor
 
 
 def run_reconstruction(cams, targets, V, F, settings: ReconstructSettings, boundary: bool = True,
-                       out: Path | None = None) -> dict:
+                       out: Path | None = None, points: int = 1_000_000) -> dict:
     import invrender.tasks.reconstruct as rec
 
     original = rec.render
@@ -108,7 +109,7 @@ def run_reconstruction(cams, targets, V, F, settings: ReconstructSettings, bound
     finally:
         rec.render = original
     diag = float((V.max(0).values - V.min(0).values).norm())
-    c = chamfer_distance(res.vertices, res.faces, V, F, 1_000_000)
+    c = chamfer_distance(res.vertices, res.faces, V, F, points)
     row = {"seconds": seconds, "iterations": res.iterations, "faces": int(res.faces.shape[0]),
            "chamfer": c["chamfer"], "relative": c["chamfer"] / diag, "albedo": res.albedo.tolist(),
            "final_loss": res.history[-1]["total"]}
@@ -293,7 +294,8 @@ def main(argv=None) -> None:
                     ("L2 instead of L1", {**base, "loss": "l2"}, True)]
         ablation = []
         for name, kw, boundary in variants:
-            row = run_reconstruction(cams, targets, V, F, ReconstructSettings(**kw), boundary=boundary)
+            row = run_reconstruction(cams, targets, V, F, ReconstructSettings(**kw), boundary=boundary,
+                                     points=ABLATION_POINTS)
             ablation.append({"variant": name, "meta": meta, **row})
             record("ablation", ablation)
     print(markdown(read_json(path, "results")))

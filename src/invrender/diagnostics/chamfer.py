@@ -35,6 +35,10 @@ def chamfer_distance(vertices_a: torch.Tensor, faces_a: torch.Tensor, vertices_b
 
     A = sample_surface(vertices_a, faces_a, points, seed)
     B = sample_surface(vertices_b, faces_b, points, seed + 1)
-    a_to_b = float(cKDTree(B).query(A, workers=-1)[0].mean())
-    b_to_a = float(cKDTree(A).query(B, workers=-1)[0].mean())
+    # sliding-midpoint trees with exact node boxes: where the surfaces lie far apart against the points' spacing
+    # (a failed reconstruction) the nearest-neighbour searches visit far fewer nodes than in scipy's default
+    # median-split, compacted trees (a reconstruction 12 % of its diagonal off at 300k points a side: 16 s, not 106 s)
+    tree = {"balanced_tree": False, "compact_nodes": False}
+    a_to_b = float(cKDTree(B, **tree).query(A, workers=-1)[0].mean())
+    b_to_a = float(cKDTree(A, **tree).query(B, workers=-1)[0].mean())
     return {"chamfer": 0.5 * (a_to_b + b_to_a), "a_to_b": a_to_b, "b_to_a": b_to_a}
