@@ -45,7 +45,7 @@ import torch
 import invrender as ir
 from bench_gradients_cad import git_state, machine
 from invrender.diagnostics.chamfer import chamfer_distance
-from invrender.imageio_utils import read_image, write_json, write_ply, write_png
+from invrender.imageio_utils import atomic_write, read_image, write_json, write_ply, write_png
 from invrender.scene.checks import read_json
 from invrender.scene.pose import so3_exp
 from invrender.tasks.fit import FitSettings, fit
@@ -273,7 +273,8 @@ def main(argv=None) -> None:
         results = read_json(path, "results") if path.is_file() else {}
         results[key] = value
         write_json(path, results)
-        (out / "bench_inverse.md").write_text(markdown(results))
+        text = markdown(results)
+        atomic_write(out / "bench_inverse.md", lambda tmp: Path(tmp).write_text(text))
 
     if "reconstruct" in tasks:
         record("reconstruction", {**run_reconstruction(cams, targets, V, F, settings, out=out), "meta": meta})

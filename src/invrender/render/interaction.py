@@ -14,7 +14,7 @@ Two parametrisations of a hit (`surface(attached=...)`):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import torch
 
@@ -54,6 +54,11 @@ class Surface:
     bary: torch.Tensor  # [N, 3]
     density: torch.Tensor | None = None  # [N] pixel-area density J of an attached hit (`pixel_density`)
     area: torch.Tensor | None = None  # [N] |e1 x e2| of an attached hit's triangle: surface area per barycentric area
+
+    def at(self, rows: torch.Tensor) -> Surface:
+        """The interactions at rows [M] (repeats allowed), gradients kept."""
+        return replace(self, **{f.name: getattr(self, f.name)[rows] for f in fields(self)
+                                if getattr(self, f.name) is not None})
 
 
 def surface(world: World, j: int, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, prim: torch.Tensor,

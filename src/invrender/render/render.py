@@ -309,8 +309,9 @@ def replay_paths(job: RenderJob, world: World, g: torch.Tensor, accumulate, atta
     numbers, that backpropagates each step. g [B H W, 3]: the image's gradient. `attached`: re-evaluate the
     vertices in the material form (needed where geometry, poses or the camera require gradients; for material and
     light values alone the hits as found give the same gradient, faster). A replayed step keeps its autograd
-    graph, about three times a forward pass's state per path, so the replay takes 1 / REPLAY_SHARE of a chunk at a
-    time: forward + backward then peak where the forward pass alone does, at any depth."""
+    graph, several times a forward pass's state per path, so the replay takes 1 / REPLAY_SHARE of a chunk at a
+    time (Cornell box, 1 M paths: 214 MiB at depth 4 instead of 659 MiB, the gradient about 9 % slower;
+    docs/benchmarks.md)."""
     for i0, i1 in job.chunks(world, max(1024, job.chunk // REPLAY_SHARE)):
         i, b, pix, px = job.samples(world, i0, i1)
         o, d = camera_rays(world, b, px)

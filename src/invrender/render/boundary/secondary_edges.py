@@ -18,8 +18,6 @@ seen from x, above x's surface and visible from x. Unbiased, and noisy where few
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
-
 import torch
 
 from ...vecmath import dot, normalize
@@ -31,8 +29,7 @@ from .edges import DEPTH_TOL, own_face, third_vertex, trace_past, turned_normal,
 STREAM_SECONDARY = 0x5EED0006
 GRAZING = 1e-4  # cosine above x's plane below which a direction is taken as in it (f cos is below that there)
 STREAM_SKY = 0x5EED0008  # the direct integrator's sky contours
-SKY_CONTOUR_HITS = 1  # camera samples per pixel that carry them (their own: a trace and a surface each)
-SKY_CONTOUR_EDGES = 16  # contour samples at each such hit: the edge picked, not the pixel point, is the noise
+SKY_CONTOUR_EDGES = 16  # contour samples at one camera hit per pixel (the edge picked, not the hit, is the noise)
 
 
 def edge_table(world: World) -> tuple[torch.Tensor, ...]:
@@ -161,11 +158,6 @@ def contour_samples(world: World, b: torch.Tensor, S: Surface, wo: torch.Tensor,
     return torch.cat(rows_out), torch.cat(coefs), torch.cat(motions)
 
 
-def _rows(S: Surface, rows: torch.Tensor) -> Surface:
-    """The interactions S at rows [M] (repeats allowed), gradients kept."""
-    return replace(S, **{f.name: getattr(S, f.name)[rows] for f in fields(S) if getattr(S, f.name) is not None})
-
-
 def _past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: torch.Tensor, F: torch.Tensor,
           step: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """trace_past for rays whose edges belong to objects j [N] (several objects in one batch)."""
@@ -184,8 +176,8 @@ def _past(world: World, b: torch.Tensor, o: torch.Tensor, d: torch.Tensor, j: to
 def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     """The direct integrator's sky term seen past contours: its environment estimate at a camera ray's hit x is
     int f L_env V dw, whose visibility V jumps at the contours seen from x. A scalar whose gradient is that
-    boundary term of sum(grad_img * image): SKY_CONTOUR_EDGES contour_samples at each hit of SKY_CONTOUR_HITS
-    stratified camera samples per pixel (their own random numbers), with L_B the sky where the background is the
+    boundary term of sum(grad_img * image): SKY_CONTOUR_EDGES contour_samples at the hit of one camera sample per
+    pixel (their own random numbers), with L_B the sky where the background is the
     sky and 0 where it is a surface (the direct integrator's surfaces send no sky light on). The edge picked, not
     where in the pixel the hit lies, makes the term's noise: 16 edges at one hit have the variance of 16 hits with
     one edge each (Spot, 4 views, 128 px) at a third of the cost."""
@@ -199,17 +191,14 @@ def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
     def sky(b, o, d, hits, counter):
         return torch.where((hits[1] < 0)[:, None], env.eval(d, radiance), torch.zeros_like(d))
 
-    n, K = SKY_CONTOUR_HITS, SKY_CONTOUR_EDGES
+    K = SKY_CONTOUR_EDGES
     total = torch.zeros(())
     HW = world.H * world.W
-    per_chunk = max(1, job.chunk // (n * K))
-    for p0 in range(0, world.B * HW, per_chunk):  # pixels over all views, n stratified hits each
-        pixels = torch.arange(p0, min(world.B * HW, p0 + per_chunk))
-        b_pix, p_pix = pixels // HW, pixels % HW
-        px = pixel_points(seed, p_pix, world.W, n)
-        b, pix = b_pix.repeat_interleave(n), pixels.repeat_interleave(n)
-        i = (p_pix[:, None] * n + torch.arange(n)[None]).reshape(-1)
-        o, d = camera_rays(world, b, px)
+    per_chunk = max(1, job.chunk // K)
+    for p0 in range(0, world.B * HW, per_chunk):  # pixels over all views, one camera sample each
+        pix = torch.arange(p0, min(world.B * HW, p0 + per_chunk))
+        b, i = pix // HW, pix % HW  # the view, and the pixel within it (the sample's counter)
+        o, d = camera_rays(world, b, pixel_points(seed, i, world.W, 1))
         with torch.no_grad():
             _, obj, prim = trace(world, b, o.detach(), d.detach())
         for j in torch.unique(obj[obj >= 0]).tolist():
@@ -219,13 +208,13 @@ def sky_contour_loss(world: World, job, grad_img: torch.Tensor) -> torch.Tensor:
             S = surface(world, j, b[idx], o[idx], d[idx], prim[idx], attached=True)
             wo = normalize(o[idx] - S.x)
             rep = torch.arange(idx.numel()).repeat_interleave(K)  # each hit K times, its contour samples' rows
-            S, wo, idx = _rows(S, rep), wo[rep], idx[rep]
+            S, wo, idx = S.at(rep), wo[rep], idx[rep]
             counter = i[idx] * K + torch.arange(K).repeat(rep.numel() // K)
             material = world.objects[j].source.material
             mp = {name: world.material_params[j][name] for name in material.parameters()}
             rows, coef, motion = contour_samples(world, b[idx], S, wo, material, mp, counter, seed, sky)
             if not material.two_sided:
                 coef = coef * (~S.back[rows])[:, None]
-            w = (g[pix[idx][rows]] * coef).sum(-1).detach() / (n * K)
+            w = (g[pix[idx][rows]] * coef).sum(-1).detach() / K
             total = total + (w * motion).sum()
     return total
